@@ -1,0 +1,1 @@
+"""Device drivers and their software twins. Knows nothing about slip; never imports rigd."""

@@ -1,0 +1,8 @@
+"""The paper's method (Botha & Els, Part 2, section 3), one small module per step.
+
+    undistort -> tracker (keypoints, matching) -> outliers (vertical motion)
+    -> homography (road plane, RANSAC) -> clustering (tyre / road / outliers)
+    -> contact (eq. 7) -> road_velocity (parallax line) -> tyre_velocity -> slip (eq. 8)
+
+`estimator.SlipEstimator` holds all the state and runs the steps in frame order.
+"""

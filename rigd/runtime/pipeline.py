@@ -1,0 +1,479 @@
+"""The live pipeline: camera -> frame queue -> worker pool -> ordered stage -> publishers.
+
+    acquisition thread      camera.read_frame loop; never waits for downstream: frames go
+         |                  into the FrameQueue, which drops its oldest when full. A read
+         |                  timeout is a stall event, a disconnect a disconnect event.
+    FrameQueue (bounded)
+         |
+    dispatcher thread       numbers every item (the sequence counter) and submits frames
+         |                  to the pool; at most `2 * workers` items in flight, so a slow
+         |                  pool backs up into the FrameQueue, where drops are counted
+    ThreadPoolExecutor      `estimator.extract(image)` (pure; OpenCV releases the GIL)
+         |
+    Reorderer               results come back in any order; released in sequence order
+         |
+    ordered stage thread    `estimator.update` / `estimator.invalid` in frame order, then
+                            the slip goes to CAN first (latency-critical), then the other
+                            publishers (recorder, live view) get the sample, the image and
+                            the stage times
+
+Every stage's time and the frame-to-CAN latency (host receive time -> CAN send returned)
+go into `HealthMonitor`.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import enum
+import itertools
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from drivers.camera.base import Camera, Frame, FrameStatus
+from drivers.camera.errors import CameraDisconnected, CameraError, CameraTimeout
+from rigd.measure.types import Reason, SlipSample
+from rigd.runtime.frame_queue import FrameQueue, QueueClosed
+from rigd.runtime.health import HealthMonitor, StageTimes
+
+log = logging.getLogger(__name__)
+
+
+class EndOfStream(CameraError):
+    """A finite source (a replayed recording) has no more frames: the pipeline drains."""
+
+
+class Estimator(Protocol):
+    """What the pipeline needs of `rigd.measure.estimator.SlipEstimator`."""
+
+    def extract(self, image: npt.NDArray[np.uint8]) -> Any: ...
+
+    def update(self, features: Any, t_ns: int, frame: int) -> SlipSample: ...
+
+    def invalid(self, t_ns: int, frame: int, reason: Reason) -> SlipSample: ...
+
+
+class SlipSender(Protocol):
+    """The CAN side: sends one slip sample; False if the bus refused it."""
+
+    def send_sample(self, sample: SlipSample) -> bool: ...
+
+
+class EventKind(enum.IntEnum):
+    FRAME = 0
+    STALL = 1  # no frame within the stall timeout
+    DISCONNECT = 2  # the camera went away (sent once per failed reconnect attempt)
+
+
+@dataclass(frozen=True, slots=True)
+class Item:
+    """What the acquisition thread queues: a frame or an event in its place."""
+
+    kind: EventKind
+    frame: Frame | None
+    t_recv_ns: int  # host time the frame arrived or the event happened
+    seq: int  # camera sequence number (of the last frame, for events)
+
+
+@dataclass(frozen=True, slots=True)
+class Output:
+    """One published result: the sample, the frame it came from (if any) and its times."""
+
+    index: int  # pipeline sequence number (every item, frames and events)
+    sample: SlipSample
+    frame: Frame | None
+    kind: EventKind
+    times: StageTimes | None  # None for events
+    can_ok: bool
+
+
+class Publisher(Protocol):
+    """Anything fed each output after CAN (recorder, live view). Must not block long."""
+
+    def publish(self, out: Output) -> None: ...
+
+
+@dataclass(slots=True)
+class _Done:
+    item: Item
+    features: Any
+    error: BaseException | None
+    t_start_ns: int
+    t_end_ns: int
+
+
+class Reorderer:
+    """Holds results that finish out of order and releases them by sequence number.
+
+    Bounded by its producer: the dispatcher never has more than `in_flight` items out.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Condition()
+        self._pending: dict[int, Any] = {}
+        self._next = 0
+        self._closed = False
+
+    def put(self, index: int, value: Any) -> None:
+        with self._lock:
+            self._pending[index] = value
+            if index == self._next:
+                self._lock.notify_all()
+
+    def close(self) -> None:
+        """No more results after those already numbered; `get` drains, then returns None."""
+        with self._lock:
+            self._closed = True
+            self._lock.notify_all()
+
+    def get(self, timeout_s: float | None = None) -> tuple[int, Any] | None:
+        """The next result in sequence order; None on timeout or once closed and drained."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        with self._lock:
+            while self._next not in self._pending:
+                if self._closed and not self._pending:
+                    return None
+                remaining = None if deadline is None else deadline - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    return None
+                self._lock.wait(remaining)
+            index = self._next
+            self._next += 1
+            return index, self._pending.pop(index)
+
+    def drained(self) -> bool:
+        """Closed, and every result released."""
+        with self._lock:
+            return self._closed and not self._pending
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._pending)
+
+
+class _RateLimitedLog:
+    """Log the first error of a kind, then one line per `interval_s` with the count."""
+
+    def __init__(self, what: str, interval_s: float = 5.0) -> None:
+        self.what = what
+        self.interval_s = interval_s
+        self.count = 0
+        self._last = -1e9
+
+    def __call__(self, err: BaseException) -> None:
+        self.count += 1
+        now = time.monotonic()
+        if now - self._last >= self.interval_s:
+            self._last = now
+            log.error("%s (%d so far): %s", self.what, self.count, err, exc_info=err)
+
+
+@dataclass(frozen=True, slots=True)
+class PipelineOptions:
+    queue_depth: int = 8
+    workers: int = 2
+    stall_timeout_s: float = 0.1
+    reconnect_interval_s: float = 0.5
+    #: replay --fast: the frame queue blocks instead of dropping (deterministic output)
+    lossless: bool = False
+
+
+class Pipeline:
+    """Runs the threads; `start`, then `stop` (or wait for `done` on a finite source)."""
+
+    def __init__(
+        self,
+        camera: Camera,
+        estimator: Estimator,
+        *,
+        can: SlipSender | None,
+        publishers: Sequence[Publisher] = (),
+        health: HealthMonitor | None = None,
+        options: PipelineOptions | None = None,
+        on_first_frame: Callable[[], None] | None = None,
+    ) -> None:
+        self.options = options or PipelineOptions()
+        self.camera = camera
+        self.estimator = estimator
+        self.can = can
+        self.publishers = list(publishers)
+        self.health = health or HealthMonitor()
+        self._on_first_frame = on_first_frame
+        opts = self.options
+        self.queue: FrameQueue[Item] = FrameQueue(
+            opts.queue_depth, block_when_full=opts.lossless
+        )
+        self._reorder = Reorderer()
+        self._in_flight = threading.BoundedSemaphore(2 * opts.workers)
+        self._pool = concurrent.futures.ThreadPoolExecutor(
+            max_workers=opts.workers, thread_name_prefix="rigd-extract"
+        )
+        self._stop = threading.Event()
+        self.done = threading.Event()  # the ordered stage has published its last output
+        self._threads: list[threading.Thread] = []
+        self._extract_errors = _RateLimitedLog("feature extraction failed")
+        self._update_errors = _RateLimitedLog("estimator update failed")
+        self._publish_errors = _RateLimitedLog("publisher failed")
+        self._can_errors = _RateLimitedLog("CAN send failed")
+        self.outputs = 0
+        self._started = False
+
+    # -- control ----------------------------------------------------------------------
+    def start(self) -> None:
+        if self._started:
+            raise RuntimeError("pipeline already started")
+        self._started = True
+        for name, target in (
+            ("rigd-acquire", self._acquire_loop),
+            ("rigd-dispatch", self._dispatch_loop),
+            ("rigd-ordered", self._ordered_loop),
+        ):
+            t = threading.Thread(target=self._guard(target), name=name, daemon=True)
+            self._threads.append(t)
+            t.start()
+
+    def stop(self) -> None:
+        """Ask the acquisition thread to stop; the rest drains what is queued."""
+        self._stop.set()
+
+    def join(self, timeout_s: float | None = None) -> bool:
+        """Wait for every thread; True if all ended."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        for t in self._threads:
+            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            t.join(remaining)
+        alive = any(t.is_alive() for t in self._threads)
+        if not alive:
+            self._pool.shutdown(wait=True)
+        return not alive
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def _guard(self, target: Callable[[], None]) -> Callable[[], None]:
+        def run() -> None:
+            try:
+                target()
+            except BaseException:
+                log.exception("pipeline thread %s died", threading.current_thread().name)
+                self._stop.set()
+                self.queue.close()
+                self._reorder.close()
+                self.done.set()
+                raise
+
+        return run
+
+    # -- acquisition ------------------------------------------------------------------
+    def _acquire_loop(self) -> None:
+        opts = self.options
+        last_seq: int | None = None
+        first = True
+        try:
+            while not self._stop.is_set():
+                try:
+                    frame = self.camera.read_frame(opts.stall_timeout_s)
+                except CameraTimeout:
+                    self.health.stalled()
+                    self._put(Item(EventKind.STALL, None, time.monotonic_ns(), last_seq or 0))
+                    continue
+                except EndOfStream:
+                    break
+                except CameraDisconnected as err:
+                    self._lost_camera(err, last_seq)
+                    last_seq = None  # a reconnected device may restart its counter
+                    continue
+                except CameraError as err:
+                    # any other failure mid-stream: treat as lost and keep trying
+                    self._lost_camera(err, last_seq)
+                    last_seq = None
+                    continue
+                gap = 0 if last_seq is None else max(0, frame.seq - last_seq - 1)
+                last_seq = frame.seq
+                self.health.frame_arrived(frame.t_host_ns, gap)
+                self._put(Item(EventKind.FRAME, frame, frame.t_host_ns, frame.seq))
+                if first:
+                    first = False
+                    if self._on_first_frame is not None:
+                        self._on_first_frame()
+        finally:
+            self.queue.close()
+
+    def _put(self, item: Item) -> None:
+        self.queue.put(item)
+        st = self.queue.stats()
+        self.health.queue(st.depth, st.high_water, st.dropped)
+
+    def _lost_camera(self, err: BaseException, last_seq: int | None) -> None:
+        log.warning("camera lost: %s; reconnecting every %.2f s", err,
+                    self.options.reconnect_interval_s)
+        self.health.disconnected()
+        self._put(Item(EventKind.DISCONNECT, None, time.monotonic_ns(), last_seq or 0))
+        # A backend that reconnects by itself keeps raising until the device is back;
+        # one that cannot is closed and reopened here. Each failed attempt is one more
+        # invalid sample (CAMERA_DISCONNECTED), so the brake controller keeps hearing why.
+        while not self._stop.is_set():
+            if self._stop.wait(self.options.reconnect_interval_s):
+                return
+            try:
+                self.camera.close()
+            except CameraError as close_err:
+                log.debug("close after disconnect: %s", close_err)
+            try:
+                self.camera.open()
+            except CameraError as open_err:
+                log.debug("reopen failed: %s", open_err)
+                self.health.disconnected()
+                self._put(Item(EventKind.DISCONNECT, None, time.monotonic_ns(), last_seq or 0))
+                continue
+            self.camera.note_reconnect()
+            log.warning("camera reconnected")
+            return
+
+    # -- dispatch to the pool ---------------------------------------------------------
+    def _dispatch_loop(self) -> None:
+        counter = itertools.count()
+        try:
+            while True:
+                try:
+                    item = self.queue.get(timeout_s=0.2)
+                except QueueClosed:
+                    break
+                if item is None:
+                    continue
+                st = self.queue.stats()
+                self.health.queue(st.depth, st.high_water, st.dropped)
+                # bounded in-flight work: the FrameQueue, not this thread, absorbs overload
+                while not self._in_flight.acquire(timeout=0.5):
+                    if self.done.is_set():  # the ordered stage died: nobody will release
+                        return
+                index = next(counter)
+                frame = item.frame
+                if item.kind is EventKind.FRAME and frame is not None:
+                    if frame.status is not FrameStatus.OK:
+                        now = time.monotonic_ns()
+                        self._reorder.put(index, _Done(item, None, None, now, now))
+                        continue
+                    fut = self._pool.submit(self._extract, item)
+                    fut.add_done_callback(self._make_callback(index))
+                else:
+                    now = time.monotonic_ns()
+                    self._reorder.put(index, _Done(item, None, None, now, now))
+        finally:
+            # the pool finishes what was submitted; then the reorderer drains and closes
+            self._pool.shutdown(wait=True)
+            self._reorder.close()
+
+    def _extract(self, item: Item) -> _Done:
+        t0 = time.monotonic_ns()
+        assert item.frame is not None
+        try:
+            features = self.estimator.extract(item.frame.image)
+        except Exception as err:  # a bad image must cost one invalid sample, not the daemon
+            return _Done(item, None, err, t0, time.monotonic_ns())
+        return _Done(item, features, None, t0, time.monotonic_ns())
+
+    def _make_callback(self, index: int) -> Callable[[concurrent.futures.Future[_Done]], None]:
+        def done(fut: concurrent.futures.Future[_Done]) -> None:
+            try:
+                result = fut.result()
+            except BaseException as err:  # cancelled or died outside _extract's guard
+                now = time.monotonic_ns()
+                result = _Done(Item(EventKind.FRAME, None, now, -1), None, err, now, now)
+            self._reorder.put(index, result)
+
+        return done
+
+    # -- ordered stage and publishers -------------------------------------------------
+    def _ordered_loop(self) -> None:
+        try:
+            while True:
+                got = self._reorder.get(timeout_s=0.5)
+                if got is None:
+                    if self._reorder.drained():
+                        break
+                    continue
+                index, done = got
+                self._in_flight.release()
+                self._process(index, done)
+        finally:
+            self.done.set()
+
+    def _process(self, index: int, done: _Done) -> None:
+        item = done.item
+        est = self.estimator
+        t_ordered = time.monotonic_ns()
+        frame = item.frame
+        times: StageTimes | None = None
+        if item.kind is EventKind.STALL:
+            sample = est.invalid(item.t_recv_ns, item.seq, Reason.CAMERA_STALLED)
+        elif item.kind is EventKind.DISCONNECT:
+            sample = est.invalid(item.t_recv_ns, item.seq, Reason.CAMERA_DISCONNECTED)
+        elif frame is None:
+            # the worker future itself failed; nothing to pair with
+            self._extract_errors(done.error or RuntimeError("lost frame"))
+            self.health.bad_frame()
+            sample = est.invalid(item.t_recv_ns, item.seq, Reason.BAD_FRAME)
+        elif frame.status is not FrameStatus.OK or done.error is not None:
+            if done.error is not None:
+                self._extract_errors(done.error)
+            self.health.bad_frame()
+            sample = est.invalid(frame.t_ns, frame.seq, Reason.BAD_FRAME)
+        else:
+            try:
+                sample = est.update(done.features, frame.t_ns, frame.seq)
+            except Exception as err:
+                self._update_errors(err)
+                sample = est.invalid(frame.t_ns, frame.seq, Reason.INCONSISTENT)
+        t_updated = time.monotonic_ns()
+        can_ok = self._send_can(sample)
+        t_sent = time.monotonic_ns()
+        if item.kind is EventKind.FRAME and frame is not None:
+            times = StageTimes(
+                queue_ms=(done.t_start_ns - item.t_recv_ns) * 1e-6,
+                extract_ms=(done.t_end_ns - done.t_start_ns) * 1e-6,
+                reorder_ms=(t_ordered - done.t_end_ns) * 1e-6,
+                update_ms=(t_updated - t_ordered) * 1e-6,
+                can_ms=(t_sent - t_updated) * 1e-6,
+                latency_ms=(t_sent - item.t_recv_ns) * 1e-6,
+            )
+        self.health.sample(sample.slip, sample.valid, int(sample.reason), times)
+        out = Output(index, sample, frame, item.kind, times, can_ok)
+        for pub in self.publishers:
+            try:
+                pub.publish(out)
+            except Exception as err:
+                self._publish_errors(err)
+        self.outputs += 1
+
+    def _send_can(self, sample: SlipSample) -> bool:
+        if self.can is None:
+            return True
+        try:
+            ok = self.can.send_sample(sample)
+        except Exception as err:  # bus-off, buffer full: report, keep measuring
+            self._can_errors(err)
+            ok = False
+        self.health.can_sent(ok)
+        return ok
+
+
+__all__ = [
+    "EndOfStream",
+    "Estimator",
+    "EventKind",
+    "Item",
+    "Output",
+    "Pipeline",
+    "PipelineOptions",
+    "Publisher",
+    "Reorderer",
+    "SlipSender",
+]

@@ -1,0 +1,243 @@
+"""The pipeline: frame order through the pool, events, drops, bounded latency.
+
+The camera and estimator here are small test stand-ins (the real SimCamera and
+SlipEstimator are exercised by the daemon end-to-end tests); what is under test is the
+pipeline's threading: queue, pool, reordering, events and counting.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from drivers.camera.base import Camera, Frame, FrameStatus
+from drivers.camera.errors import CameraDisconnected, CameraTimeout
+from rigd.measure.types import Reason, SlipSample
+from rigd.runtime.health import HealthMonitor
+from rigd.runtime.pipeline import (
+    EndOfStream,
+    EventKind,
+    Output,
+    Pipeline,
+    PipelineOptions,
+    Reorderer,
+)
+
+# -- test stand-ins ------------------------------------------------------------------
+
+
+def _sample(frame: int, t_ns: int, valid: bool, reason: Reason, slip: float) -> SlipSample:
+    return SlipSample(
+        frame=frame, t_ns=t_ns, dt_s=0.01, slip=slip, v_tyre_px_s=0.0, v_road_px_s=0.0,
+        contact_y_px=0.0, n_tyre=0, n_road=0, n_outlier=0, road_fit_rms_px_s=0.0,
+        tyre_fit_rms_px_s=0.0, tyre_gradient_px_s_per_px=0.0, valid=valid, reason=reason,
+    )
+
+
+class StandInEstimator:
+    """Features = the image's first pixel; slip = that value / 1000 once paired."""
+
+    def __init__(self, extract_delay_s: dict[int, float] | None = None) -> None:
+        self.delay = extract_delay_s or {}
+        self.update_order: list[int] = []
+        self.extract_done_order: list[int] = []
+        self._lock = threading.Lock()
+        self._prev: int | None = None
+
+    def extract(self, image: npt.NDArray[np.uint8]) -> int:
+        value = int(image[0, 0]) + 256 * int(image[0, 1])
+        time.sleep(self.delay.get(value, 0.0))
+        with self._lock:
+            self.extract_done_order.append(value)
+        return value
+
+    def update(self, features: int, t_ns: int, frame: int) -> SlipSample:
+        self.update_order.append(frame)
+        paired = self._prev is not None
+        self._prev = frame
+        if not paired:
+            return _sample(frame, t_ns, False, Reason.STARTING, float("nan"))
+        return _sample(frame, t_ns, True, Reason.OK, features / 1000.0)
+
+    def invalid(self, t_ns: int, frame: int, reason: Reason) -> SlipSample:
+        self._prev = None
+        return _sample(frame, t_ns, False, reason, float("nan"))
+
+
+def _image(seq: int) -> npt.NDArray[np.uint8]:
+    img = np.zeros((4, 4), np.uint8)
+    img[0, 0] = seq % 256
+    img[0, 1] = seq // 256
+    return img
+
+
+class ScriptCamera(Camera):
+    """Plays a script: ints are frame sequence numbers, "stall"/"gone" raise, then ends."""
+
+    backend = "script"
+
+    def __init__(self, script: list[int | str], period_s: float = 0.0) -> None:
+        super().__init__()
+        self.script = list(script)
+        self.period_s = period_s
+        self.reads = 0
+        self.opens = 0
+
+    def _open(self) -> None:
+        self.opens += 1
+
+    def _close(self) -> None:
+        pass
+
+    def _read_internal(self, timeout_s: float) -> Frame:
+        if self.period_s:
+            time.sleep(self.period_s)
+        if not self.script:
+            raise EndOfStream("script done")
+        step = self.script.pop(0)
+        self.reads += 1
+        if step == "stall":
+            raise CameraTimeout("no trigger")
+        if step == "gone":
+            raise CameraDisconnected("unplugged")
+        if step == "bad":
+            return Frame(self.reads, None, time.monotonic_ns(), _image(0), FrameStatus.INCOMPLETE)
+        assert isinstance(step, int)
+        return Frame(step, step * 10_000_000, time.monotonic_ns(), _image(step))
+
+
+@dataclass
+class Collect:
+    outputs: list[Output]
+    camera: ScriptCamera | None = None
+    reads_at_publish: list[int] | None = None
+
+    def publish(self, out: Output) -> None:
+        self.outputs.append(out)
+        if self.camera is not None and self.reads_at_publish is not None:
+            self.reads_at_publish.append(self.camera.reads)
+
+
+class CanStandIn:
+    def __init__(self) -> None:
+        self.sent: list[SlipSample] = []
+
+    def send_sample(self, sample: SlipSample) -> bool:
+        self.sent.append(sample)
+        return True
+
+
+def _run(cam: Camera, est: StandInEstimator, opts: PipelineOptions,
+         sink: Collect, can: CanStandIn) -> HealthMonitor:
+    health = HealthMonitor()
+    pipe = Pipeline(cam, est, can=can, publishers=[sink], health=health, options=opts)
+    cam.open()
+    pipe.start()
+    assert pipe.done.wait(30), "pipeline did not drain"
+    assert pipe.join(10)
+    return health
+
+
+# -- tests ----------------------------------------------------------------------------
+
+
+def test_reorderer_releases_in_sequence_order() -> None:
+    r = Reorderer()
+    for i in (3, 1, 0, 2, 5, 4):
+        r.put(i, f"v{i}")
+    r.close()
+    got = []
+    while (x := r.get(0.1)) is not None:
+        got.append(x)
+    assert got == [(i, f"v{i}") for i in range(6)]
+    assert r.drained()
+
+
+def test_ordered_stage_keeps_frame_order_when_pool_finishes_out_of_order() -> None:
+    # every 4th frame takes much longer to extract, so later frames finish first
+    delays = {i: 0.03 for i in range(0, 40, 4)}
+    est = StandInEstimator(delays)
+    cam = ScriptCamera(list(range(40)))
+    sink = Collect([])
+    can = CanStandIn()
+    _run(cam, est, PipelineOptions(queue_depth=64, workers=3, lossless=True), sink, can)
+    # the pool really did finish out of order ...
+    assert est.extract_done_order != sorted(est.extract_done_order)
+    assert sorted(est.extract_done_order) == list(range(40))
+    # ... yet the estimator, CAN and the publishers saw frame order
+    assert est.update_order == list(range(40))
+    assert [s.frame for s in can.sent] == list(range(40))
+    assert [o.sample.frame for o in sink.outputs] == list(range(40))
+    assert [o.index for o in sink.outputs] == list(range(40))
+    # and the slip of frame k is the feature of frame k (no mix-up between frames)
+    for o in sink.outputs[1:]:
+        assert o.sample.slip == o.sample.frame / 1000.0
+        assert o.times is not None and o.times.latency_ms >= o.times.extract_ms
+
+
+def test_stall_and_disconnect_become_invalid_samples_in_order() -> None:
+    script: list[int | str] = [0, 1, 2, "stall", "stall", 3, 4, "gone", 10, 11, "bad", 12]
+    est = StandInEstimator()
+    cam = ScriptCamera(script)
+    sink = Collect([])
+    can = CanStandIn()
+    opts = PipelineOptions(queue_depth=64, workers=2, lossless=True,
+                           reconnect_interval_s=0.01)
+    health = _run(cam, est, opts, sink, can)
+    kinds = [(o.kind, o.sample.reason, o.sample.valid) for o in sink.outputs]
+    F, S, D = EventKind.FRAME, EventKind.STALL, EventKind.DISCONNECT
+    assert kinds == [
+        (F, Reason.STARTING, False), (F, Reason.OK, True), (F, Reason.OK, True),
+        (S, Reason.CAMERA_STALLED, False), (S, Reason.CAMERA_STALLED, False),
+        # the stall reset pairing: frame 3 starts a new pair
+        (F, Reason.STARTING, False), (F, Reason.OK, True),
+        (D, Reason.CAMERA_DISCONNECTED, False),
+        (F, Reason.STARTING, False), (F, Reason.OK, True),
+        (F, Reason.BAD_FRAME, False),
+        (F, Reason.STARTING, False),
+    ]
+    assert [s.reason for s in can.sent] == [k[1] for k in kinds]
+    snap = health.snapshot()
+    assert (snap.stalls, snap.disconnects, snap.bad_frames) == (2, 1, 1)
+    # the reconnect closed and reopened the camera, and the seq jump after it is no gap
+    assert cam.opens == 2
+    assert snap.seq_gaps == 0
+    assert snap.frames == 9
+
+
+def test_sequence_gaps_are_counted_as_drops() -> None:
+    est = StandInEstimator()
+    cam = ScriptCamera([0, 1, 5, 6, 9])
+    sink = Collect([])
+    health = _run(cam, est, PipelineOptions(lossless=True), sink, CanStandIn())
+    snap = health.snapshot()
+    assert snap.seq_gaps == 3 + 2
+    assert snap.drops == 5
+
+
+def test_overflow_drops_oldest_counts_and_bounds_latency() -> None:
+    # extraction (5 ms with one worker) is slower than the camera: the queue overflows
+    n = 300
+    est = StandInEstimator({i: 0.005 for i in range(n)})
+    cam = ScriptCamera(list(range(n)))
+    reads: list[int] = []
+    sink = Collect([], cam, reads)
+    can = CanStandIn()
+    depth, workers = 4, 1
+    health = _run(cam, est, PipelineOptions(queue_depth=depth, workers=workers), sink, can)
+    snap = health.snapshot()
+    published = [o.sample.frame for o in sink.outputs]
+    assert snap.queue_drops > 0
+    # every frame is either published or counted as dropped, never silently lost
+    assert len(published) + snap.queue_drops == n
+    assert published == sorted(published)
+    assert snap.queue_high_water <= depth
+    # latency is bounded in frames: when a frame is published, at most the queue plus the
+    # in-flight items (2 per worker) plus the one being read came after it
+    bound = depth + 2 * workers + 2
+    for frame, reads_then in zip(published, reads, strict=True):
+        assert reads_then - (frame + 1) <= bound

@@ -32,10 +32,12 @@ def _command_modules() -> list[ModuleType]:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rigd",
-        description="Tyre slip ratio from contact-patch video: acquisition, measurement, CAN, MCAP.",
+        description="Tyre slip ratio from contact-patch video: acquisition, measurement, "
+        "CAN output and MCAP recording.",
     )
     parser.add_argument("--version", action="version", version=f"rigd {__version__}")
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv debug)")
+    parser.add_argument("-v", "--verbose", action="count", default=0,
+                        help="more logging (-vv debug)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for module in _command_modules():
         p = sub.add_parser(module.NAME, help=module.HELP, description=module.HELP)

@@ -18,6 +18,7 @@ from drivers.camera.errors import (
     CameraNotFound,
     CameraProtocolError,
     CameraTimeout,
+    EndOfStream,
 )
 
 #: backend name -> (module, class)
@@ -61,6 +62,7 @@ __all__ = [
     "CameraProtocolError",
     "CameraState",
     "CameraTimeout",
+    "EndOfStream",
     "Frame",
     "FrameStatus",
     "camera_class",

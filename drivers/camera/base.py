@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from drivers.camera.errors import CameraError, CameraTimeout
+from drivers.camera.errors import CameraError, CameraTimeout, EndOfStream
 
 
 class FrameStatus(enum.IntEnum):
@@ -114,6 +114,8 @@ class Camera(abc.ABC):
             with self._lock:
                 self._counters.timeouts += 1
             self.state = CameraState.STALLED
+            raise
+        except EndOfStream:
             raise
         except CameraError:
             with self._lock:

@@ -7,6 +7,7 @@
      +-- CameraTimeout        no frame within the deadline (also a TimeoutError); with a
      |                        hardware trigger this usually means the trigger stopped
      +-- CameraProtocolError  the device answered something the protocol does not allow
+     +-- EndOfStream          a finite source (video file, recording) has no more frames
 """
 
 from __future__ import annotations
@@ -34,3 +35,7 @@ class CameraTimeout(CameraError, TimeoutError):
 
 class CameraProtocolError(CameraError):
     """The device broke the protocol (bad magic, bad sizes, unexpected status)."""
+
+
+class EndOfStream(CameraError):
+    """A finite source is exhausted; not an error to count."""

@@ -1,0 +1,115 @@
+"""`file` backend: a video file (anything OpenCV reads) or a folder of images.
+
+Frames are numbered from 0 and stamped at `index / fps` (a video has no trigger clock);
+`realtime=True` paces them at that rate, otherwise they come as fast as they are read.
+Unreadable images in a folder are counted (`unreadable`) and skipped; a video that ends
+early ends the stream.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from drivers.camera.base import Camera, Frame, host_now_ns
+from drivers.camera.errors import CameraError, CameraNotFound, EndOfStream
+
+IMAGE_SUFFIXES = (".png", ".pgm", ".ppm", ".bmp", ".tif", ".tiff", ".jpg", ".jpeg")
+
+
+class FileCamera(Camera):
+    backend = "file"
+
+    def __init__(self, path: str | Path, fps: float | None = None, realtime: bool = False,
+                 loop: bool = False) -> None:
+        super().__init__()
+        self.path = Path(path)
+        self._fps_override = fps
+        self.realtime = realtime
+        self.loop = loop
+        self._capture: cv2.VideoCapture | None = None
+        self._images: list[Path] = []
+        self._index = 0
+        self._t0_ns = 0
+        self.fps = fps or 100.0
+
+    def _open(self) -> None:
+        if not self.path.exists():
+            raise CameraNotFound(f"{self.path}: no such file or folder")
+        if self.path.is_dir():
+            self._images = sorted(p for p in self.path.iterdir()
+                                  if p.suffix.lower() in IMAGE_SUFFIXES)
+            if not self._images:
+                raise CameraError(f"{self.path}: folder holds no image files "
+                                  f"({', '.join(IMAGE_SUFFIXES)})")
+        else:
+            if self.path.stat().st_size == 0:
+                raise CameraError(f"{self.path}: file is empty")
+            cap = cv2.VideoCapture(str(self.path))
+            if not cap.isOpened():
+                raise CameraError(f"{self.path}: OpenCV cannot read this video")
+            self._capture = cap
+            video_fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+            if self._fps_override is None and 0 < video_fps < 10000:
+                self.fps = video_fps
+        self._index = 0
+        self._t0_ns = host_now_ns()
+
+    def _close(self) -> None:
+        if self._capture is not None:
+            self._capture.release()
+            self._capture = None
+
+    def frame_count(self) -> int | None:
+        """Number of frames if the container says (may be approximate for videos)."""
+        if self._images:
+            return len(self._images)
+        if self._capture is not None:
+            n = int(self._capture.get(cv2.CAP_PROP_FRAME_COUNT))
+            return n if n > 0 else None
+        return None
+
+    def _next_image(self) -> npt.NDArray[np.uint8]:
+        if self._capture is not None:
+            ok, image = self._capture.read()
+            if not ok or image is None:
+                if self.loop and self._index > 0:
+                    self._capture.set(cv2.CAP_PROP_POS_FRAMES, 0)
+                    ok, image = self._capture.read()
+                if not ok or image is None:
+                    if self._index == 0:
+                        raise CameraError(f"{self.path}: no decodable frame in the video")
+                    raise EndOfStream(str(self.path))
+            return _gray(image)
+        while True:
+            position = self._index if not self.loop else self._index % len(self._images)
+            if position >= len(self._images):
+                raise EndOfStream(str(self.path))
+            image = cv2.imread(str(self._images[position]), cv2.IMREAD_UNCHANGED)
+            if image is not None and image.ndim in (2, 3):
+                return _gray(image)
+            self.count("unreadable")
+            self._index += 1
+
+    def _read_internal(self, timeout_s: float) -> Frame:
+        image = self._next_image()
+        index = self._index
+        self._index += 1
+        t_ns = round(index * 1e9 / self.fps)
+        if self.realtime:
+            delay = (self._t0_ns + t_ns - host_now_ns()) * 1e-9
+            if delay > 0:
+                time.sleep(delay)
+        return Frame(seq=index, t_device_ns=t_ns, t_host_ns=host_now_ns(), image=image)
+
+
+def _gray(image: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
+    if image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if image.dtype != np.uint8:
+        image = cv2.convertScaleAbs(image, alpha=255.0 / max(float(image.max()), 1.0))
+    return np.ascontiguousarray(image)

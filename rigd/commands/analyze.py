@@ -1,0 +1,113 @@
+"""`rigd analyze`: the paper's offline workflow on a video, image folder or recording."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tomllib
+from pathlib import Path
+
+NAME = "analyze"
+HELP = "measure slip offline from a video, an image folder or a recording; write CSV"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("input", type=Path, help="video (.avi/.mp4/.mkv), image folder or .mcap")
+    p.add_argument("-o", "--output", type=Path, required=True, help="CSV file to write")
+    p.add_argument("--fps", type=float, help="frame rate when the input has none (default 100)")
+    p.add_argument("--calibration", type=Path, help="camera calibration (rigd calibrate)")
+    p.add_argument("--config", type=Path, help="TOML file; its [measure] table is used")
+    p.add_argument("--tracker", choices=("lk", "sift"), help="override the tracker")
+    p.add_argument("--plot", type=Path, help="PNG: slip and contact height, and Figure 3")
+    p.add_argument("--truth", type=Path, help="truth.csv of a simulated scene, for the plot "
+                   "and an error summary (default: truth.csv beside the input)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from rigd.errors import RigdError
+
+    try:
+        return _run(args)
+    except RigdError as err:
+        print(f"rigd analyze: {err}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    import dataclasses
+    import math
+
+    from rigd.analysis import analyze, write_csv
+    from rigd.errors import ConfigError, InputError
+    from rigd.measure.config import MeasureConfig
+    from rigd.measure.estimator import SlipEstimator
+
+    config = MeasureConfig()
+    if args.config is not None:
+        try:
+            table = tomllib.loads(args.config.read_text()).get("measure", {})
+        except (OSError, tomllib.TOMLDecodeError) as err:
+            raise ConfigError(str(args.config), "-", str(err)) from err
+        config = MeasureConfig.from_mapping(table, file=str(args.config))
+    if args.tracker:
+        config = dataclasses.replace(config, tracker=args.tracker)
+    calibration = None
+    if args.calibration is not None:
+        try:
+            from rigd.measure.undistort import Calibration
+        except ImportError as err:
+            raise InputError(f"calibration support missing: {err}") from err
+        calibration = Calibration.load(args.calibration)
+    estimator = SlipEstimator(config, calibration)
+    result = analyze(args.input, estimator, fps=args.fps)
+    write_csv(result.samples, args.output)
+
+    truth = _load_truth(args.truth or args.input.parent / "truth.csv"
+                        if args.input.is_file() else args.truth or args.input / "truth.csv")
+    n = len(result.samples)
+    valid = [s for s in result.samples if s.valid]
+    line = (f"{args.input}: {result.frames} frames, {n} samples, {len(valid)} valid "
+            f"({100 * result.valid_fraction:.1f} %)")
+    if valid:
+        mean_slip = sum(s.slip for s in valid) / len(valid)
+        line += f", mean slip {100 * mean_slip:+.2f} %"
+    if truth is not None and valid:
+        errors = [s.slip - truth[s.frame] for s in valid if s.frame in truth]
+        if errors:
+            rms = math.sqrt(sum(e * e for e in errors) / len(errors))
+            worst = max(abs(e) for e in errors)
+            line += f", vs truth RMS {100 * rms:.2f} points, max {100 * worst:.2f}"
+    print(line)
+    print(f"wrote {args.output}")
+    if args.plot is not None:
+        from rigd.plots import plot_analysis
+
+        t_truth = s_truth = None
+        if truth is not None:
+            fps = args.fps or 100.0
+            times = _load_truth_times(args)
+            keys = sorted(truth)
+            t_truth = [times.get(k, k / fps) for k in keys]
+            s_truth = [truth[k] for k in keys]
+        plot_analysis(result.samples, args.plot, pair=result.figure3,
+                      image=result.figure3_image, truth_t_s=t_truth, truth_slip=s_truth)
+        print(f"wrote {args.plot}")
+    return 0
+
+
+def _load_truth(path: Path | None) -> dict[int, float] | None:
+    import csv
+
+    if path is None or not path.is_file():
+        return None
+    with path.open() as fh:
+        return {int(row["frame"]): float(row["slip"]) for row in csv.DictReader(fh)}
+
+
+def _load_truth_times(args: argparse.Namespace) -> dict[int, float]:
+    import csv
+
+    path = args.truth or (args.input.parent / "truth.csv" if args.input.is_file()
+                          else args.input / "truth.csv")
+    with path.open() as fh:
+        return {int(row["frame"]): float(row["t_s"]) for row in csv.DictReader(fh)}

@@ -1,0 +1,94 @@
+"""Parameters of the measurement, with the reasons for their defaults.
+
+Pixel quantities refer to the undistorted 640x480 image unless a name says otherwise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from rigd.errors import ConfigError
+
+TRACKERS = ("lk", "sift")
+CONTACT_METHODS = ("midpoint", "boundary")
+
+
+@dataclass(frozen=True, slots=True)
+class MeasureConfig:
+    # -- tracker (step 2) -------------------------------------------------------------
+    tracker: str = "lk"  # "lk" (pyramidal Lucas-Kanade, fast) or "sift" (the paper's)
+    max_keypoints: int = 1500  # per frame; bounds the cost of matching
+    sift_ratio: float = 0.75  # Lowe's nearest / second-nearest distance ratio test
+    lk_window_px: int = 21
+    lk_levels: int = 4
+    lk_max_fb_error_px: float = 0.7  # forward-backward consistency: rejects drift
+    # -- windows (steps 2, 4, 6) --------------------------------------------------------
+    initial_contact_y_px: float | None = None  # None: the middle of the image
+    window_half_height_px: int = 70  # tyre above / road below the contact point
+    window_margin_x_px: int = 16  # keep keypoints away from the left/right borders
+    road_gap_px: int = 12  # the road-only region starts this far below the contact
+    road_height_px: int = 90  # and is this tall (clipped to the image)
+    # -- step 3: vertical outliers --------------------------------------------------------
+    max_dy_px: float = 3.0  # allowed vertical motion per frame pair, plus ...
+    max_dy_ratio: float = 0.35  # ... this fraction of the horizontal motion (rotation)
+    # -- step 4: road homography ------------------------------------------------------------
+    homography_ransac_px: float = 1.0
+    road_seed_error_px: float = 0.35  # "very low" homography error that seeds the road
+    # -- step 5: clustering ------------------------------------------------------------------
+    cluster_threshold: float = 0.6  # in normalised units (zero mean, unit variance)
+    error_clip_px: float = 12.0  # homography errors are clipped before normalising
+    tyre_seed_count: int = 6  # highest tyre points carried to seed the next frame
+    tyre_seed_range_px: float = 60.0  # first frame: tyre seeds this far above the road
+    tyre_seed_speed_tol: float = 0.15  # first frame: |v - v_road| / |v_road| (no slip)
+    # -- step 6: contact point ---------------------------------------------------------------
+    contact_gain: float = 0.5  # c in eq. 7
+    contact_method: str = "boundary"  # "midpoint" (paper) or "boundary" (separating row)
+    # -- steps 7, 8: velocities ----------------------------------------------------------------
+    line_ransac_rel: float = 0.02  # inlier band of the velocity lines, relative to |v|
+    line_ransac_min_px_s: float = 8.0  # ... but never narrower than this
+    line_ransac_iterations: int = 60
+    gradient_t_min: float = 4.0  # tyre gradient is used when its t-statistic exceeds this
+    # -- step 9: slip, variable frequency sampling ------------------------------------------------
+    min_displacement_px: float = 6.0  # pair frames further apart when the road moves less
+    max_interval_frames: int = 8
+    max_pair_dt_s: float = 0.2  # older partners are a gap, not a measurement
+    # -- step 10: validity ------------------------------------------------------------
+    min_matches: int = 20
+    min_road: int = 10
+    min_tyre: int = 8
+    max_slip_sigma: float = 0.01  # standard error of the slip above this: not valid
+    slip_range: tuple[float, float] = (-1.6, 0.8)  # physically plausible
+
+    def __post_init__(self) -> None:
+        if self.tracker not in TRACKERS:
+            raise ValueError(f"tracker must be one of {TRACKERS}, not {self.tracker!r}")
+        if self.contact_method not in CONTACT_METHODS:
+            raise ValueError(f"contact_method must be one of {CONTACT_METHODS}")
+        if not 0.0 < self.contact_gain <= 1.0:
+            raise ValueError("contact_gain (eq. 7's c) must be in (0, 1]")
+
+    @classmethod
+    def from_mapping(cls, values: dict[str, Any], file: str = "<config>",
+                     section: str = "measure") -> MeasureConfig:
+        """Build from a TOML table; unknown keys and bad values name the file and key."""
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        kwargs: dict[str, Any] = {}
+        for key, value in values.items():
+            if key not in fields:
+                known = ", ".join(fields)
+                raise ConfigError(file, f"{section}.{key}", f"unknown key (known: {known})")
+            default = getattr(cls(), key)
+            if isinstance(default, tuple):
+                value = tuple(value)
+            elif isinstance(default, float) and isinstance(value, int):
+                value = float(value)
+            elif default is not None and not isinstance(value, type(default)):
+                raise ConfigError(file, f"{section}.{key}",
+                                  f"expected {type(default).__name__}, got {type(value).__name__}")
+            kwargs[key] = value
+        try:
+            return cls(**kwargs)
+        except ValueError as err:
+            raise ConfigError(file, section, str(err)) from err

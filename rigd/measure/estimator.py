@@ -1,0 +1,335 @@
+"""The stateful measurement: all ten steps, frame by frame, in frame order.
+
+`extract` is a pure function of one frame (the worker pool runs it in parallel);
+`update` must see the frames in order: it keeps the contact point, the tyre seeds, the
+previous velocity lines and a short history of frames for variable-interval pairing.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from rigd.measure.clustering import Label, cluster
+from rigd.measure.config import MeasureConfig
+from rigd.measure.contact import ContactPoint
+from rigd.measure.homography import fit_road_plane
+from rigd.measure.linefit import LineFit
+from rigd.measure.matches import Matches
+from rigd.measure.outliers import vertical_inliers
+from rigd.measure.slip import interval_frames, slip_ratio, slip_sigma
+from rigd.measure.tracker import FrameFeatures, make_tracker
+from rigd.measure.types import Reason, SlipSample
+from rigd.measure.velocity import road_velocity, tyre_velocity
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class CameraModel(Protocol):
+    """What undistortion needs of a calibration (see rigd.measure.undistort)."""
+
+    @property
+    def camera_matrix(self) -> npt.NDArray[np.float64]: ...
+
+    @property
+    def dist_coeffs(self) -> npt.NDArray[np.float64]: ...
+
+
+@dataclass(frozen=True, slots=True)
+class PairDebug:
+    """Everything needed to draw the paper's Figure 3 for the last pair."""
+
+    frame0: int
+    frame1: int
+    matches: Matches
+    labels: npt.NDArray[np.int8]  # clustering.Label per match
+    window_rows_px: tuple[float, float]
+    road_rows_px: tuple[float, float]
+    contact_y_px: float
+    road_line: LineFit | None
+    tyre_line: LineFit | None
+
+
+@dataclass(slots=True)
+class _Past:
+    features: FrameFeatures
+    t_ns: int
+    frame: int
+
+
+@dataclass(slots=True)
+class StepTimes:
+    """Milliseconds spent in each step of the last `update` (and totals for benches)."""
+
+    last_ms: dict[str, float] = field(default_factory=dict)
+    total_ms: dict[str, float] = field(default_factory=dict)
+    count: int = 0
+
+    def add(self, name: str, t0: float) -> float:
+        now = time.perf_counter()
+        ms = (now - t0) * 1e3
+        self.last_ms[name] = ms
+        self.total_ms[name] = self.total_ms.get(name, 0.0) + ms
+        return now
+
+
+class SlipEstimator:
+    def __init__(self, config: MeasureConfig | None = None,
+                 calibration: CameraModel | None = None, seed: int = 0) -> None:
+        self.config = config or MeasureConfig()
+        self.calibration = calibration
+        self.tracker = make_tracker(self.config)
+        self._rng = np.random.default_rng(seed)
+        self._history: deque[_Past] = deque(maxlen=self.config.max_interval_frames)
+        self.contact: ContactPoint | None = None
+        self._road_line: LineFit | None = None  # px/s against row
+        self._tyre_line: LineFit | None = None
+        self._tyre_seed: FloatArray = np.zeros((0, 3))  # features (vx, y, err) of seeds
+        self._used_seed_px: FloatArray = np.zeros((0, 2))  # seeds may not seed again
+        self._v_road_px_s: float | None = None  # last measured, even if not valid
+        self.last_debug: PairDebug | None = None
+        self.times = StepTimes()
+        self.extract_ms_total = 0.0
+        self.extracted = 0
+
+    # -- per frame, parallel ---------------------------------------------------------------
+    def extract(self, image: npt.NDArray[np.uint8]) -> FrameFeatures:
+        t0 = time.perf_counter()
+        if image.ndim == 3:
+            image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        pts_raw, f = self.tracker.detect(image)
+        assert f is not None
+        points = self._undistort(pts_raw)
+        out = FrameFeatures(image, pts_raw, points, f.descriptors, f.pyramid)
+        self.extract_ms_total += (time.perf_counter() - t0) * 1e3
+        self.extracted += 1
+        return out
+
+    def _undistort(self, pts: npt.NDArray[np.float32]) -> FloatArray:
+        if self.calibration is None or pts.shape[0] == 0:
+            return pts.astype(np.float64)
+        k = np.asarray(self.calibration.camera_matrix, np.float64)
+        d = np.asarray(self.calibration.dist_coeffs, np.float64)
+        und = cv2.undistortPoints(pts.reshape(-1, 1, 2).astype(np.float64), k, d, P=k)
+        return np.asarray(und.reshape(-1, 2), np.float64)
+
+    # -- in frame order -----------------------------------------------------------------------
+    def invalid(self, t_ns: int, frame: int, reason: Reason) -> SlipSample:
+        """A sample for a frame that could not be measured; the next frame starts afresh."""
+        self._history.clear()
+        return self._sample(frame, t_ns, 0.0, reason)
+
+    def update(self, features: FrameFeatures, t_ns: int, frame: int) -> SlipSample:
+        c = self.config
+        times = self.times
+        times.count += 1
+        t = time.perf_counter()
+        h_img, w_img = features.image.shape[:2]
+        if self.contact is None:
+            y0 = c.initial_contact_y_px if c.initial_contact_y_px is not None else h_img / 2
+            self.contact = ContactPoint(y0, c.contact_gain, c.contact_method)
+        contact = self.contact
+
+        # Partner frame: longer baselines at low speed (variable frequency sampling).
+        while self._history and (t_ns - self._history[-1].t_ns) * 1e-9 > c.max_pair_dt_s:
+            self._history.clear()
+            self._history.append(_Past(features, t_ns, frame))
+            return self._sample(frame, t_ns, 0.0, Reason.FRAME_GAP)
+        if not self._history:
+            self._history.append(_Past(features, t_ns, frame))
+            return self._sample(frame, t_ns, 0.0, Reason.STARTING)
+        last = self._history[-1]
+        frame_dt = (t_ns - last.t_ns) * 1e-9
+        k = interval_frames(self._v_road_px_s, frame_dt, min_displacement_px=c.min_displacement_px,
+                            max_frames=c.max_interval_frames)
+        k = min(k, len(self._history))
+        past = self._history[-k]
+        while (t_ns - past.t_ns) * 1e-9 > c.max_pair_dt_s and k > 1:
+            k -= 1
+            past = self._history[-k]
+        self._history.append(_Past(features, t_ns, frame))
+        dt = (t_ns - past.t_ns) * 1e-9
+        if dt <= 0:
+            return self._sample(frame, t_ns, dt, Reason.FRAME_GAP)
+        f0, f1 = past.features, features
+
+        # Step 2: keypoints of frame t in the window and the road region, matched in t+k.
+        r = contact.y_px
+        hh = c.window_half_height_px
+        win = (max(0.0, r - hh), min(float(h_img), r + hh))
+        road = (min(float(h_img) - 1, r + c.road_gap_px),
+                min(float(h_img), r + c.road_gap_px + c.road_height_px))
+        p = f0.points
+        in_x = (p[:, 0] >= c.window_margin_x_px) & (p[:, 0] < w_img - c.window_margin_x_px)
+        rows = (p[:, 1] >= win[0]) & (p[:, 1] < max(win[1], road[1]))
+        select = np.flatnonzero(in_x & rows)
+        guess = self._predict_displacement(f0, f1, p[select], dt, r, road)
+        max_dy = c.max_dy_px * k + c.max_dy_ratio * (
+            float(np.max(np.abs(guess[:, 0]))) if guess is not None and guess.size else w_img / 4)
+        track = self.tracker.match(f0, f1, select, guess, max_dy)
+        m = Matches(f0.points[track.index0], self._undistort(track.p1_raw))
+        t = times.add("track", t)
+        if len(m) < c.min_matches:
+            return self._sample(frame, t_ns, dt, Reason.TOO_FEW_MATCHES, n_outlier=len(m))
+
+        # Step 3: vertical outliers.
+        keep = vertical_inliers(m, max_dy_px=c.max_dy_px, max_dy_ratio=c.max_dy_ratio, frames=k)
+        n_vertical = int((~keep).sum())
+        m = m.select(keep)
+        if len(m) < c.min_matches:
+            return self._sample(frame, t_ns, dt, Reason.TOO_FEW_MATCHES, n_outlier=n_vertical)
+
+        # Step 4: road-plane homography from the road-only region.
+        y_mid = 0.5 * (m.p0[:, 1] + m.p1[:, 1])
+        in_road = (m.p0[:, 1] >= road[0]) & (m.p0[:, 1] < road[1])
+        plane = fit_road_plane(m, in_road, ransac_px=c.homography_ransac_px * math.sqrt(k))
+        t = times.add("homography", t)
+        if plane is None:
+            return self._sample(frame, t_ns, dt, Reason.NO_ROAD_PLANE, n_outlier=len(m))
+
+        # Step 5: clustering on (velocity, row, homography error).
+        vx = m.d[:, 0] / dt
+        err = np.minimum(plane.errors_px, c.error_clip_px)
+        feats = np.column_stack([vx, y_mid, err])
+        seed_err = c.road_seed_error_px * math.sqrt(k)
+        road_seed = err < seed_err
+        if contact.updates:
+            road_seed &= y_mid > r
+        tyre_seed = self._tyre_seed if self._tyre_seed.shape[0] else self._initial_tyre_seed(
+            m, feats, road_seed, seed_err)
+        clusters = cluster(feats, road_seed, tyre_seed, threshold=c.cluster_threshold)
+        tyre_mask = clusters.mask(Label.TYRE)
+        road_mask = clusters.mask(Label.ROAD)
+        t = times.add("cluster", t)
+
+        # Step 6: contact point (eq. 7) from the points inside the symmetric window.
+        in_win = (y_mid >= win[0]) & (y_mid < win[1])
+        contact.update(y_mid[tyre_mask & in_win], y_mid[road_mask & in_win])
+        r_new = contact.y_px
+
+        # Steps 7, 8: velocities at the contact point.
+        floor = c.line_ransac_min_px_s
+        road_v = road_velocity(y_mid[road_mask], vx[road_mask], r_new, rel_tol=c.line_ransac_rel,
+                               floor_px_s=floor, iterations=c.line_ransac_iterations,
+                               rng=self._rng, previous=self._road_line, min_points=c.min_road)
+        tyre_v = tyre_velocity(y_mid[tyre_mask], vx[tyre_mask], r_new, rel_tol=c.line_ransac_rel,
+                               floor_px_s=floor, iterations=c.line_ransac_iterations,
+                               rng=self._rng, previous=self._tyre_line, min_points=c.min_tyre,
+                               gradient_t_min=c.gradient_t_min)
+        t = times.add("velocity", t)
+        self._remember_tyre_seeds(m, feats, tyre_mask, clusters.n_joined_tyre)
+        if road_v is not None:
+            self._road_line = road_v.line
+            self._v_road_px_s = road_v.v_px_s
+        if tyre_v is not None:
+            self._tyre_line = tyre_v.line
+        self.last_debug = PairDebug(past.frame, frame, m, clusters.labels, win, road, r_new,
+                                    self._road_line, self._tyre_line)
+        n_tyre, n_road = int(tyre_mask.sum()), int(road_mask.sum())
+        n_out = len(m) - n_tyre - n_road + n_vertical
+        counts = {"n_tyre": n_tyre, "n_road": n_road, "n_outlier": n_out}
+        if road_v is None:
+            reason = Reason.TOO_FEW_ROAD if n_road < c.min_road else Reason.ROAD_FIT_FAILED
+            return self._sample(frame, t_ns, dt, reason, **counts)
+        if tyre_v is None:
+            return self._sample(frame, t_ns, dt, Reason.TOO_FEW_TYRE, **counts,
+                                v_road=road_v.v_px_s, road_rms=road_v.rms_px_s)
+
+        # Steps 9, 10: slip and its quality.
+        slip = slip_ratio(tyre_v.v_px_s, road_v.v_px_s)
+        sigma = slip_sigma(tyre_v.v_px_s, tyre_v.se_px_s, road_v.v_px_s, road_v.se_px_s)
+        reason = Reason.OK
+        if abs(road_v.v_px_s) * dt < 0.5 * c.min_displacement_px:
+            reason = Reason.LOW_SPEED
+        elif n_road < c.min_road:
+            reason = Reason.TOO_FEW_ROAD
+        elif n_tyre < c.min_tyre:
+            reason = Reason.TOO_FEW_TYRE
+        elif not (c.slip_range[0] <= slip <= c.slip_range[1]) or not sigma <= c.max_slip_sigma:
+            reason = Reason.INCONSISTENT
+        times.add("slip", t)
+        return self._sample(frame, t_ns, dt, reason, slip=slip, v_tyre=tyre_v.v_px_s,
+                            v_road=road_v.v_px_s, road_rms=road_v.rms_px_s,
+                            tyre_rms=tyre_v.rms_px_s, gradient=tyre_v.gradient_px_s_per_px,
+                            **counts)
+
+    # -- helpers ---------------------------------------------------------------------------------
+    def _predict_displacement(self, f0: FrameFeatures, f1: FrameFeatures, p: FloatArray,
+                              dt: float, contact_y: float,
+                              road_rows: tuple[float, float]) -> FloatArray | None:
+        """Displacement each keypoint is expected to make (seeds LK; bounds SIFT's band)."""
+        if p.shape[0] == 0:
+            return None
+        if self._road_line is not None:
+            road = self._road_line
+            tyre = self._tyre_line if self._tyre_line is not None else road
+            y = p[:, 1]
+            v = np.where(y > contact_y, road.intercept + road.slope * y,
+                         tyre.intercept + tyre.slope * y)
+            return np.column_stack([v * dt, np.zeros_like(v)])
+        # No model yet: the dominant shift of the road region by phase correlation.
+        y0, y1 = int(road_rows[0]), int(road_rows[1])
+        if y1 - y0 < 16:
+            return None
+        a = f0.image[y0:y1].astype(np.float32)
+        b = f1.image[y0:y1].astype(np.float32)
+        (dx, dy), _ = cv2.phaseCorrelate(a, b)
+        return np.tile([dx, dy], (p.shape[0], 1)).astype(np.float64)
+
+    def _initial_tyre_seed(self, m: Matches, feats: FloatArray, road_seed: npt.NDArray[np.bool_],
+                           seed_err: float) -> FloatArray:
+        """First frame (or re-initialisation): tyre points a little above the road points,
+        moving like the road (no-slip start); else the highest points off the road plane."""
+        c = self.config
+        y = feats[:, 1]
+        if road_seed.any():
+            top = float(np.percentile(y[road_seed], 5))
+            # Moving like the road: the homography error is small relative to the motion.
+            dx = np.abs(m.d[:, 0])
+            similar = feats[:, 2] < c.tyre_seed_speed_tol * np.maximum(dx, 1.0)
+            cand = (y < top) & (y > top - c.tyre_seed_range_px) & ~road_seed & similar
+            if cand.sum() >= 3:
+                return np.asarray(feats[cand])
+        off_plane = feats[:, 2] > 3 * seed_err
+        if off_plane.sum() >= 3:
+            idx = np.flatnonzero(off_plane)
+            highest = idx[np.argsort(y[idx])[: 2 * c.tyre_seed_count]]
+            return np.asarray(feats[highest])
+        return np.zeros((0, 3))
+
+    def _remember_tyre_seeds(self, m: Matches, feats: FloatArray, tyre: npt.NDArray[np.bool_],
+                             joined: int) -> None:
+        """Seeds of the next frame: the highest tyre points, not those that seeded this one."""
+        if joined == 0 or not tyre.any():
+            self._tyre_seed = np.zeros((0, 3))  # re-initialise next frame
+            self._used_seed_px = np.zeros((0, 2))
+            return
+        idx = np.flatnonzero(tyre)
+        if self._used_seed_px.shape[0]:
+            dist = np.linalg.norm(m.p0[idx, None, :] - self._used_seed_px[None, :, :], axis=2)
+            idx = idx[dist.min(axis=1) > 1.0]
+        idx = idx[np.argsort(feats[idx, 1])[: self.config.tyre_seed_count]]
+        seed = feats[idx].copy()
+        # Carried into the next pair they sit where they moved to in frame t+k.
+        seed[:, 1] = m.p1[idx, 1]
+        self._tyre_seed = seed
+        self._used_seed_px = m.p1[idx].copy()
+
+    def _sample(self, frame: int, t_ns: int, dt: float, reason: Reason, *,
+                slip: float = math.nan, v_tyre: float = math.nan, v_road: float = math.nan,
+                n_tyre: int = 0, n_road: int = 0, n_outlier: int = 0,
+                road_rms: float = math.nan, tyre_rms: float = math.nan,
+                gradient: float = 0.0) -> SlipSample:
+        contact_y = self.contact.y_px if self.contact is not None else math.nan
+        return SlipSample(frame=frame, t_ns=t_ns, dt_s=dt, slip=slip, v_tyre_px_s=v_tyre,
+                          v_road_px_s=v_road, contact_y_px=contact_y, n_tyre=n_tyre,
+                          n_road=n_road, n_outlier=n_outlier, road_fit_rms_px_s=road_rms,
+                          tyre_fit_rms_px_s=tyre_rms, tyre_gradient_px_s_per_px=gradient,
+                          valid=reason is Reason.OK, reason=reason)

@@ -1,0 +1,152 @@
+"""Step 2: keypoints and their correspondences between two frames, behind one interface.
+
+`extract` runs once per frame (in the worker pool: it touches no shared state), `match`
+pairs an earlier frame's keypoints inside the contact-patch window with the later frame
+(in the ordered stage). Two trackers:
+
+- `SiftTracker`, the paper's: SIFT keypoints and descriptors; Euclidean nearest neighbour
+  with Lowe's ratio test, candidates limited to a vertical search band.
+- `LkTracker`: Shi-Tomasi corners followed by pyramidal Lucas-Kanade, seeded with the
+  displacement predicted from the previous frame's velocity lines, with a forward-backward
+  check. Several times faster; see `rigd bench` and the README for the comparison.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from rigd.measure.config import MeasureConfig
+
+FloatArray = npt.NDArray[np.float64]
+Image = npt.NDArray[np.uint8]
+
+
+@dataclass(frozen=True, slots=True)
+class FrameFeatures:
+    """What one frame contributes to the pairs it takes part in; computed once."""
+
+    image: Image
+    points_raw: npt.NDArray[np.float32]  # (N, 2) keypoints in the raw (distorted) image
+    points: FloatArray  # (N, 2) the same keypoints, undistorted
+    descriptors: npt.NDArray[np.float32] | None = None  # SIFT (N, 128)
+    pyramid: tuple[Image, ...] | None = None  # LK image pyramid
+
+
+@dataclass(frozen=True, slots=True)
+class TrackResult:
+    index0: npt.NDArray[np.intp]  # which keypoints of the earlier frame were matched
+    p1_raw: npt.NDArray[np.float32]  # their positions in the later frame (raw image)
+
+
+class Tracker(abc.ABC):
+    name: str = "?"
+
+    def __init__(self, config: MeasureConfig) -> None:
+        self.config = config
+
+    @abc.abstractmethod
+    def detect(self, image: Image) -> tuple[npt.NDArray[np.float32], FrameFeatures | None]:
+        """Keypoints (N, 2) of the raw image and tracker-specific data."""
+
+    @abc.abstractmethod
+    def match(self, f0: FrameFeatures, f1: FrameFeatures, select0: npt.NDArray[np.intp],
+              guess_d_px: FloatArray | None, max_dy_px: float) -> TrackResult:
+        """Find keypoints `select0` of `f0` in `f1`. `guess_d_px`: predicted displacement."""
+
+
+class SiftTracker(Tracker):
+    name = "sift"
+
+    def __init__(self, config: MeasureConfig) -> None:
+        super().__init__(config)
+        self._sift = cv2.SIFT_create(nfeatures=config.max_keypoints)
+        self._matcher = cv2.BFMatcher(cv2.NORM_L2)
+
+    def detect(self, image: Image) -> tuple[npt.NDArray[np.float32], FrameFeatures | None]:
+        keypoints, descriptors = self._sift.detectAndCompute(image, None)
+        pts = np.array([k.pt for k in keypoints], dtype=np.float32).reshape(-1, 2)
+        if descriptors is None:
+            descriptors = np.zeros((0, 128), np.float32)
+        extra = FrameFeatures(image, pts, pts.astype(np.float64), descriptors=descriptors)
+        return pts, extra
+
+    def match(self, f0: FrameFeatures, f1: FrameFeatures, select0: npt.NDArray[np.intp],
+              guess_d_px: FloatArray | None, max_dy_px: float) -> TrackResult:
+        empty = TrackResult(np.zeros(0, np.intp), np.zeros((0, 2), np.float32))
+        if f0.descriptors is None or f1.descriptors is None or select0.size == 0:
+            return empty
+        if f1.descriptors.shape[0] < 2:
+            return empty
+        d0 = f0.descriptors[select0]
+        y0 = f0.points_raw[select0, 1]
+        # Search band: candidates in the later frame within max_dy rows of the keypoint.
+        band = np.abs(f1.points_raw[None, :, 1] - y0[:, None]) <= max_dy_px
+        knn = self._matcher.knnMatch(d0, f1.descriptors, k=2, mask=band.astype(np.uint8))
+        idx0: list[int] = []
+        idx1: list[int] = []
+        ratio = self.config.sift_ratio
+        for pair in knn:
+            if len(pair) == 2 and pair[0].distance < ratio * pair[1].distance:
+                idx0.append(pair[0].queryIdx)
+                idx1.append(pair[0].trainIdx)
+            elif len(pair) == 1:  # only one candidate in the band: no ratio test possible
+                continue
+        if not idx0:
+            return empty
+        i0 = np.asarray(idx0, np.intp)
+        i1 = np.asarray(idx1, np.intp)
+        # Keep one-to-one matches: a later keypoint claimed twice is ambiguous.
+        uniq, counts = np.unique(i1, return_counts=True)
+        keep = np.isin(i1, uniq[counts == 1])
+        return TrackResult(select0[i0[keep]], f1.points_raw[i1[keep]].astype(np.float32))
+
+
+class LkTracker(Tracker):
+    name = "lk"
+
+    def detect(self, image: Image) -> tuple[npt.NDArray[np.float32], FrameFeatures | None]:
+        c = self.config
+        corners = cv2.goodFeaturesToTrack(image, maxCorners=c.max_keypoints, qualityLevel=0.005,
+                                          minDistance=6, blockSize=7)
+        pts = (np.zeros((0, 2), np.float32) if corners is None
+               else corners.reshape(-1, 2).astype(np.float32))
+        win = (c.lk_window_px, c.lk_window_px)
+        _, pyramid = cv2.buildOpticalFlowPyramid(image, win, c.lk_levels, withDerivatives=True)
+        extra = FrameFeatures(image, pts, pts.astype(np.float64), pyramid=tuple(pyramid))
+        return pts, extra
+
+    def match(self, f0: FrameFeatures, f1: FrameFeatures, select0: npt.NDArray[np.intp],
+              guess_d_px: FloatArray | None, max_dy_px: float) -> TrackResult:
+        empty = TrackResult(np.zeros(0, np.intp), np.zeros((0, 2), np.float32))
+        if select0.size == 0 or f0.pyramid is None or f1.pyramid is None:
+            return empty
+        c = self.config
+        p0 = f0.points_raw[select0].reshape(-1, 1, 2)
+        guess = p0.copy()
+        if guess_d_px is not None:
+            guess = (p0 + guess_d_px.reshape(-1, 1, 2)).astype(np.float32)
+        win = (c.lk_window_px, c.lk_window_px)
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(list(f0.pyramid), list(f1.pyramid), p0, guess,
+                                              winSize=win, maxLevel=c.lk_levels,
+                                              criteria=criteria,
+                                              flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(list(f1.pyramid), list(f0.pyramid), p1,
+                                                p0.copy(), winSize=win, maxLevel=c.lk_levels,
+                                                criteria=criteria,
+                                                flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        fb = np.linalg.norm((back - p0).reshape(-1, 2), axis=1)
+        ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < c.lk_max_fb_error_px)
+        h, w = f1.image.shape[:2]
+        q = p1.reshape(-1, 2)
+        ok &= (q[:, 0] >= 0) & (q[:, 0] < w) & (q[:, 1] >= 0) & (q[:, 1] < h)
+        return TrackResult(select0[ok], q[ok].astype(np.float32))
+
+
+def make_tracker(config: MeasureConfig) -> Tracker:
+    return {"sift": SiftTracker, "lk": LkTracker}[config.tracker](config)

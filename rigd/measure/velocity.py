@@ -1,0 +1,72 @@
+"""Steps 7 and 8: road and tyre velocity at the contact point.
+
+Road (step 7): the road's image velocity changes with the row because of parallax (rows
+lower in the image are nearer the camera); the paper fits a straight line of velocity
+against the vertical pixel coordinate by RANSAC, refits it by least squares on the
+inliers, tries the previous frame's line first, and evaluates it at the contact row.
+
+Tyre (step 8): the paper averages the tyre points because its tyre showed no vertical
+gradient. A rigidly turning sidewall does show one (points higher up are nearer the hub
+and move slower), so a line is fitted as for the road and used when its slope is
+significant (t-statistic above a threshold); otherwise the plain mean is used.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from rigd.measure.linefit import LineFit, fit_line
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class VelocityAtContact:
+    v_px_s: float
+    se_px_s: float  # standard error of v
+    rms_px_s: float  # residual RMS of the model
+    gradient_px_s_per_px: float  # slope used (0 for a plain mean)
+    line: LineFit
+    n_used: int
+
+
+def _tolerance(v: FloatArray, rel: float, floor_px_s: float) -> float:
+    return max(rel * float(np.median(np.abs(v))), floor_px_s)
+
+
+def road_velocity(y: FloatArray, v: FloatArray, contact_y: float, *, rel_tol: float,
+                  floor_px_s: float, iterations: int, rng: np.random.Generator,
+                  previous: LineFit | None, min_points: int) -> VelocityAtContact | None:
+    if y.size < min_points:
+        return None
+    tol = _tolerance(v, rel_tol, floor_px_s)
+    line = fit_line(y, v, tol=tol, iterations=iterations, rng=rng, previous=previous,
+                    min_points=min_points)
+    if line is None:
+        return None
+    return VelocityAtContact(line.at(contact_y), line.se_at(contact_y), line.rms, line.slope,
+                             line, int(line.inliers.sum()))
+
+
+def tyre_velocity(y: FloatArray, v: FloatArray, contact_y: float, *, rel_tol: float,
+                  floor_px_s: float, iterations: int, rng: np.random.Generator,
+                  previous: LineFit | None, min_points: int,
+                  gradient_t_min: float) -> VelocityAtContact | None:
+    if y.size < min_points:
+        return None
+    tol = _tolerance(v, rel_tol, floor_px_s)
+    line = fit_line(y, v, tol=tol, iterations=iterations, rng=rng, previous=previous,
+                    min_points=min_points)
+    if line is None:
+        return None
+    n = int(line.inliers.sum())
+    if line.t_slope >= gradient_t_min:
+        return VelocityAtContact(line.at(contact_y), line.se_at(contact_y), line.rms,
+                                 line.slope, line, n)
+    vi = v[line.inliers]
+    mean = float(vi.mean())
+    sd = float(vi.std(ddof=1)) if n > 1 else float("inf")
+    return VelocityAtContact(mean, sd / np.sqrt(n), sd, 0.0, line, n)

@@ -1,0 +1,399 @@
+"""Reading rigd recordings back, finished or not (for replay, reports and recover).
+
+A finished file (footer, summary, chunk index) is read with `mcap.reader.make_reader`.
+An unfinished one (the recorder was killed, the machine lost power) has no summary:
+`make_reader` fails on it. It is read record by record from the start, up to the end of
+its last complete record, tolerating a truncated tail; a complete but corrupt chunk
+(CRC mismatch, bad compression) is skipped and counted. This is what
+`NonSeekingReader(f).iter_messages(log_time_order=False)` does, done here with mcap's
+record classes directly so each chunk's place in the file is known (for the order below)
+and one bad chunk does not end the salvage.
+
+Messages come in one deterministic total order on both paths: log time, then position in
+the file (chunk offset, then place in the chunk), the order of `make_reader`'s merged
+iteration. Memory stays bounded by the chunks whose time ranges overlap.
+"""
+
+from __future__ import annotations
+
+import heapq
+import io
+import logging
+import os
+import struct
+import zlib
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.reader import make_reader
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.stream_reader import breakup_chunk
+from mcap.summary import Summary
+
+from rigd.errors import InputError
+from rigd.record import schemas
+
+log = logging.getLogger(__name__)
+
+MAGIC = b"\x89MCAP0\r\n"
+_RECORD_HEADER = struct.Struct("<BQ")  # opcode, record length
+_FOOTER_RECORD_BYTES = 1 + 8 + 20  # opcode, length, summary_start, offset_start, crc
+_MAX_RECORD_BYTES = 4 * 2**30  # a longer length field is garbage (and would exhaust memory)
+# Errors mcap and the record parsers raise on corrupt bytes.
+_CORRUPT = (McapError, struct.error, ValueError, EOFError, UnicodeDecodeError, zlib.error,
+            RuntimeError, IndexError, KeyError)
+
+
+@dataclass(frozen=True, slots=True)
+class SalvageInfo:
+    """What the salvage scan of an unfinished file found (before decoding chunks)."""
+
+    file_bytes: int
+    complete_bytes: int  # up to the end of the last complete record
+    chunks: int  # complete chunk records
+    stop_reason: str  # why the scan ended: "end of file", "truncated record", ...
+
+    @property
+    def tail_bytes(self) -> int:
+        """Bytes after the last complete record: the part lost to the crash."""
+        return self.file_bytes - self.complete_bytes
+
+
+@dataclass(slots=True)
+class ReadCounters:
+    """Counted while iterating (one iteration's worth)."""
+
+    messages: int = 0
+    corrupt_records: int = 0  # complete records that failed to parse (skipped)
+    decode_errors: int = 0  # messages whose payload did not decode (skipped by `iter`)
+    by_topic: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class RawMessage:
+    """One message with its channel and schema, payload not decoded."""
+
+    topic: str
+    log_time_ns: int
+    publish_time_ns: int
+    sequence: int
+    schema: Schema | None
+    channel: Channel
+    data: bytes
+
+
+@dataclass(frozen=True, slots=True)
+class _Record:
+    opcode: int
+    start: int  # offset of the opcode byte
+    end: int  # offset just past the record
+    start_time_ns: int  # chunks: message_start_time; messages: log_time; else 0
+
+
+class Recording:
+    """A recording file opened by `open_recording`."""
+
+    def __init__(self, path: Path, *, summary: Summary | None, records: list[_Record] | None,
+                 salvage: SalvageInfo | None, finished: bool) -> None:
+        self.path = path
+        #: True if the file ends with a footer (it was closed properly)
+        self.finished = finished
+        self._summary = summary
+        self._records = records
+        #: None for a finished file; what was salvageable for an unfinished one
+        self.salvage = salvage
+        #: counters of the last completed `iter`/`iter_raw` pass
+        self.last_read = ReadCounters()
+        self._topics: dict[str, str] | None = None
+
+    @property
+    def indexed(self) -> bool:
+        """True if read through its summary and chunk index (`make_reader`)."""
+        return self._summary is not None
+
+    def _open(self) -> IO[bytes]:
+        try:
+            return open(self.path, "rb")
+        except OSError as err:
+            raise InputError(f"{self.path}: cannot read recording: {err}") from err
+
+    # -- contents ---------------------------------------------------------------------
+    def topics(self) -> dict[str, str]:
+        """Topic -> schema name. An unfinished file is read through once to find them."""
+        if self._topics is None:
+            if self._summary is not None:
+                found = {c.topic: self._schema_name(self._summary.schemas.get(c.schema_id))
+                         for c in self._summary.channels.values()}
+            else:
+                found = {}
+                for schema, channel in self._scan_channels():
+                    found[channel.topic] = self._schema_name(schema)
+            self._topics = dict(sorted(found.items()))
+        return dict(self._topics)
+
+    @staticmethod
+    def _schema_name(schema: Schema | None) -> str:
+        return schema.name if schema is not None else ""
+
+    def message_counts(self) -> dict[str, int]:
+        """Messages per topic: from the statistics if finished, else by reading."""
+        if self._summary is not None and self._summary.statistics is not None:
+            channels = self._summary.channels
+            out: dict[str, int] = {}
+            for cid, n in self._summary.statistics.channel_message_counts.items():
+                if cid in channels:
+                    out[channels[cid].topic] = out.get(channels[cid].topic, 0) + n
+            return dict(sorted(out.items()))
+        counters = ReadCounters()
+        for _ in self.iter_raw(counters=counters):
+            pass
+        return dict(sorted(counters.by_topic.items()))
+
+    def metadata(self) -> dict[str, dict[str, str]]:
+        """Metadata records by name (the recorder writes ``rigd``: version, config)."""
+        out: dict[str, dict[str, str]] = {}
+        with self._open() as f:
+            try:
+                if self._summary is not None:
+                    for rec in make_reader(f).iter_metadata():
+                        out[rec.name] = dict(rec.metadata)
+                else:
+                    for r in self._records or []:
+                        if r.opcode == Opcode.METADATA:
+                            f.seek(r.start + _RECORD_HEADER.size)
+                            rec = Metadata.read(ReadDataStream(f))
+                            out[rec.name] = dict(rec.metadata)
+            except _CORRUPT as err:
+                raise InputError(f"{self.path}: corrupt metadata record: {err}") from err
+        return out
+
+    # -- messages ---------------------------------------------------------------------
+    def iter(self, topics: Iterable[str] | None = None
+             ) -> Iterator[tuple[str, int, int, Any]]:
+        """Yield ``(topic, log_time_ns, publish_time_ns, obj)`` in total order.
+
+        `obj` is a `schemas.RecordedImage` for RawImage messages (``.image`` is uint8
+        (H, W)), a dict for JSON messages, and the raw bytes for other encodings. A
+        message that does not decode is skipped and counted in `last_read`.
+        """
+        counters = ReadCounters()
+        for msg in self.iter_raw(topics, counters=counters):
+            try:
+                obj = decode_message(msg)
+            except (ValueError, UnicodeDecodeError) as err:
+                counters.decode_errors += 1
+                log.warning("%s: %s message at %d not decoded: %s", self.path, msg.topic,
+                            msg.log_time_ns, err)
+                continue
+            yield msg.topic, msg.log_time_ns, msg.publish_time_ns, obj
+        self.last_read = counters
+
+    def iter_raw(self, topics: Iterable[str] | None = None, *,
+                 counters: ReadCounters | None = None) -> Iterator[RawMessage]:
+        """Messages undecoded, in total order (log time, then file position)."""
+        wanted = None if topics is None else frozenset(topics)
+        counters = counters if counters is not None else ReadCounters()
+        source = (self._iter_indexed(wanted) if self._summary is not None
+                  else self._iter_scanned(wanted, counters))
+        for msg in source:
+            counters.messages += 1
+            counters.by_topic[msg.topic] = counters.by_topic.get(msg.topic, 0) + 1
+            yield msg
+        self.last_read = counters
+
+    def _iter_indexed(self, wanted: frozenset[str] | None) -> Iterator[RawMessage]:
+        with self._open() as f:
+            reader = make_reader(f)
+            try:
+                for schema, channel, message in reader.iter_messages(
+                        topics=None if wanted is None else list(wanted), log_time_order=True):
+                    yield RawMessage(channel.topic, message.log_time, message.publish_time,
+                                     message.sequence, schema, channel, message.data)
+            except _CORRUPT as err:
+                raise InputError(
+                    f"{self.path}: corrupt recording ({err}); `rigd recover` may salvage it"
+                ) from err
+
+    def _iter_scanned(self, wanted: frozenset[str] | None,
+                      counters: ReadCounters) -> Iterator[RawMessage]:
+        records = self._records or []
+        data_records = [r for r in records if r.opcode in (Opcode.CHUNK, Opcode.MESSAGE)]
+        # suffix_min[i]: the earliest message any data record from i on can hold; a
+        # message at or before it cannot be preceded by anything not yet loaded.
+        suffix_min = [0] * (len(data_records) + 1)
+        suffix_min[-1] = 2**64
+        for i in range(len(data_records) - 1, -1, -1):
+            suffix_min[i] = min(data_records[i].start_time_ns, suffix_min[i + 1])
+        schemas_by_id: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
+        heap: list[tuple[int, int, RawMessage]] = []
+        order = 0
+        next_data = 0
+        with self._open() as f:
+            for rec in records:
+                if rec.opcode not in (Opcode.CHUNK, Opcode.MESSAGE, Opcode.SCHEMA,
+                                      Opcode.CHANNEL):
+                    continue
+                try:
+                    loaded = _read_record(f, rec)
+                except _CORRUPT as err:
+                    counters.corrupt_records += 1
+                    log.warning("%s: skipped corrupt record at offset %d: %s",
+                                self.path, rec.start, err)
+                    loaded = []
+                for item in loaded:
+                    if isinstance(item, Schema):
+                        schemas_by_id[item.id] = item
+                    elif isinstance(item, Channel):
+                        channels[item.id] = item
+                    elif isinstance(item, Message):
+                        channel = channels.get(item.channel_id)
+                        if channel is None:
+                            counters.corrupt_records += 1  # message before its channel
+                            continue
+                        if wanted is not None and channel.topic not in wanted:
+                            continue
+                        schema = schemas_by_id.get(channel.schema_id)
+                        msg = RawMessage(channel.topic, item.log_time, item.publish_time,
+                                         item.sequence, schema, channel, item.data)
+                        heapq.heappush(heap, (item.log_time, order, msg))
+                        order += 1
+                if rec.opcode in (Opcode.CHUNK, Opcode.MESSAGE):
+                    next_data += 1
+                    while heap and heap[0][0] <= suffix_min[next_data]:
+                        yield heapq.heappop(heap)[2]
+        while heap:
+            yield heapq.heappop(heap)[2]
+
+    def _scan_channels(self) -> Iterator[tuple[Schema | None, Channel]]:
+        schemas_by_id: dict[int, Schema] = {}
+        with self._open() as f:
+            for rec in self._records or []:
+                if rec.opcode not in (Opcode.CHUNK, Opcode.SCHEMA, Opcode.CHANNEL):
+                    continue
+                try:
+                    loaded = _read_record(f, rec)
+                except _CORRUPT:
+                    continue
+                for item in loaded:
+                    if isinstance(item, Schema):
+                        schemas_by_id[item.id] = item
+                    elif isinstance(item, Channel):
+                        yield schemas_by_id.get(item.schema_id), item
+
+
+def _read_record(f: IO[bytes], rec: _Record) -> list[Any]:
+    """Parse the complete record `rec` (a chunk is broken up, its CRC checked)."""
+    f.seek(rec.start + _RECORD_HEADER.size)
+    length = rec.end - rec.start - _RECORD_HEADER.size
+    body = f.read(length)
+    if len(body) != length:
+        raise EOFError(f"record at {rec.start} shorter than its length")
+    stream = ReadDataStream(io.BytesIO(body))
+    if rec.opcode == Opcode.CHUNK:
+        return list(breakup_chunk(Chunk.read(stream), validate_crc=True))
+    if rec.opcode == Opcode.MESSAGE:
+        return [Message.read(stream, length)]
+    if rec.opcode == Opcode.SCHEMA:
+        return [Schema.read(stream)]
+    if rec.opcode == Opcode.CHANNEL:
+        return [Channel.read(stream)]
+    return []
+
+
+def decode_message(msg: RawMessage) -> Any:
+    """The payload of `msg` as a RecordedImage, a dict (JSON) or bytes (anything else)."""
+    encoding = msg.channel.message_encoding
+    if encoding == schemas.PROTOBUF_ENCODING and msg.schema is not None \
+            and msg.schema.name == schemas.IMAGE_SCHEMA_NAME:
+        return schemas.decode_image(msg.data, msg.sequence)
+    if encoding == schemas.JSON_ENCODING:
+        return schemas.decode(msg.topic, msg.data)
+    return msg.data
+
+
+# -- opening --------------------------------------------------------------------------
+def _looks_finished(f: IO[bytes], size: int) -> bool:
+    if size < 2 * len(MAGIC) + _FOOTER_RECORD_BYTES:
+        return False
+    f.seek(size - len(MAGIC) - _FOOTER_RECORD_BYTES)
+    tail = f.read(_FOOTER_RECORD_BYTES + len(MAGIC))
+    opcode, length = _RECORD_HEADER.unpack_from(tail)
+    return tail.endswith(MAGIC) and opcode == Opcode.FOOTER and length == 20
+
+
+def _scan(f: IO[bytes], path: Path, size: int) -> tuple[list[_Record], SalvageInfo]:
+    """Walk the record framing from the header on; stop at the first incomplete record."""
+    records: list[_Record] = []
+    pos = len(MAGIC)
+    chunks = 0
+    reason = "end of file"
+    while pos < size:
+        f.seek(pos)
+        head = f.read(_RECORD_HEADER.size)
+        if len(head) < _RECORD_HEADER.size:
+            reason = "truncated record header"
+            break
+        opcode, length = _RECORD_HEADER.unpack(head)
+        # 0x01-0x0F are MCAP's records, 0x80-0xFF user records; anything else (often
+        # zeros a crashed file system left) is not a record: the data ends here.
+        if not (0x01 <= opcode <= 0x0F or opcode >= 0x80) or length > _MAX_RECORD_BYTES:
+            reason = f"garbage at offset {pos} (opcode 0x{opcode:02x})"
+            break
+        end = pos + _RECORD_HEADER.size + length
+        if end > size:
+            reason = f"truncated record at offset {pos} ({end - size} bytes missing)"
+            break
+        if not records and opcode != Opcode.HEADER:
+            raise InputError(f"{path}: corrupt MCAP file: no header record after the magic")
+        start_time = 0
+        if opcode in (Opcode.CHUNK, Opcode.MESSAGE):
+            # chunk: message_start_time first; message: channel(2) sequence(4) log_time
+            f.seek(pos + _RECORD_HEADER.size + (0 if opcode == Opcode.CHUNK else 6))
+            raw = f.read(8)
+            start_time = struct.unpack("<Q", raw)[0] if len(raw) == 8 else 0
+            chunks += opcode == Opcode.CHUNK
+        records.append(_Record(opcode, pos, end, start_time))
+        pos = end
+        if opcode == Opcode.FOOTER:
+            f.seek(pos)
+            if f.read(len(MAGIC)) == MAGIC:
+                pos += len(MAGIC)
+            break
+    if not records:
+        raise InputError(f"{path}: corrupt MCAP file: no complete header record ({reason})")
+    return records, SalvageInfo(size, pos, chunks, reason)
+
+
+def open_recording(path: str | os.PathLike[str], *, salvage: bool = False) -> Recording:
+    """Open a recording. `InputError` (naming the file) if it is empty, not MCAP or
+    unreadable. With `salvage`, even a finished file is read record by record (skipping
+    corrupt chunks instead of failing), as `recover` does."""
+    p = Path(path)
+    try:
+        f = open(p, "rb")  # noqa: SIM115  (closed by the `with` below; open errors named)
+    except OSError as err:
+        raise InputError(f"{p}: cannot open recording: {err}") from err
+    with f:
+        size = os.fstat(f.fileno()).st_size
+        if size == 0:
+            raise InputError(f"{p}: empty file, not an MCAP recording")
+        if f.read(len(MAGIC)) != MAGIC:
+            raise InputError(f"{p}: not an MCAP file (bad magic)")
+        if not salvage and _looks_finished(f, size):
+            f.seek(0)
+            try:
+                summary = make_reader(f).get_summary()
+            except _CORRUPT as err:
+                log.warning("%s: summary unreadable (%s); reading it as unfinished", p, err)
+                summary = None
+            if summary is not None and summary.chunk_indexes:
+                return Recording(p, summary=summary, records=None, salvage=None, finished=True)
+        records, info = _scan(f, p, size)
+    finished = records[-1].opcode == Opcode.FOOTER
+    return Recording(p, summary=None, records=records, salvage=info, finished=finished)

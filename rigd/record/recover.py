@@ -1,0 +1,151 @@
+"""Rewrite a crashed (unfinished) recording into a finished, indexed MCAP file.
+
+Every message of every complete, intact chunk is kept, with its channel, schema, log
+and publish time and sequence number; metadata records are copied. Messages are written
+in the reader's total order (log time, then file position). The output is written to a
+temporary file beside `dst` and renamed into place, so a failed recovery leaves no half
+file behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType, Writer
+
+from rigd import __version__
+from rigd.errors import InputError
+from rigd.record.reader import ReadCounters, open_recording
+from rigd.record.writer import COMPRESSIONS
+
+
+@dataclass(frozen=True, slots=True)
+class RecoverReport:
+    """What `recover` salvaged."""
+
+    src: Path
+    dst: Path
+    src_finished: bool  # the input already had its footer (it was closed properly)
+    file_bytes: int
+    salvaged_bytes: int  # bytes of complete records read
+    stop_reason: str  # why the scan of the input ended
+    chunks: int
+    messages: int
+    corrupt_records: int  # complete but damaged records skipped
+    metadata_records: int
+    first_log_time_ns: int | None
+    last_log_time_ns: int | None
+    messages_by_topic: Mapping[str, int] = field(default_factory=dict)
+
+    @property
+    def lost_tail_bytes(self) -> int:
+        return self.file_bytes - self.salvaged_bytes
+
+    def lines(self) -> list[str]:
+        """A human summary, one line each."""
+        span = ""
+        if self.first_log_time_ns is not None and self.last_log_time_ns is not None:
+            span = f" over {(self.last_log_time_ns - self.first_log_time_ns) * 1e-9:.3f} s"
+        out = [
+            f"{self.src}: {'finished' if self.src_finished else 'unfinished'} recording, "
+            f"{self.file_bytes} bytes",
+            f"salvaged {self.messages} messages{span} from {self.chunks} complete chunks "
+            f"({self.salvaged_bytes} bytes); lost tail {self.lost_tail_bytes} bytes "
+            f"({self.stop_reason})",
+        ]
+        if self.corrupt_records:
+            out.append(f"skipped {self.corrupt_records} corrupt records")
+        out += [f"  {topic}: {n}" for topic, n in self.messages_by_topic.items()]
+        out.append(f"wrote {self.dst}")
+        return out
+
+
+def default_output(src: str | os.PathLike[str]) -> Path:
+    """``IN.mcap`` -> ``IN.recovered.mcap``."""
+    p = Path(src)
+    stem = p.name[: -len(".mcap")] if p.name.endswith(".mcap") else p.name
+    return p.with_name(f"{stem}.recovered.mcap")
+
+
+def recover(
+    src: str | os.PathLike[str],
+    dst: str | os.PathLike[str],
+    *,
+    compression: str = "none",
+    chunk_size: int = 2 * 1024 * 1024,
+) -> RecoverReport:
+    """Rewrite `src` into a finished file `dst`. `InputError` naming `src` if it is not
+    MCAP, is corrupt before its first chunk, or holds no salvageable message."""
+    src_p, dst_p = Path(src), Path(dst)
+    if src_p.resolve() == dst_p.resolve():
+        raise InputError(f"{src_p}: recover would overwrite its own input; choose another -o")
+    if compression not in COMPRESSIONS:
+        raise InputError(f"{src_p}: compression {compression!r} not one of {sorted(COMPRESSIONS)}")
+    recording = open_recording(src_p, salvage=True)
+    assert recording.salvage is not None
+    metadata = recording.metadata()
+    counters = ReadCounters()
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{dst_p.name}.", suffix=".tmp",
+                                    dir=dst_p.parent if str(dst_p.parent) else ".")
+    tmp = Path(tmp_name)
+    first: int | None = None
+    last: int | None = None
+    try:
+        with os.fdopen(fd, "wb") as out:
+            # Only indexes with content: mcap writes a summary offset even to an empty
+            # group, which `pymcap-cli doctor` rejects.
+            index_types = IndexType.CHUNK | IndexType.MESSAGE
+            if metadata:
+                index_types |= IndexType.METADATA
+            writer = Writer(out, chunk_size=chunk_size, compression=COMPRESSIONS.get(
+                compression, CompressionType.NONE), index_types=index_types)
+            writer.start(profile="", library=f"rigd/{__version__} recover {LIBRARY_IDENTIFIER}")
+            for name, data in metadata.items():
+                writer.add_metadata(name, data)
+            schema_ids: dict[int, int] = {}
+            channel_ids: dict[int, int] = {}
+            for msg in recording.iter_raw(counters=counters):
+                channel_id = channel_ids.get(msg.channel.id)
+                if channel_id is None:
+                    schema_id = 0
+                    if msg.schema is not None:
+                        schema_id = schema_ids.get(msg.schema.id, 0)
+                        if schema_id == 0:
+                            schema_id = writer.register_schema(
+                                msg.schema.name, msg.schema.encoding, msg.schema.data)
+                            schema_ids[msg.schema.id] = schema_id
+                    channel_id = writer.register_channel(
+                        msg.channel.topic, msg.channel.message_encoding, schema_id,
+                        dict(msg.channel.metadata))
+                    channel_ids[msg.channel.id] = channel_id
+                writer.add_message(channel_id, msg.log_time_ns, msg.data, msg.publish_time_ns,
+                                   msg.sequence)
+                first = msg.log_time_ns if first is None else first
+                last = msg.log_time_ns
+            if counters.messages == 0:
+                raise InputError(
+                    f"{src_p}: no salvageable message ({recording.salvage.stop_reason}, "
+                    f"{recording.salvage.chunks} complete chunks)"
+                )
+            writer.finish()
+            out.flush()
+            os.fsync(out.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes it owner-only; a recording is for sharing
+        os.replace(tmp, dst_p)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    info = recording.salvage
+    return RecoverReport(
+        src=src_p, dst=dst_p, src_finished=recording.finished, file_bytes=info.file_bytes,
+        salvaged_bytes=info.complete_bytes, stop_reason=info.stop_reason, chunks=info.chunks,
+        messages=counters.messages, corrupt_records=counters.corrupt_records,
+        metadata_records=len(metadata), first_log_time_ns=first, last_log_time_ns=last,
+        messages_by_topic=dict(sorted(counters.by_topic.items())),
+    )

@@ -1,0 +1,509 @@
+"""`Recorder`: MCAP logging on one writer thread behind a bounded queue.
+
+The callers (acquisition, the ordered stage, the CAN publisher) must never wait for the
+disk, so `log` only puts a reference on a bounded `queue.Queue` and returns; when the
+queue is full the message is dropped and counted. The writer thread encodes, writes
+chunks, and every `fsync_interval_s` ends the current chunk (`mcap.writer.Writer.flush`)
+and fsyncs, so a crash (kill -9, power loss) loses about that much. An unfinished file is
+readable up to its last complete chunk (`rigd.record.reader`) and `rigd recover` makes it
+a finished one.
+
+Files rotate by size or age into ``PREFIX-YYYYmmdd-HHMMSS-NNN.mcap`` (UTC wall time of
+the file's start, NNN the file's number in this recording). Each file is complete on its
+own: header, a ``rigd`` metadata record (version, configuration), a ``/events`` config
+message, the messages, and on rotation or `close` the summary and indexes.
+
+A write error (disk full, device gone) stops the recording: `alarm` says why, the error
+is counted, and from then on `log` returns False at once. Nothing is raised to callers.
+
+Times: ``log_time_ns`` is the host's monotonic time the data was received or produced,
+``publish_time_ns`` the device's own time where it has one (RIG.md, "Time").
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import json
+import logging
+import os
+import queue
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType, Writer
+from mcap_protobuf.schema import build_file_descriptor_set
+
+from drivers.camera.base import Frame
+from rigd import __version__
+from rigd.errors import RigdError
+from rigd.record import schemas
+from rigd.record.schemas import IMAGE_TOPIC
+
+log = logging.getLogger(__name__)
+
+_MiB = 1024 * 1024
+_UINT32 = 0xFFFFFFFF
+COMPRESSIONS = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4}
+
+
+class RecorderError(RigdError):
+    """The recording cannot start (directory missing and not creatable, bad option)."""
+
+
+@dataclass(frozen=True, slots=True)
+class RecorderStats:
+    """A snapshot of the recorder's counters (all since the recorder started)."""
+
+    written: int  # messages written to a file (handed to the MCAP writer)
+    dropped: int  # messages refused: queue full, recording stopped, or unencodable
+    bytes_written: int  # bytes written to disk over all files
+    files: int  # files opened
+    queue_depth: int
+    queue_capacity: int
+    errors: int  # write errors (the first one stops the recording) and encode errors
+    images_decimated: int  # images left out by `image_every_n` (not a drop)
+    syncs: int  # flush+fsync cycles
+    current_file: str | None
+    alarm: str | None
+    dropped_by_topic: Mapping[str, int] = field(default_factory=dict)
+    written_by_topic: Mapping[str, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class _Item:
+    topic: str
+    obj: Any
+    log_time_ns: int
+    publish_time_ns: int
+    sequence: int
+
+
+_STOP = object()
+
+
+class _CountingFile:
+    """The file under the MCAP writer: counts bytes (a cheap `tell`) and finishes
+    short writes, so the writer never sees a partial write as success."""
+
+    def __init__(self, raw: IO[bytes]) -> None:
+        self._raw = raw
+        self._pos = 0
+
+    def write(self, data: bytes | bytearray | memoryview) -> int:
+        view = memoryview(data)
+        total = len(view)
+        while view:
+            n = self._raw.write(view)
+            if n is None:  # non-blocking raw file with nothing written: treat as full
+                raise OSError(errno.EAGAIN, "write would block")
+            if n == 0:
+                raise OSError(errno.ENOSPC, "write made no progress")
+            view = view[n:]
+            self._pos += n
+        return total
+
+    def tell(self) -> int:
+        return self._pos
+
+    def flush(self) -> None:
+        self._raw.flush()
+
+    def fsync(self) -> None:
+        try:
+            fileno = self._raw.fileno()
+        except (AttributeError, OSError, ValueError):
+            return  # not backed by a file descriptor (an in-memory stream)
+        os.fsync(fileno)
+
+    def close(self) -> None:
+        self._raw.close()
+
+
+def _default_open(path: Path) -> IO[bytes]:
+    # Exclusive create: never clobber a file of an earlier run. Unbuffered: the MCAP
+    # writer already hands over whole records and chunks.
+    return open(path, "xb", buffering=0)
+
+
+class Recorder:
+    """Records rigd topics into rotating MCAP files (see the module docstring).
+
+    `open_file` is where bytes go (default: a new file opened exclusively); tests use it
+    to inject a disk that fails. `config` is the resolved configuration, stored in the
+    ``rigd`` metadata record and as a ``/events`` message of kind ``config``.
+    """
+
+    def __init__(
+        self,
+        directory: str | os.PathLike[str],
+        *,
+        prefix: str = "rigd",
+        rotate_bytes: int | None = 2048 * _MiB,
+        rotate_s: float | None = 600.0,
+        image_every_n: int = 1,
+        chunk_size: int = 2 * _MiB,
+        compression: str = "none",
+        fsync_interval_s: float = 1.0,
+        queue_depth: int = 1024,
+        max_queued_images: int = 64,
+        config: Mapping[str, Any] | None = None,
+        open_file: Callable[[Path], IO[bytes]] | None = None,
+    ) -> None:
+        if compression not in COMPRESSIONS:
+            raise RecorderError(
+                f"recording compression {compression!r}: use one of {sorted(COMPRESSIONS)} "
+                "(zstd costs ~2.3 ms per 640x480 frame, too slow for 100 Hz images)"
+            )
+        for name, value in (("image_every_n", image_every_n), ("queue_depth", queue_depth),
+                            ("chunk_size", chunk_size), ("max_queued_images", max_queued_images)):
+            if value < 1:
+                raise RecorderError(f"recording {name} must be >= 1, got {value}")
+        if fsync_interval_s <= 0:
+            raise RecorderError(f"recording fsync_interval_s must be > 0, got {fsync_interval_s}")
+        self.directory = Path(directory)
+        self.prefix = prefix
+        self.rotate_bytes = rotate_bytes
+        self.rotate_s = rotate_s
+        self.image_every_n = image_every_n
+        self.chunk_size = chunk_size
+        self.compression = compression
+        self.fsync_interval_s = fsync_interval_s
+        self.max_queued_images = max_queued_images
+        self.config: Mapping[str, Any] = dict(config or {})
+        self._open_file = open_file or _default_open
+
+        self._queue: queue.Queue[_Item | object] = queue.Queue(maxsize=queue_depth)
+        self._lock = threading.Lock()  # caller-side counters (many producer threads)
+        self._sequence: dict[str, int] = {}
+        self._dropped: dict[str, int] = {}
+        self._queued_images = 0
+        self._frames_offered = 0
+        self._images_decimated = 0
+        self._stopped = threading.Event()  # set on close() or after a write error
+        self._alarm: str | None = None
+
+        # writer-thread state
+        self._thread: threading.Thread | None = None
+        self._writer: Writer | None = None
+        self._file: _CountingFile | None = None
+        self._path: Path | None = None
+        self._channels: dict[str, int] = {}
+        self._file_opened_s = 0.0
+        self._file_index = 0
+        self._dirty = False
+        self._written: dict[str, int] = {}
+        self._bytes_closed_files = 0
+        self._files = 0
+        self._errors = 0
+        self._syncs = 0
+        self.paths: list[Path] = []  # every file this recorder opened, in order
+
+    # -- life cycle -------------------------------------------------------------------
+    def start(self) -> Recorder:
+        """Open the first file and start the writer thread; `RecorderError` if it cannot."""
+        if self._thread is not None:
+            raise RecorderError("recorder already started")
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            self._open_next()
+        except OSError as err:
+            raise RecorderError(f"{self.directory}: cannot start recording: {err}") from err
+        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self, timeout_s: float = 30.0) -> bool:
+        """Drain the queue, finish the file (summary, indexes) and stop the thread.
+
+        Returns False if the writer did not finish within `timeout_s` (a hung disk). Safe
+        to call twice. The daemon calls it on SIGTERM.
+        """
+        thread = self._thread
+        if thread is None:
+            return True
+        deadline = time.monotonic() + timeout_s
+        if not self._stopped.is_set() or thread.is_alive():
+            self._stopped.set()  # later log() calls are refused and counted
+            try:
+                self._queue.put(_STOP, timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Full:
+                return False
+        thread.join(max(0.0, deadline - time.monotonic()))
+        return not thread.is_alive()
+
+    finish = close
+
+    def __enter__(self) -> Recorder:
+        if self._thread is None:
+            self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- producers (any thread; never block) --------------------------------------------
+    def log(
+        self, topic: str, obj: Any, log_time_ns: int, publish_time_ns: int | None = None
+    ) -> bool:
+        """Queue `obj` (dataclass or dict; a Frame or uint8 array on /camera/image).
+
+        Returns False, and counts a drop, when the queue is full or the recording has
+        stopped. Raises `UnknownTopicError` for a topic without a schema (a programming
+        error, not a runtime condition).
+        """
+        if topic not in schemas.ALL_TOPICS:
+            raise schemas.UnknownTopicError(topic)
+        is_image = topic == IMAGE_TOPIC
+        with self._lock:
+            seq = self._sequence.get(topic, 0)
+            self._sequence[topic] = seq + 1
+            if is_image and isinstance(obj, Frame):
+                seq = obj.seq  # the camera's own counter: gaps show dropped frames
+            if self._stopped.is_set() or (
+                is_image and self._queued_images >= self.max_queued_images
+            ):
+                self._dropped[topic] = self._dropped.get(topic, 0) + 1
+                return False
+            if is_image:
+                self._queued_images += 1
+        item = _Item(topic, obj, log_time_ns,
+                     log_time_ns if publish_time_ns is None else publish_time_ns,
+                     seq & _UINT32)
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            with self._lock:
+                self._dropped[topic] = self._dropped.get(topic, 0) + 1
+                if is_image:
+                    self._queued_images -= 1
+            return False
+        return True
+
+    def log_image(self, frame: Frame) -> bool:
+        """Log `frame`: its `/camera/frame_info` always, its image every `image_every_n`.
+
+        log_time is the host receive time, publish_time and the RawImage timestamp the
+        device time. The image array is queued by reference: producers must not reuse
+        its buffer. Returns False if anything was dropped (decimation is not a drop).
+        """
+        with self._lock:
+            keep = self._frames_offered % self.image_every_n == 0
+            self._frames_offered += 1
+            if not keep:
+                self._images_decimated += 1
+        ok = True
+        if keep:
+            ok = self.log(IMAGE_TOPIC, frame, frame.t_host_ns, frame.t_ns)
+        info = schemas.frame_info(frame, image_logged=keep and ok)
+        return self.log("/camera/frame_info", info, frame.t_host_ns, frame.t_ns) and ok
+
+    # -- status -----------------------------------------------------------------------
+    @property
+    def alarm(self) -> str | None:
+        """Why the recording stopped (write error), or None while it is fine."""
+        return self._alarm
+
+    @property
+    def current_path(self) -> Path | None:
+        return self._path
+
+    def stats(self) -> RecorderStats:
+        with self._lock:
+            dropped = dict(self._dropped)
+            decimated = self._images_decimated
+        written = dict(self._written)
+        current = self._file  # the writer thread may swap it meanwhile
+        file_bytes = current.tell() if current is not None else 0
+        return RecorderStats(
+            written=sum(written.values()),
+            dropped=sum(dropped.values()),
+            bytes_written=self._bytes_closed_files + file_bytes,
+            files=self._files,
+            queue_depth=self._queue.qsize(),
+            queue_capacity=self._queue.maxsize,
+            errors=self._errors,
+            images_decimated=decimated,
+            syncs=self._syncs,
+            current_file=str(self._path) if self._path is not None else None,
+            alarm=self._alarm,
+            dropped_by_topic=dropped,
+            written_by_topic=written,
+        )
+
+    # -- writer thread ----------------------------------------------------------------
+    def _run(self) -> None:
+        next_sync = time.monotonic() + self.fsync_interval_s
+        while True:
+            try:
+                item = self._queue.get(timeout=max(0.0, next_sync - time.monotonic()))
+            except queue.Empty:
+                item = None
+            if item is _STOP:
+                break
+            if isinstance(item, _Item):
+                if item.topic == IMAGE_TOPIC:
+                    with self._lock:
+                        self._queued_images -= 1
+                if self._writer is None:  # stopped by an error: discard, counted
+                    self._count_drop(item.topic)
+                else:
+                    self._guarded(self._write, item)
+            now = time.monotonic()
+            if now >= next_sync:
+                if self._writer is not None and self._dirty:
+                    self._guarded(self._sync)
+                next_sync = now + self.fsync_interval_s
+            if self._writer is not None and self._rotation_due(now):
+                self._guarded(self._rotate)
+        if self._writer is not None:
+            self._guarded(self._finish_file)
+        # A log() that raced with close() may have queued after the stop: count it.
+        while True:
+            try:
+                late = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if isinstance(late, _Item):
+                self._count_drop(late.topic)
+
+    def _guarded(self, fn: Callable[..., None], *args: Any) -> None:
+        """Run a writer step; a disk error stops the recording with an alarm."""
+        try:
+            fn(*args)
+        except OSError as err:
+            self._fail(err)
+
+    def _fail(self, err: OSError) -> None:
+        self._errors += 1
+        where = self._path if self._path is not None else self.directory
+        self._alarm = f"recording stopped: {where}: {err}"
+        log.error("%s", self._alarm)
+        self._stopped.set()
+        if self._file is not None:
+            self._bytes_closed_files += self._file.tell()
+            with contextlib.suppress(OSError):
+                self._file.close()
+        self._writer = None
+        self._file = None
+
+    def _count_drop(self, topic: str) -> None:
+        with self._lock:
+            self._dropped[topic] = self._dropped.get(topic, 0) + 1
+
+    def _write(self, item: _Item) -> None:
+        assert self._writer is not None
+        try:
+            if item.topic == IMAGE_TOPIC:
+                obj = item.obj
+                data = (schemas.encode_frame(obj) if isinstance(obj, Frame)
+                        else schemas.encode_image(obj, item.publish_time_ns))
+            else:
+                data = schemas.encode(item.topic, item.obj)
+        except (ValueError, TypeError) as err:
+            # A producer bug must not stop the recording: count it, keep the reason.
+            self._errors += 1
+            self._count_drop(item.topic)
+            log.warning("not recorded on %s: %s", item.topic, err)
+            return
+        channel_id = self._channels.get(item.topic)
+        if channel_id is None:
+            channel_id = self._register(item.topic)
+        self._writer.add_message(channel_id, item.log_time_ns, data, item.publish_time_ns,
+                                 item.sequence)
+        self._written[item.topic] = self._written.get(item.topic, 0) + 1
+        self._dirty = True
+
+    def _register(self, topic: str) -> int:
+        assert self._writer is not None
+        if topic == IMAGE_TOPIC:
+            fds = build_file_descriptor_set(schemas.RawImage)
+            schema_id = self._writer.register_schema(
+                schemas.IMAGE_SCHEMA_NAME, schemas.PROTOBUF_ENCODING, fds.SerializeToString())
+            encoding = schemas.PROTOBUF_ENCODING
+        else:
+            t = schemas.topic(topic)
+            schema_id = self._writer.register_schema(
+                t.schema_name, schemas.JSONSCHEMA_ENCODING, t.schema_bytes())
+            encoding = schemas.JSON_ENCODING
+        channel_id: int = self._writer.register_channel(topic, encoding, schema_id)
+        self._channels[topic] = channel_id
+        return channel_id
+
+    def _sync(self) -> None:
+        """End the chunk in progress, hand it to the OS and fsync: the crash horizon."""
+        assert self._writer is not None and self._file is not None
+        self._writer.flush()
+        self._file.fsync()
+        self._syncs += 1
+        self._dirty = False
+
+    def _rotation_due(self, now_s: float) -> bool:
+        assert self._file is not None
+        if self.rotate_bytes is not None and self._file.tell() >= self.rotate_bytes:
+            return True
+        return self.rotate_s is not None and now_s - self._file_opened_s >= self.rotate_s
+
+    def _rotate(self) -> None:
+        self._finish_file()
+        self._open_next()
+
+    def _finish_file(self) -> None:
+        assert self._writer is not None and self._file is not None
+        writer, file = self._writer, self._file
+        self._writer = None  # an error below leaves no half-usable writer behind
+        writer.finish()
+        file.flush()
+        file.fsync()
+        self._file = None
+        self._bytes_closed_files += file.tell()
+        file.close()
+        self._syncs += 1
+
+    def _next_path(self) -> Path:
+        stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+        while True:
+            path = self.directory / f"{self.prefix}-{stamp}-{self._file_index:03d}.mcap"
+            self._file_index += 1
+            if not path.exists():
+                return path
+
+    def _open_next(self) -> None:
+        path = self._next_path()
+        raw = self._open_file(path)
+        self._path = path
+        self._file = _CountingFile(raw)
+        self._files += 1
+        self.paths.append(path)
+        self._file_opened_s = time.monotonic()
+        self._channels = {}
+        writer = Writer(
+            self._file,  # type: ignore[arg-type]  # duck-typed stream: write/tell/flush
+            chunk_size=self.chunk_size,
+            compression=COMPRESSIONS[self.compression],
+            # No attachment index: mcap would write a summary offset to an empty group,
+            # which `pymcap-cli doctor` rejects (rigd writes no attachments).
+            index_types=IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA,
+            enable_crcs=True,
+        )
+        writer.start(profile="", library=f"rigd/{__version__} {LIBRARY_IDENTIFIER}")
+        writer.add_metadata("rigd", self._metadata(path))
+        self._writer = writer
+        now_ns = time.monotonic_ns()
+        self._write(_Item("/events", {"kind": "config", "text": f"rigd {__version__}",
+                                      "data": dict(self.config)}, now_ns, now_ns, 0))
+
+    def _metadata(self, path: Path) -> dict[str, str]:
+        return {
+            "rigd_version": __version__,
+            "file": path.name,
+            "file_index": str(self._files - 1),
+            "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "clock": "log_time: host CLOCK_MONOTONIC ns; publish_time: device time ns",
+            "image_every_n": str(self.image_every_n),
+            "config": json.dumps(schemas.to_jsonable(self.config), sort_keys=True),
+        }

@@ -1,0 +1,1 @@
+"""Synthetic contact-patch scenes with ground truth (see scene.py, geometry.py)."""

@@ -1,0 +1,115 @@
+"""The parameters of one simulated scene (all of them end up in scene.json)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from drivers.sim.kinematics import Bounce, KinematicsConfig, Profile, TyreForces
+
+
+@dataclass(frozen=True, slots=True)
+class CameraConfig:
+    """Pinhole + OpenCV lens, mounted on the hub, inboard of the tyre, looking outboard.
+
+    `lateral_m` is the distance from the camera centre to the sidewall face plane along
+    the axle, `height_m` the camera's height above the road at nominal load, `forward_m`
+    its offset along X from below the hub. `pitch_deg=None` aims the optical axis at the
+    contact point, so the contact sits mid-image.
+    """
+
+    width_px: int = 640
+    height_px: int = 480
+    fx_px: float = 380.0
+    fy_px: float = 380.0
+    cx_px: float | None = None  # None: image centre
+    cy_px: float | None = None
+    dist_coeffs: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    lateral_m: float = 0.55
+    height_m: float = 0.18
+    forward_m: float = 0.0
+    pitch_deg: float | None = None
+    yaw_deg: float = 4.0
+    roll_deg: float = 0.5
+
+    def resolved_pitch_deg(self) -> float:
+        if self.pitch_deg is not None:
+            return self.pitch_deg
+        return math.degrees(math.atan2(self.height_m, math.hypot(self.lateral_m, self.forward_m)))
+
+
+@dataclass(frozen=True, slots=True)
+class TyreConfig:
+    outer_radius_m: float = 0.315  # unloaded
+    rim_radius_m: float = 0.205
+    shoulder_m: float = 0.022  # outer band where the rounded shoulder/tread shows
+    sidewall_y_m: float = 0.10  # the visible (inner) sidewall face plane, hub frame
+
+
+@dataclass(frozen=True, slots=True)
+class ImagingConfig:
+    exposure_s: float = 0.0  # > 0: motion blur by averaging sub-frames over the exposure
+    blur_subframes: int = 0  # 0: chosen so a sub-frame step is <= ~2 px
+    max_blur_subframes: int = 12
+    noise_sigma_dn: float = 2.0  # sensor read noise, grey levels (std)
+    jpeg_quality: int = 0  # 1..100: compress every frame as a JPEG (0: no)
+    gain: float = 1.0
+    vignetting: float = 0.25  # relative darkening at the image corners
+    contact_shadow: float = 0.25  # darkening of the road beside the tyre (its shadow)
+
+
+@dataclass(frozen=True, slots=True)
+class SceneConfig:
+    name: str
+    duration_s: float
+    kinematics: KinematicsConfig
+    fps: float = 100.0
+    seed: int = 1
+    jitter_s: float = 0.0  # std of the trigger time around k/fps (truth has the real time)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    tyre: TyreConfig = field(default_factory=TyreConfig)
+    imaging: ImagingConfig = field(default_factory=ImagingConfig)
+
+    @property
+    def n_frames(self) -> int:
+        return max(1, math.floor(self.duration_s * self.fps + 1e-9))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> SceneConfig:
+        """Inverse of `to_dict` (e.g. to rebuild a scene from scene.json)."""
+        k = d["kinematics"]
+
+        def prof(p: dict[str, Any]) -> Profile:
+            return Profile(
+                keyframes=tuple((float(a), float(b)) for a, b in p["keyframes"]),
+                sine_amplitude=float(p.get("sine_amplitude", 0.0)),
+                sine_freq_hz=float(p.get("sine_freq_hz", 0.0)),
+                sine_phase_rad=float(p.get("sine_phase_rad", 0.0)),
+            )
+
+        kin = KinematicsConfig(
+            speed_m_s=prof(k["speed_m_s"]),
+            slip=prof(k["slip"]),
+            height_nominal_m=float(k["height_nominal_m"]),
+            drift=prof(k["drift"]),
+            bounce=tuple(Bounce(**b) for b in k["bounce"]),
+            forces=TyreForces(**k["forces"]),
+        )
+        cam = dict(d["camera"])
+        cam["dist_coeffs"] = tuple(cam["dist_coeffs"])
+        return SceneConfig(
+            name=d["name"],
+            duration_s=float(d["duration_s"]),
+            kinematics=kin,
+            fps=float(d["fps"]),
+            seed=int(d["seed"]),
+            jitter_s=float(d["jitter_s"]),
+            camera=CameraConfig(**cam),
+            tyre=TyreConfig(**d["tyre"]),
+            imaging=ImagingConfig(**d["imaging"]),
+        )

@@ -1,0 +1,348 @@
+"""The simulated contact-patch scene: precomputed per-pixel surfaces, rendered by lookup.
+
+The camera is fixed to the hub, so every pixel's ray is computed once. Per frame:
+
+* tyre pixels (ray meets the sidewall face plane inside the tyre disc, above the road)
+  look up the wheel texture rotated by -theta(t): a rigid rotation, so a material point
+  at radius r moves at omega*r, slower higher up;
+* road pixels look up the road tile at the ray's road point, which only scales with the
+  camera's height above the road (bounce, load-transfer drift) and shifts by the distance
+  travelled; the level of detail follows each pixel's footprint so the grazing view
+  does not alias;
+* pixels whose ray meets the sidewall below the road level see the road instead (the
+  flattened contact patch), i.e. the tyre occludes the road where both are on a ray.
+
+Then shading (vignetting, the tyre's shadow), optional motion blur (sub-frames over the
+exposure), sensor noise (a bank of seeded noise fields) and optional JPEG compression.
+Rendering is deterministic in (seed, frame index / time).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from drivers.sim import geometry as geo
+from drivers.sim.config import SceneConfig
+from drivers.sim.kinematics import Kinematics
+from drivers.sim.textures import road_texture, tyre_texture
+from drivers.sim.truth import TruthRow
+
+U8 = npt.NDArray[np.uint8]
+F32 = npt.NDArray[np.float32]
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+
+_N_NOISE_FIELDS = 8
+_FAR_ROAD_M = 40.0  # cap on the road distance looked up near the horizon
+_LOOKUP_COLS = 1024  # sparse lookups are remapped as (n / 1024, 1024) images (remap's
+#                      maps must be < 32767 rows)
+
+
+def _as_block(values: npt.NDArray[np.float32]) -> F32:
+    """1-D lookup coordinates padded and shaped for cv2.remap."""
+    n = values.size
+    rows = max(1, -(-n // _LOOKUP_COLS))
+    out = np.zeros(rows * _LOOKUP_COLS, np.float32)
+    out[:n] = values
+    return out.reshape(rows, _LOOKUP_COLS)
+
+
+@dataclass(frozen=True, slots=True)
+class _RoadGroup:
+    """Road pixels sharing a level-of-detail pair (k, k+1)."""
+
+    level: int
+    idx: I64  # flat pixel indices
+    a: F32  # road X per metre of camera height (texels), at these pixels
+    b: F32  # road Y per metre of camera height (texels)
+    w: F32  # blend weight of level k+1
+
+
+class Scene:
+    """A rendered scene and its truth; `render(i)` is one frame at `time_s(i)`."""
+
+    def __init__(self, config: SceneConfig) -> None:
+        self.config = config
+        cam, tyre = config.camera, config.tyre
+        self.fps = float(config.fps)
+        self.n_frames = config.n_frames
+        self.kinematics = Kinematics(config.kinematics, config.duration_s)
+        self.intrinsics = geo.Intrinsics(
+            width_px=cam.width_px,
+            height_px=cam.height_px,
+            fx_px=cam.fx_px,
+            fy_px=cam.fy_px,
+            cx_px=cam.cx_px if cam.cx_px is not None else (cam.width_px - 1) / 2.0,
+            cy_px=cam.cy_px if cam.cy_px is not None else (cam.height_px - 1) / 2.0,
+            dist_coeffs=cam.dist_coeffs,
+        )
+        h0 = config.kinematics.height_nominal_m
+        self._centre = np.array(
+            [cam.forward_m, tyre.sidewall_y_m + cam.lateral_m, -h0 + cam.height_m]
+        )
+        self.pose = geo.camera_pose(
+            tuple(self._centre), cam.resolved_pitch_deg(), cam.yaw_deg, cam.roll_deg
+        )
+        self._road = road_texture(config.seed)
+        self._tyre = tyre_texture(
+            config.seed, tyre.outer_radius_m, tyre.rim_radius_m, tyre.shoulder_m
+        )
+        self._build_maps()
+        self._build_noise()
+        h0 = config.kinematics.height_nominal_m
+        p = self.road_point_hub(self.intrinsics.cx_px, self.intrinsics.height_px - 1.0, h0)
+        v = geo.image_velocity_px_s(self.intrinsics, self.pose, p, np.array([-1.0, 0.0, 0.0]))
+        self._bottom_gain = abs(float(v[0]))  # px/s of road at the bottom row per m/s
+
+    # -- precomputation ----------------------------------------------------------------
+    def _build_maps(self) -> None:
+        intr, tyre = self.intrinsics, self.config.tyre
+        h, w = intr.height_px, intr.width_px
+        d = self.pose.dir_to_hub(geo.pixel_rays(intr)).reshape(-1, 3)
+        cx, cy, cz = self._centre
+        dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_sw = (tyre.sidewall_y_m - cy) / dy
+        hits_plane = (dy < 0) & (t_sw > 0)
+        x_sw = np.where(hits_plane, cx + t_sw * dx, 1e3)
+        z_sw = np.where(hits_plane, cz + t_sw * dz, 1e3)
+        disc = hits_plane & (np.hypot(x_sw, z_sw) <= tyre.outer_radius_m)
+        self._disc_idx: I64 = np.flatnonzero(disc)
+        tex = self._tyre
+        self._tyre_x: F32 = _as_block((x_sw[disc] / tex.texel_m).astype(np.float32))
+        self._tyre_z: F32 = _as_block((z_sw[disc] / tex.texel_m).astype(np.float32))
+        self._tyre_zsw_m: F64 = z_sw[disc]
+
+        # Road: the point a ray meets the road scales linearly with the camera height.
+        down = dz < -1e-6
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a_m = np.where(down, dx / -dz, 0.0)
+            b_m = np.where(down, dy / -dz, 0.0)
+        reach = np.hypot(a_m, b_m) * self.config.camera.height_m
+        scale = np.where(reach > _FAR_ROAD_M, _FAR_ROAD_M / np.maximum(reach, 1e-9), 1.0)
+        a_m, b_m = a_m * scale, b_m * scale
+        self._road_mask = down
+        # Footprint (texels per pixel, geometric mean of the two image directions) at
+        # nominal height picks the level of detail; clamped at the horizon.
+        hc = self.config.camera.height_m
+        rx = (a_m * hc).reshape(h, w)
+        ry = (b_m * hc).reshape(h, w)
+        du = np.hypot(np.gradient(rx, axis=1), np.gradient(ry, axis=1))
+        dv = np.hypot(np.gradient(rx, axis=0), np.gradient(ry, axis=0))
+        foot = np.sqrt(du * dv).ravel() / self._road.texel_m
+        n_levels = len(self._road.levels)
+        lod = np.clip(np.log2(np.maximum(foot, 1e-6)), 0.0, n_levels - 1 - 1e-6)
+        lod = np.where(down, lod, n_levels - 1 - 1e-6)
+        k = np.floor(lod).astype(np.int64)
+        frac = (lod - k).astype(np.float32)
+        texel = self._road.texel_m
+        groups = []
+        y_origin = self.config.tyre.sidewall_y_m
+        self._road_y0_texels = y_origin / texel
+        for lv in range(n_levels - 1):
+            idx = np.flatnonzero(down & (k == lv))
+            if idx.size:
+                groups.append(
+                    _RoadGroup(
+                        level=lv,
+                        idx=idx,
+                        a=_as_block((a_m[idx] / texel).astype(np.float32)),
+                        b=_as_block((b_m[idx] / texel).astype(np.float32)),
+                        w=frac[idx],
+                    )
+                )
+        self._road_groups = tuple(groups)
+        self._road_x0_m = cx
+        self._road_y0_m = cy
+
+        # Static shading: vignetting (distorted image radius) and the tyre's shadow on
+        # the road just in front of the sidewall.
+        uu, vv = np.meshgrid(np.arange(w) - (w - 1) / 2, np.arange(h) - (h - 1) / 2)
+        rr = np.hypot(uu, vv) / math.hypot(w / 2, h / 2)
+        gain = self.config.imaging.gain * (1.0 - self.config.imaging.vignetting * rr**2)
+        ry_full = (b_m * hc + cy).reshape(h, w)  # road Y of each pixel
+        shadow = self.config.imaging.contact_shadow * np.clip(
+            1.0 - (ry_full - y_origin) / 0.06, 0.0, 1.0
+        ) * down.reshape(h, w)
+        self._gain_road: F32 = (gain * (1.0 - shadow)).astype(np.float32)
+        self._gain_tyre: F32 = gain.astype(np.float32)
+        # Background (above the horizon, beside the tyre): the rig's underside, static.
+        bg = 30.0 + 12.0 * np.sin(uu / 37.0) * np.cos(vv / 23.0)
+        self._background: F32 = bg.astype(np.float32)
+
+    def _build_noise(self) -> None:
+        sigma = self.config.imaging.noise_sigma_dn
+        h, w = self.intrinsics.height_px, self.intrinsics.width_px
+        rng = np.random.default_rng([self.config.seed, 3])
+        self._noise: tuple[F32, ...] = tuple(
+            (sigma * rng.standard_normal((h, w))).astype(np.float32)
+            for _ in range(_N_NOISE_FIELDS if sigma > 0 else 0)
+        )
+
+    # -- time --------------------------------------------------------------------------
+    def time_s(self, frame_index: int) -> float:
+        """Trigger (mid-exposure) time of a frame: k/fps plus the configured jitter."""
+        t = frame_index / self.fps
+        if self.config.jitter_s > 0:
+            rng = np.random.default_rng([self.config.seed, 4, frame_index])
+            lim = 0.3 / self.fps
+            t += float(np.clip(rng.normal(0.0, self.config.jitter_s), -lim, lim))
+        return t
+
+    # -- rendering ---------------------------------------------------------------------
+    def render(self, frame_index: int) -> U8:
+        return self.render_at(self.time_s(frame_index), noise_key=frame_index)
+
+    def render_at(self, t_s: float, noise_key: int | None = None) -> U8:
+        """One frame at scene time `t_s` (exposure centred on it). `noise_key` seeds the
+        sensor noise (default: derived from the time)."""
+        im = self.config.imaging
+        n_sub = self._n_subframes(t_s)
+        if n_sub <= 1:
+            img = self._render_clean(t_s)
+        else:
+            acc = np.zeros((self.intrinsics.height_px, self.intrinsics.width_px), np.float32)
+            for j in range(n_sub):
+                tj = t_s + im.exposure_s * ((j + 0.5) / n_sub - 0.5)
+                acc += self._render_clean(tj)
+            img = acc * (1.0 / n_sub)
+        key = noise_key if noise_key is not None else round(t_s * 1e6)
+        if self._noise:
+            rng = np.random.default_rng([self.config.seed, 5, key])
+            field = self._noise[int(rng.integers(len(self._noise)))]
+            shift = int(rng.integers(field.shape[1]))
+            img = img + np.roll(field, shift, axis=1)
+        out: U8 = np.clip(img + 0.5, 0, 255).astype(np.uint8)
+        if im.jpeg_quality:
+            ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, im.jpeg_quality])
+            if ok:
+                out = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+        return out
+
+    def _n_subframes(self, t_s: float) -> int:
+        im = self.config.imaging
+        if im.exposure_s <= 0:
+            return 1
+        if im.blur_subframes > 0:
+            return im.blur_subframes
+        # Enough sub-frames that the fastest road pixel moves <= ~2 px between them.
+        st = self.kinematics.state(t_s)
+        bottom_px_s = self._road_speed_bottom_px_s(st.speed_m_s)
+        tyre_px_s = abs(st.omega_rad_s) * self.config.tyre.outer_radius_m * self.intrinsics.fx_px
+        tyre_px_s /= self.config.camera.lateral_m
+        blur_px = max(bottom_px_s, tyre_px_s) * im.exposure_s
+        return int(min(im.max_blur_subframes, max(1, math.ceil(blur_px / 2.0))))
+
+    def _render_clean(self, t_s: float) -> F32:
+        h, w = self.intrinsics.height_px, self.intrinsics.width_px
+        kin = self.kinematics
+        height = float(kin.height_m(t_s))
+        theta = float(kin.theta_rad(t_s))
+        dist = float(kin.road_distance_m(t_s))
+        img = self._background.copy().ravel()
+
+        # Road: camera height above the road now.
+        hc = self.config.camera.height_m + (height - self.config.kinematics.height_nominal_m)
+        road = self._road
+        tw, th = road.size_px
+        texel = road.texel_m
+        x_off = math.fmod((dist + self._road_x0_m) / texel, tw)
+        y_off = math.fmod((self._road_y0_m) / texel - self._road_y0_texels, th)
+        gain_road = self._gain_road.ravel()
+        for g in self._road_groups:
+            n = g.idx.size
+            mx = g.a * hc + x_off
+            my = g.b * hc + y_off
+            lo = cv2.remap(road.levels[g.level], mx, my, cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_WRAP).ravel()[:n].astype(np.float32)
+            hi = cv2.remap(road.levels[g.level + 1], mx, my, cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_WRAP).ravel()[:n].astype(np.float32)
+            img[g.idx] = (lo + g.w * (hi - lo)) * gain_road[g.idx]
+
+        # Tyre: rotate the wheel-fixed texture by theta; visible above the road only.
+        c, s = math.cos(theta), math.sin(theta)
+        tex = self._tyre
+        cc = tex.centre_px
+        x0 = self._tyre_x * c - self._tyre_z * s
+        z0 = self._tyre_x * s + self._tyre_z * c
+        mx = x0 + cc
+        my = cc - z0
+        vals = cv2.remap(tex.image, mx, my, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE).ravel()[: self._disc_idx.size]
+        visible = self._tyre_zsw_m >= -height
+        idx = self._disc_idx[visible]
+        img[idx] = vals[visible].astype(np.float32) * self._gain_tyre.ravel()[idx]
+        out: F32 = img.reshape(h, w)
+        return out
+
+    # -- truth -------------------------------------------------------------------------
+    def contact_point_hub(self, height_m: float) -> F64:
+        return np.array([0.0, self.config.tyre.sidewall_y_m, -height_m])
+
+    def truth(self, frame_index: int) -> TruthRow:
+        return self.truth_at(self.time_s(frame_index), frame=frame_index)
+
+    def truth_at(self, t_s: float, frame: int = -1) -> TruthRow:
+        st = self.kinematics.state(t_s)
+        pc = self.contact_point_hub(st.height_m)
+        uv = geo.project(self.intrinsics, self.pose.to_camera(pc))
+        v_road = geo.image_velocity_px_s(
+            self.intrinsics, self.pose, pc, np.array([-st.speed_m_s, 0.0, -st.height_rate_m_s])
+        )
+        v_tyre = geo.image_velocity_px_s(
+            self.intrinsics, self.pose, pc, np.array([-st.omega_rad_s * st.height_m, 0.0, 0.0])
+        )
+        return TruthRow(
+            frame=frame,
+            t_s=t_s,
+            vehicle_speed_m_s=st.speed_m_s,
+            tread_speed_m_s=st.tread_speed_m_s,
+            slip=st.slip,
+            wheel_centre_height_m=st.height_m,
+            contact_x_px=float(uv[0]),
+            contact_y_px=float(uv[1]),
+            v_road_contact_px_s=float(v_road[0]),
+            v_tyre_contact_px_s=float(v_tyre[0]),
+            theta_rad=st.theta_rad,
+            omega_rad_s=st.omega_rad_s,
+            road_distance_m=st.road_distance_m,
+            fx_N=st.fx_n,
+            fz_N=st.fz_n,
+        )
+
+    # -- helpers for tests and reports ---------------------------------------------------
+    def road_point_hub(self, u_px: float, v_px: float, height_m: float) -> F64:
+        """Where the ray of distorted pixel (u, v) meets the road at wheel height h."""
+        xy = geo.undistort_pixels(self.intrinsics, np.array([[u_px, v_px]], dtype=np.float64))
+        d = self.pose.dir_to_hub(np.array([xy[0, 0], xy[0, 1], 1.0]))
+        hc = self._centre[2] + height_m
+        t = hc / -d[2]
+        out: F64 = self._centre + t * d
+        return out
+
+    def _road_speed_bottom_px_s(self, speed_m_s: float) -> float:
+        """Horizontal image speed of the road at the bottom-centre pixel (nominal height)."""
+        return self._bottom_gain * abs(speed_m_s)
+
+    def displacement_summary(self) -> dict[str, float]:
+        """Road/tyre image displacement per frame (px) over the scene, at the contact point
+        and at the bottom row of the image, for reports."""
+        rows = [self.truth(i) for i in range(0, self.n_frames, max(1, self.n_frames // 200))]
+        road_c = [abs(r.v_road_contact_px_s) / self.fps for r in rows]
+        tyre_c = [abs(r.v_tyre_contact_px_s) / self.fps for r in rows]
+        bottom = [self._road_speed_bottom_px_s(r.vehicle_speed_m_s) / self.fps for r in rows]
+        ys = [r.contact_y_px for r in rows]
+        return {
+            "road_contact_px_per_frame_min": min(road_c),
+            "road_contact_px_per_frame_max": max(road_c),
+            "road_bottom_px_per_frame_max": max(bottom),
+            "tyre_contact_px_per_frame_min": min(tyre_c),
+            "tyre_contact_px_per_frame_max": max(tyre_c),
+            "contact_y_px_min": min(ys),
+            "contact_y_px_max": max(ys),
+        }

@@ -107,7 +107,7 @@ class SlipEstimator:
         pts_raw, f = self.tracker.detect(image)
         assert f is not None
         points = self._undistort(pts_raw)
-        out = FrameFeatures(image, pts_raw, points, f.descriptors, f.pyramid)
+        out = FrameFeatures(image, pts_raw, points, f.descriptors)
         self.extract_ms_total += (time.perf_counter() - t0) * 1e3
         self.extracted += 1
         return out

@@ -34,7 +34,6 @@ class FrameFeatures:
     points_raw: npt.NDArray[np.float32]  # (N, 2) keypoints in the raw (distorted) image
     points: FloatArray  # (N, 2) the same keypoints, undistorted
     descriptors: npt.NDArray[np.float32] | None = None  # SIFT (N, 128)
-    pyramid: tuple[Image, ...] | None = None  # LK image pyramid
 
 
 @dataclass(frozen=True, slots=True)
@@ -115,15 +114,13 @@ class LkTracker(Tracker):
                                           minDistance=6, blockSize=7)
         pts = (np.zeros((0, 2), np.float32) if corners is None
                else corners.reshape(-1, 2).astype(np.float32))
-        win = (c.lk_window_px, c.lk_window_px)
-        _, pyramid = cv2.buildOpticalFlowPyramid(image, win, c.lk_levels, withDerivatives=True)
-        extra = FrameFeatures(image, pts, pts.astype(np.float64), pyramid=tuple(pyramid))
-        return pts, extra
+        # OpenCV's Python binding cannot take prebuilt pyramids, so LK builds them per call.
+        return pts, FrameFeatures(image, pts, pts.astype(np.float64))
 
     def match(self, f0: FrameFeatures, f1: FrameFeatures, select0: npt.NDArray[np.intp],
               guess_d_px: FloatArray | None, max_dy_px: float) -> TrackResult:
         empty = TrackResult(np.zeros(0, np.intp), np.zeros((0, 2), np.float32))
-        if select0.size == 0 or f0.pyramid is None or f1.pyramid is None:
+        if select0.size == 0:
             return empty
         c = self.config
         p0 = f0.points_raw[select0].reshape(-1, 1, 2)
@@ -132,11 +129,11 @@ class LkTracker(Tracker):
             guess = (p0 + guess_d_px.reshape(-1, 1, 2)).astype(np.float32)
         win = (c.lk_window_px, c.lk_window_px)
         criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(list(f0.pyramid), list(f1.pyramid), p0, guess,
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(f0.image, f1.image, p0, guess,
                                               winSize=win, maxLevel=c.lk_levels,
                                               criteria=criteria,
                                               flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-        back, st2, _ = cv2.calcOpticalFlowPyrLK(list(f1.pyramid), list(f0.pyramid), p1,
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(f1.image, f0.image, p1,
                                                 p0.copy(), winSize=win, maxLevel=c.lk_levels,
                                                 criteria=criteria,
                                                 flags=cv2.OPTFLOW_USE_INITIAL_FLOW)

@@ -1,0 +1,212 @@
+"""Unit tests of the measurement steps on data where the right answer is known."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from rigd.measure.clustering import Label, cluster, normalise
+from rigd.measure.config import MeasureConfig
+from rigd.measure.contact import ContactPoint, boundary_row, midpoint_row
+from rigd.measure.homography import fit_road_plane, transfer
+from rigd.measure.linefit import fit_line
+from rigd.measure.matches import Matches
+from rigd.measure.outliers import vertical_inliers
+from rigd.measure.slip import interval_frames, slip_ratio, slip_sigma
+from rigd.measure.tracker import LkTracker, SiftTracker
+from rigd.measure.velocity import road_velocity, tyre_velocity
+
+
+def texture(h: int = 240, w: int = 320, seed: int = 1) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = np.zeros((h, w), np.float32)
+    for scale in (2, 5, 11, 23):
+        noise = rng.random((h // scale + 2, w // scale + 2)).astype(np.float32)
+        img += cv2.resize(noise, (w, h), interpolation=cv2.INTER_CUBIC)[:h, :w] * scale
+    img = (img - img.min()) / (img.max() - img.min()) * 255
+    return img.astype(np.uint8)
+
+
+# -- step 2: trackers ------------------------------------------------------------------------
+
+@pytest.mark.parametrize("tracker_cls", [LkTracker, SiftTracker])
+def test_tracker_recovers_a_known_shift(tracker_cls: type) -> None:
+    big = texture(300, 420)
+    shift_x, shift_y = 17.25, 1.5
+    a = big[30:270, 40:360]
+    m = np.float32([[1, 0, shift_x], [0, 1, shift_y]])
+    b = cv2.warpAffine(big, m, (big.shape[1], big.shape[0]), flags=cv2.INTER_CUBIC)[30:270, 40:360]
+    cfg = MeasureConfig(tracker=tracker_cls.name)
+    tr = tracker_cls(cfg)
+    _, f0 = tr.detect(a)
+    _, f1 = tr.detect(b)
+    assert f0 is not None and f1 is not None
+    inner = np.flatnonzero((f0.points_raw[:, 0] > 30) & (f0.points_raw[:, 0] < 280)
+                           & (f0.points_raw[:, 1] > 20) & (f0.points_raw[:, 1] < 220))
+    assert inner.size > 40
+    guess = np.tile([15.0, 0.0], (inner.size, 1))
+    res = tr.match(f0, f1, inner, guess, max_dy_px=5.0)
+    d = res.p1_raw - f0.points_raw[res.index0]
+    assert res.index0.size > 0.5 * inner.size
+    assert np.median(d[:, 0]) == pytest.approx(shift_x, abs=0.1)
+    assert np.median(d[:, 1]) == pytest.approx(shift_y, abs=0.1)
+
+
+# -- step 3: vertical outliers ---------------------------------------------------------------
+
+def test_vertical_outliers_allow_rotation_and_reject_jumps() -> None:
+    p0 = np.array([[100.0, 100], [100, 100], [100, 100], [100, 100]])
+    d = np.array([[20.0, 1.0], [20.0, 6.0], [20.0, 12.0], [0.0, 4.0]])
+    m = Matches(p0, p0 + d)
+    keep = vertical_inliers(m, max_dy_px=3.0, max_dy_ratio=0.35)
+    assert keep.tolist() == [True, True, False, False]
+    # over two frame intervals the fixed allowance doubles
+    assert vertical_inliers(m, max_dy_px=3.0, max_dy_ratio=0.35, frames=2)[3]
+
+
+# -- step 4: homography ----------------------------------------------------------------------
+
+def test_road_plane_homography_and_errors() -> None:
+    rng = np.random.default_rng(3)
+    H = np.array([[1.05, 0.02, 12.0], [0.001, 1.01, 0.5], [1e-5, 2e-4, 1.0]])
+    p0 = rng.uniform([0, 200], [640, 480], size=(120, 2))
+    p1 = transfer(H, p0) + rng.normal(0, 0.05, size=p0.shape)
+    # a quarter of the region is mismatched
+    p1[:30] += rng.uniform(5, 30, size=(30, 2))
+    region = np.ones(len(p0), bool)
+    plane = fit_road_plane(Matches(p0, p1), region, ransac_px=1.0)
+    assert plane is not None
+    assert plane.n_inliers >= 85
+    assert np.all(plane.errors_px[30:] < 0.5)
+    assert np.all(plane.errors_px[:30] > 3)
+    grid = np.array([[x, y] for x in range(0, 640, 80) for y in range(200, 480, 40)], float)
+    np.testing.assert_allclose(plane.transfer(grid), transfer(H, grid), atol=0.1)
+
+
+def test_road_plane_needs_enough_points() -> None:
+    p = np.zeros((3, 2))
+    assert fit_road_plane(Matches(p, p), np.ones(3, bool), ransac_px=1.0) is None
+
+
+# -- step 5: clustering ----------------------------------------------------------------------
+
+def test_clustering_separates_tyre_road_and_outliers() -> None:
+    rng = np.random.default_rng(5)
+    road = np.column_stack([rng.normal(-800, 15, 60), rng.uniform(250, 330, 60),
+                            np.abs(rng.normal(0, 0.1, 60))])
+    tyre = np.column_stack([rng.normal(-560, 10, 50), rng.uniform(170, 240, 50),
+                            rng.normal(4, 0.3, 50)])
+    outliers = np.array([[300.0, 200, 12], [-2000, 300, 12], [-100, 100, 9]])
+    feats = np.vstack([road, tyre, outliers])
+    road_seed = np.zeros(len(feats), bool)
+    road_seed[:20] = True
+    tyre_seed = tyre[:5] + [5.0, -2.0, 0.1]  # "previous frame" points
+    c = cluster(feats, road_seed, tyre_seed, threshold=1.2)
+    assert np.all(c.labels[:60] == Label.ROAD)
+    assert np.mean(c.labels[60:110] == Label.TYRE) > 0.95
+    assert np.all(c.labels[110:] == Label.OUTLIER)
+    assert c.n_joined_tyre >= 45
+
+
+def test_clustering_without_tyre_seed_leaves_tyre_out() -> None:
+    feats = np.array([[0.0, 0, 0], [0.1, 0, 0], [5, 5, 5]])
+    c = cluster(feats, np.array([True, False, False]), np.zeros((0, 3)), threshold=1.0)
+    assert c.labels.tolist() == [Label.ROAD, Label.ROAD, Label.OUTLIER]
+    assert c.n_joined_tyre == 0
+
+
+def test_normalise_is_zero_mean_unit_variance() -> None:
+    x = np.random.default_rng(0).normal([5, -3, 100], [2, 7, 0.5], size=(500, 3))
+    n, _ = normalise(x)
+    np.testing.assert_allclose(n.mean(axis=0), 0, atol=1e-12)
+    np.testing.assert_allclose(n.std(axis=0), 1, atol=1e-12)
+
+
+# -- step 6: contact point -------------------------------------------------------------------
+
+def test_contact_estimates_and_eq7() -> None:
+    y_tyre = np.linspace(180, 239, 60)
+    y_road = np.linspace(241, 320, 40)
+    assert boundary_row(y_tyre, y_road) == pytest.approx(240, abs=1.0)
+    assert midpoint_row(y_tyre, y_road) == pytest.approx((209.5 + 280.5) / 2)
+    # one misclassified point does not move the boundary much
+    assert boundary_row(np.append(y_tyre, 300.0), y_road) == pytest.approx(240, abs=1.5)
+    cp = ContactPoint(200.0, gain=0.25, method="boundary")
+    cp.update(y_tyre, y_road)
+    assert cp.y_px == pytest.approx(200 + 0.25 * (boundary_row(y_tyre, y_road) - 200))
+    for _ in range(40):
+        cp.update(y_tyre, y_road)
+    assert cp.y_px == pytest.approx(240, abs=1.0)
+
+
+# -- steps 7, 8: velocities ------------------------------------------------------------------
+
+def test_road_line_with_outliers_and_previous_model() -> None:
+    rng = np.random.default_rng(7)
+    y = rng.uniform(240, 400, 80)
+    v = -900 - 4.0 * (y - 240) + rng.normal(0, 2, 80)
+    v[:8] = rng.uniform(-300, 0, 8)  # tyre points wrongly in the road cluster
+    res = road_velocity(y, v, 240.0, rel_tol=0.02, floor_px_s=8, iterations=60, rng=rng,
+                        previous=None, min_points=10)
+    assert res is not None
+    assert res.v_px_s == pytest.approx(-900, abs=3)
+    assert res.gradient_px_s_per_px == pytest.approx(-4.0, abs=0.05)
+    again = road_velocity(y, v, 240.0, rel_tol=0.02, floor_px_s=8, iterations=0, rng=rng,
+                          previous=res.line, min_points=10)
+    assert again is not None and again.v_px_s == pytest.approx(res.v_px_s, abs=1e-6)
+
+
+def test_tyre_velocity_uses_a_gradient_only_when_significant() -> None:
+    rng = np.random.default_rng(9)
+    y = rng.uniform(150, 238, 60)
+    flat = -700 + rng.normal(0, 3, 60)
+    res = tyre_velocity(y, flat, 240.0, rel_tol=0.02, floor_px_s=8, iterations=60, rng=rng,
+                        previous=None, min_points=8, gradient_t_min=4.0)
+    assert res is not None and res.gradient_px_s_per_px == 0.0
+    assert res.v_px_s == pytest.approx(-700, abs=2)
+    sloped = -700 + 2.0 * (240 - y) + rng.normal(0, 1, 60)  # higher up moves slower
+    res = tyre_velocity(y, sloped, 240.0, rel_tol=0.02, floor_px_s=8, iterations=60, rng=rng,
+                        previous=None, min_points=8, gradient_t_min=4.0)
+    assert res is not None and res.gradient_px_s_per_px == pytest.approx(-2.0, abs=0.05)
+    assert res.v_px_s == pytest.approx(-700, abs=1.5)
+
+
+def test_line_fit_gives_none_without_consensus() -> None:
+    rng = np.random.default_rng(1)
+    assert fit_line(np.array([1.0, 2.0]), np.array([1.0, 2.0]), tol=1, iterations=5,
+                    rng=rng) is None
+
+
+# -- step 9: slip ------------------------------------------------------------------------------
+
+def test_slip_sign_convention() -> None:
+    assert slip_ratio(-700.0, -1000.0) == pytest.approx(-0.3)  # braking: negative
+    assert slip_ratio(0.0, -1000.0) == pytest.approx(-1.0)  # locked wheel
+    assert slip_ratio(100.0, -1000.0) == pytest.approx(-1.1)  # turning backwards
+    assert slip_ratio(-1200.0, -1000.0) == pytest.approx(0.2)  # driving
+    assert math.isnan(slip_ratio(1.0, 0.0))
+    assert slip_sigma(-700, 0, -1000, 0) == 0
+    assert slip_sigma(-700, 10, -1000, 0) == pytest.approx(0.01)
+
+
+def test_variable_interval_grows_at_low_speed() -> None:
+    assert interval_frames(-1000.0, 0.01, min_displacement_px=6, max_frames=8) == 1
+    assert interval_frames(-200.0, 0.01, min_displacement_px=6, max_frames=8) == 3
+    assert interval_frames(-10.0, 0.01, min_displacement_px=6, max_frames=8) == 8
+    assert interval_frames(None, 0.01, min_displacement_px=6, max_frames=8) == 1
+
+
+def test_config_from_mapping_names_the_key() -> None:
+    from rigd.errors import ConfigError
+
+    cfg = MeasureConfig.from_mapping({"tracker": "sift", "contact_gain": 1})
+    assert cfg.tracker == "sift" and cfg.contact_gain == 1.0
+    with pytest.raises(ConfigError, match=r"x.toml: measure.bogus"):
+        MeasureConfig.from_mapping({"bogus": 1}, file="x.toml")
+    with pytest.raises(ConfigError, match=r"measure.min_road: expected int"):
+        MeasureConfig.from_mapping({"min_road": "ten"}, file="x.toml")
+    with pytest.raises(ConfigError, match="tracker"):
+        MeasureConfig.from_mapping({"tracker": "orb"}, file="x.toml")

@@ -18,7 +18,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
-from typing import Generic, Protocol, TypeVar
+from typing import Generic, Protocol, Self, TypeVar
 
 import serial
 
@@ -106,7 +106,7 @@ class SerialSensorReader(Generic[R]):
         if self._own_port and self._port is not None:
             self._port.close()
 
-    def __enter__(self) -> SerialSensorReader[R]:
+    def __enter__(self) -> Self:
         self.start()
         return self
 

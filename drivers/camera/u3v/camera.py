@@ -1,0 +1,419 @@
+"""`U3VCamera`: a USB3 Vision camera over pyusb (GenCP control, bulk stream, GenICam).
+
+Open: find the camera by serial number, claim its interfaces, read the bootstrap
+registers, load the GenICam file, apply the configuration (every value read back and
+logged), then PayloadSize -> SIRM -> endpoint reset -> stream enable -> AcquisitionStart.
+Close: the reverse.
+
+Health: no frame within the deadline raises `CameraTimeout` and nothing else happens --
+with a hardware trigger that means the trigger stopped, and restarting acquisition
+would only lose the first frames when it returns. An unplug (ENODEV/EIO) releases the
+interfaces and raises `CameraDisconnected`; the next reads poll for the same serial
+number, re-bootstrap, re-apply the configuration and carry on (counted as reconnects).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import usb.core
+import usb.util
+
+from drivers.camera.base import Camera, CameraState, Frame, FrameStatus
+from drivers.camera.errors import (
+    CameraDisconnected,
+    CameraError,
+    CameraNotFound,
+    CameraProtocolError,
+    CameraTimeout,
+)
+from drivers.camera.u3v import descriptors, stream
+from drivers.camera.u3v.bootstrap import (
+    Bootstrap,
+    latch_timestamp,
+    link_alarm_message,
+    read_bootstrap,
+)
+from drivers.camera.u3v.gencp import GenCP, is_disconnect
+from drivers.camera.u3v.genicam_port import DEFAULT_CACHE_DIR, FeatureError, Features, load_xml
+from drivers.camera.u3v.timemap import TimeMap
+
+_log = logging.getLogger(__name__)
+
+TRIGGER_SELECTOR_PREFERENCE = ("FrameStart", "ExposureStart")  # ExposureStart: older PGR
+
+
+@dataclass(slots=True)
+class _Session:
+    """Everything that belongs to one connection to the device."""
+
+    dev: Any
+    eps: descriptors.Endpoints
+    gencp: GenCP
+    boot: Bootstrap | None = None
+    features: Features | None = None
+    reader: stream.StreamReader | None = None
+    layout: stream.StreamLayout | None = None
+    claimed: tuple[int, ...] = ()
+    streaming: bool = False
+
+
+class U3VCamera(Camera):
+    """A USB3 Vision camera; keyword arguments mirror the `[camera]` TOML table."""
+
+    backend = "u3v"
+
+    def __init__(
+        self,
+        serial: str | int | None = None,
+        *,
+        width: int | None = None,
+        height: int | None = None,
+        offset_x: int = 0,
+        offset_y: int = 0,
+        exposure_us: float | None = None,
+        gain_db: float | None = None,
+        trigger: str | None = "Line0",
+        trigger_activation: str = "RisingEdge",
+        chunks: bool = True,
+        fps: float | None = None,
+        emulated: bool = False,
+        backend: Any = None,
+        usb_backend: Any = None,
+        cache_dir: str | Path | None = DEFAULT_CACHE_DIR,
+        buffers: int = 16,
+        latch_interval_s: float = 1.0,
+        reconnect_poll_s: float = 0.25,
+        gencp_timeout_ms: int = 500,
+        max_transfer_bytes: int = stream.MAX_SINGLE_TRANSFER,
+        **unknown: Any,
+    ) -> None:
+        super().__init__()
+        # the `[camera]` table carries `backend = "u3v"`; any other value is a pyusb backend
+        if isinstance(backend, str):
+            if backend != self.backend:
+                raise ValueError(f"camera.backend {backend!r} given to the u3v driver")
+            backend = None
+        for key in ("name", "kind"):
+            unknown.pop(key, None)
+        if unknown:
+            raise ValueError(f"camera: unknown u3v option(s): {', '.join(sorted(unknown))}")
+        for key, value in (("width", width), ("height", height), ("exposure_us", exposure_us)):
+            if value is not None and value <= 0:
+                raise ValueError(f"camera.{key} must be > 0 (got {value})")
+        if offset_x < 0 or offset_y < 0:
+            raise ValueError("camera.offset_x/offset_y must be >= 0")
+        if fps is not None and fps <= 0:
+            raise ValueError(f"camera.fps must be > 0 (got {fps})")
+        if buffers < 2:
+            raise ValueError(f"camera.buffers must be >= 2 (got {buffers})")
+        self.serial: str | None = None if serial is None else str(serial)
+        self.width, self.height = width, height
+        self.offset_x, self.offset_y = offset_x, offset_y
+        self.exposure_us, self.gain_db = exposure_us, gain_db
+        self.trigger = trigger
+        self.trigger_activation = trigger_activation
+        self.chunks = chunks
+        self.fps = fps  # the trigger sets the rate; used only to pace the emulator's trigger
+        self.cache_dir = None if cache_dir is None else Path(cache_dir)
+        self.buffers = buffers
+        self.latch_interval_s = latch_interval_s
+        self.reconnect_poll_s = reconnect_poll_s
+        self.gencp_timeout_ms = gencp_timeout_ms
+        self.max_transfer_bytes = max_transfer_bytes
+        self.emulator: Any = None
+        self._usb_backend = usb_backend if usb_backend is not None else backend
+        if emulated and self._usb_backend is None:
+            from drivers.camera.u3v.emulator import EmulatedCamera, EmulatorBackend
+
+            self.emulator = EmulatedCamera(self.serial or "13374201")
+            self._usb_backend = EmulatorBackend(self.emulator)
+        self._session: _Session | None = None
+        self._bound_serial: str | None = self.serial  # the camera we reconnect to
+        self.timemap = TimeMap()
+        self.applied: dict[str, Any] = {}  # feature -> value read back after configuration
+        self.link_alarm = False
+        self.link_alarm_text: str | None = None
+        self.xml_from_cache: bool | None = None
+        self._seq_offset = 0  # FrameCounter - block id, learned from chunked frames
+        self._next_latch = 0.0
+        self._disconnected = False
+
+    # -- Camera hooks -----------------------------------------------------------------
+    def _open(self) -> None:
+        self._connect()
+        if self.emulator is not None:
+            self.emulator.start_trigger(self.fps or 100.0)
+
+    def _close(self) -> None:
+        if self.emulator is not None:
+            self.emulator.stop_trigger()
+        session, self._session = self._session, None
+        if session is not None:
+            self._stop(session)
+            self._release(session)
+
+    def _read_internal(self, timeout_s: float) -> Frame:
+        deadline = time.monotonic() + timeout_s
+        if self._session is None:
+            self._reconnect(deadline)
+        session = self._session
+        assert session is not None and session.reader is not None
+        try:
+            raw = session.reader.read(max(deadline - time.monotonic(), 0.001))
+            if time.monotonic() >= self._next_latch:
+                self._latch(session)
+        except CameraTimeout as err:
+            trig = f"is the hardware trigger on {self.trigger} running?" if self.trigger \
+                else "is the camera free-running?"
+            raise CameraTimeout(
+                f"camera {self._bound_serial}: no frame within {timeout_s:.2f} s: {trig} "
+                "(acquisition stays armed; not restarting)") from err
+        except (usb.core.USBError, usb.core.NoBackendError) as err:
+            if is_disconnect(err):
+                self._lost(err)
+            raise CameraProtocolError(f"camera {self._bound_serial}: USB error: {err}") from err
+        return self._to_frame(raw)
+
+    # -- frames -----------------------------------------------------------------------
+    def _to_frame(self, raw: stream.RawFrame) -> Frame:
+        if raw.frame_counter is not None:
+            self._seq_offset = raw.frame_counter - raw.block_id
+        seq = raw.block_id + self._seq_offset
+        ticks = raw.chunk_timestamp if raw.chunk_timestamp is not None else raw.timestamp_ticks
+        self.last_device_ticks = ticks
+        return Frame(seq, self.timemap.to_host_ns(ticks), raw.t_host_ns, raw.image, raw.status)
+
+    last_device_ticks: int | None = None
+
+    def _latch(self, session: _Session) -> None:
+        before = time.monotonic_ns()
+        ticks = latch_timestamp(session.gencp)
+        after = time.monotonic_ns()
+        if not self.timemap.add(ticks, before, after):
+            self.count("latch_rejected")
+        self._next_latch = time.monotonic() + self.latch_interval_s
+
+    # -- connection -------------------------------------------------------------------
+    def _connect(self) -> None:
+        dev, info = descriptors.find_camera(self._bound_serial, self._usb_backend)
+        self._bound_serial = info.serial
+        eps = descriptors.endpoints(dev)
+        session = _Session(dev, eps, GenCP(dev, eps.control_out, eps.control_in,
+                                           timeout_ms=self.gencp_timeout_ms))
+        try:
+            try:
+                dev.get_active_configuration()
+            except usb.core.USBError:
+                dev.set_configuration()
+            for intf in (eps.control_intf, eps.stream_intf):
+                usb.util.claim_interface(dev, intf)
+                session.claimed += (intf,)
+            self._bootstrap(session)
+            self._configure(session)
+            self._start(session)
+        except BaseException as err:
+            self._release(session)
+            if isinstance(err, (usb.core.USBError, usb.core.NoBackendError)):
+                if is_disconnect(err):
+                    raise CameraDisconnected(
+                        f"camera {info.serial} went away while opening: {err}") from err
+                raise CameraProtocolError(f"camera {info.serial}: USB error: {err}") from err
+            raise
+        self._session = session
+        self._disconnected = False
+
+    def _bootstrap(self, session: _Session) -> None:
+        boot = read_bootstrap(session.gencp)
+        session.boot = boot
+        self.timemap = TimeMap(float(boot.timestamp_increment_ns))
+        alarm = link_alarm_message(boot)
+        self.link_alarm, self.link_alarm_text = alarm is not None, alarm
+        if alarm:
+            _log.warning("%s", alarm)
+            self.count("link_alarm")
+        xml, cached = load_xml(session.gencp, boot.manifest_address, boot.model, self.cache_dir)
+        self.xml_from_cache = cached
+        session.features = Features.load(xml, session.gencp)
+        _log.info("camera %s %s serial %s, firmware %s, GenICam file %s", boot.manufacturer,
+                  boot.model, boot.serial, boot.device_version,
+                  "from cache" if cached else "read from the device")
+
+    def _set(self, f: Features, name: str, value: Any) -> Any:
+        got = f.set(name, value)
+        self.applied[name] = got
+        if isinstance(value, float) and isinstance(got, float):
+            if abs(got - value) > 1e-3 * max(1.0, abs(value)):
+                _log.warning("camera %s: %s = %r requested, camera took %r", self._bound_serial,
+                             name, value, got)
+        elif got != value:
+            _log.warning("camera %s: %s = %r requested, camera took %r", self._bound_serial,
+                         name, value, got)
+        _log.info("camera %s: %s = %r", self._bound_serial, name, got)
+        return got
+
+    def _configure(self, session: _Session) -> None:
+        f = session.features
+        assert f is not None
+        self.applied = {}
+        f.execute("AcquisitionStop")  # a previous run may have left it streaming
+        stream.set_stream_enable(session.gencp, self._sirm(session), False)
+        self._set(f, "PixelFormat", "Mono8")
+        # offsets to 0 first so that any width/height fits, then the window
+        self._set(f, "OffsetX", 0)
+        self._set(f, "OffsetY", 0)
+        self._set(f, "Width", self.width if self.width is not None else f.get("WidthMax"))
+        self._set(f, "Height", self.height if self.height is not None else f.get("HeightMax"))
+        self._set(f, "OffsetX", self.offset_x)
+        self._set(f, "OffsetY", self.offset_y)
+        if self.exposure_us is not None:
+            self._set(f, "ExposureAuto", "Off")
+            self._set(f, "ExposureTime", float(self.exposure_us))
+        if self.gain_db is not None:
+            self._set(f, "GainAuto", "Off")
+            self._set(f, "Gain", float(self.gain_db))
+        self._configure_trigger(f)
+        self._configure_chunks(f)
+        self._ts_id = f.chunk_id("ChunkTimestamp") if self.applied.get("ChunkModeActive") else None
+        self._fc_id = (f.chunk_id("ChunkFrameCounter")
+                       if self.applied.get("ChunkModeActive") else None)
+
+    _ts_id: int | None = None
+    _fc_id: int | None = None
+
+    def _configure_trigger(self, f: Features) -> None:
+        offered = f.entries("TriggerSelector")
+        selector = next((s for s in TRIGGER_SELECTOR_PREFERENCE if s in offered), None)
+        if selector is None:
+            raise FeatureError(
+                f"camera {self._bound_serial}: TriggerSelector offers {offered}, none of "
+                f"{', '.join(TRIGGER_SELECTOR_PREFERENCE)}")
+        self._set(f, "TriggerSelector", selector)
+        self._set(f, "TriggerMode", "Off")  # source/activation can only change while off
+        if self.trigger is None:
+            return
+        self._set(f, "TriggerSource", self.trigger)
+        self._set(f, "TriggerActivation", self.trigger_activation)
+        self._set(f, "TriggerMode", "On")
+
+    def _configure_chunks(self, f: Features) -> None:
+        if not self.chunks or not f.has("ChunkModeActive"):
+            if self.chunks:
+                _log.warning("camera %s has no chunk data: frame counter from the block id, "
+                             "timestamp from the leader", self._bound_serial)
+            return
+        self._set(f, "ChunkModeActive", True)
+        for name in ("Timestamp", "FrameCounter"):
+            if name in f.entries("ChunkSelector"):
+                f.set("ChunkSelector", name)
+                self.applied[f"ChunkEnable[{name}]"] = f.set("ChunkEnable", True)
+                _log.info("camera %s: ChunkEnable[%s] = %r", self._bound_serial, name,
+                          self.applied[f"ChunkEnable[{name}]"])
+
+    @staticmethod
+    def _sirm(session: _Session) -> int:
+        assert session.boot is not None
+        return session.boot.sirm_address
+
+    def _start(self, session: _Session) -> None:
+        f = session.features
+        assert f is not None
+        payload = int(f.get("PayloadSize"))
+        self.applied["PayloadSize"] = payload
+        layout = stream.configure_sirm(session.gencp, self._sirm(session), payload,
+                                       self.max_transfer_bytes)
+        session.layout = layout
+        stream.reset_endpoint(session.dev, session.eps.stream_in)
+        stream.set_stream_enable(session.gencp, self._sirm(session), True)
+        width, height = int(self.applied["Width"]), int(self.applied["Height"])
+        session.reader = stream.StreamReader(
+            session.dev, session.eps.stream_in, layout, width, height, self.count,
+            buffers=self.buffers, chunk_ids=(self._ts_id, self._fc_id))
+        for _ in range(3):  # a first clock fit before the first frame
+            self._latch(session)
+        f.execute("AcquisitionStart")
+        session.streaming = True
+        _log.info("camera %s streaming: payload %d bytes, transfers %s", self._bound_serial,
+                  payload, layout.pieces)
+
+    def _stop(self, session: _Session) -> None:
+        if not session.streaming or session.features is None:
+            return
+        session.streaming = False
+        try:
+            session.features.execute("AcquisitionStop")
+            stream.set_stream_enable(session.gencp, self._sirm(session), False)
+        except (CameraError, usb.core.USBError, usb.core.NoBackendError) as err:
+            _log.warning("camera %s: stopping failed (%s); releasing anyway",
+                         self._bound_serial, err)
+
+    def _release(self, session: _Session) -> None:
+        """Release what was claimed; never raises (the device may be gone)."""
+        for intf in session.claimed:
+            try:
+                usb.util.release_interface(session.dev, intf)
+            except (usb.core.USBError, usb.core.NoBackendError):
+                pass
+        session.claimed = ()
+        try:
+            usb.util.dispose_resources(session.dev)
+        except (usb.core.USBError, usb.core.NoBackendError):
+            pass
+
+    def _lost(self, err: BaseException) -> None:
+        session, self._session = self._session, None
+        if session is not None:
+            self._release(session)
+        self._disconnected = True
+        self.state = CameraState.DISCONNECTED
+        self.count("disconnects")
+        _log.warning("camera %s disconnected (%s): will poll for it", self._bound_serial, err)
+        raise CameraDisconnected(f"camera {self._bound_serial} disconnected: {err}") from err
+
+    def _reconnect(self, deadline: float) -> None:
+        """Poll for the same serial until `deadline`; re-bootstrap and reconfigure."""
+        while True:
+            try:
+                self._connect()
+            except CameraNotFound:
+                pass
+            except CameraDisconnected:
+                pass  # vanished again while opening: keep polling
+            left = deadline - time.monotonic()
+            if self._session is not None:
+                self.timemap_reset_note()
+                self.note_reconnect()
+                _log.warning("camera %s reconnected, configuration re-applied",
+                             self._bound_serial)
+                return
+            if left <= 0:
+                self.state = CameraState.DISCONNECTED
+                raise CameraDisconnected(
+                    f"camera {self._bound_serial} still disconnected (polling for it)")
+            time.sleep(min(self.reconnect_poll_s, left))
+
+    def timemap_reset_note(self) -> None:
+        """After a reconnect the device clock restarted: the new fit comes from `_start`."""
+        self._seq_offset = 0
+        self._next_latch = time.monotonic() + self.latch_interval_s
+
+    # -- diagnostics ------------------------------------------------------------------
+    @property
+    def frame_status_ok(self) -> FrameStatus:
+        return FrameStatus.OK
+
+    def gencp_counters(self) -> dict[str, int]:
+        s = self._session
+        if s is None:
+            return {}
+        c = s.gencp.counters
+        return {"transactions": c.transactions, "retries": c.retries,
+                "pending_acks": c.pending_acks, "stale_acks": c.stale_acks}
+
+    @property
+    def session_gencp(self) -> GenCP | None:
+        return None if self._session is None else self._session.gencp

@@ -1,0 +1,95 @@
+"""Device timestamp ticks -> host monotonic ns, by an offset-and-drift fit.
+
+Each latch pairs a device clock reading with the host time half-way through the register
+transaction that latched it. A round trip much slower than usual (a busy host, a
+PENDING_ACK) makes the host time uncertain, so such samples are dropped; the fit itself
+rejects residual outliers (median absolute deviation) and refits. Until two samples
+exist, the nominal tick period is used with the one offset.
+"""
+
+from __future__ import annotations
+
+import collections
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True, slots=True)
+class ClockFit:
+    """host_ns = host_ref_ns + (ticks - ticks_ref) * ns_per_tick."""
+
+    ticks_ref: int
+    host_ref_ns: int
+    ns_per_tick: float
+    samples: int
+    residual_ns: float  # RMS of the kept samples
+
+    def drift_ppm(self, nominal_ns_per_tick: float) -> float:
+        """How much faster the host runs than the device, in ppm of nominal."""
+        return (self.ns_per_tick / nominal_ns_per_tick - 1.0) * 1e6
+
+
+class TimeMap:
+    """A sliding-window robust fit of host time against device ticks."""
+
+    def __init__(self, nominal_ns_per_tick: float = 1.0, window: int = 64,
+                 max_rtt_factor: float = 3.0) -> None:
+        self.nominal_ns_per_tick = nominal_ns_per_tick
+        self._samples: collections.deque[tuple[int, int]] = collections.deque(maxlen=window)
+        self._rtts: collections.deque[int] = collections.deque(maxlen=window)
+        self._max_rtt_factor = max_rtt_factor
+        self.fit: ClockFit | None = None
+        self.rejected = 0
+
+    def reset(self) -> None:
+        """Forget everything (the device rebooted: its clock restarted)."""
+        self._samples.clear()
+        self._rtts.clear()
+        self.fit = None
+
+    def add(self, ticks: int, host_before_ns: int, host_after_ns: int) -> bool:
+        """One latch; False if it was rejected for a slow round trip."""
+        rtt = host_after_ns - host_before_ns
+        if rtt < 0:
+            self.rejected += 1
+            return False
+        if len(self._rtts) >= 4:
+            typical = float(np.median(self._rtts))
+            if rtt > self._max_rtt_factor * typical + 200_000:
+                self.rejected += 1
+                self._rtts.append(rtt)  # so a lasting slowdown becomes the new normal
+                return False
+        self._rtts.append(rtt)
+        self._samples.append((ticks, host_before_ns + rtt // 2))
+        self._refit()
+        return True
+
+    def _refit(self) -> None:
+        ticks = np.array([s[0] for s in self._samples], dtype=np.int64)
+        host = np.array([s[1] for s in self._samples], dtype=np.int64)
+        t_ref, h_ref = int(ticks[-1]), int(host[-1])
+        x = (ticks - t_ref).astype(np.float64)
+        y = (host - h_ref).astype(np.float64)
+        keep = np.ones(len(x), bool)
+        slope = self.nominal_ns_per_tick
+        icpt = float(np.median(y - slope * x))
+        for _ in range(3):
+            if keep.sum() >= 3 and np.ptp(x[keep]) > 0:
+                slope, icpt = (float(v) for v in np.polyfit(x[keep], y[keep], 1))
+            else:
+                icpt = float(np.median(y[keep] - slope * x[keep]))
+            resid = y - (slope * x + icpt)
+            mad = float(np.median(np.abs(resid[keep] - np.median(resid[keep]))))
+            new_keep = np.abs(resid) <= max(5.0 * 1.4826 * mad, 20_000.0)
+            if np.array_equal(new_keep, keep) or new_keep.sum() < 2:
+                break
+            keep = new_keep
+        rms = float(np.sqrt(np.mean(resid[keep] ** 2))) if keep.any() else 0.0
+        self.fit = ClockFit(t_ref, h_ref + round(icpt), slope, int(keep.sum()), rms)
+
+    def to_host_ns(self, ticks: int) -> int | None:
+        fit = self.fit
+        if fit is None:
+            return None
+        return fit.host_ref_ns + round((ticks - fit.ticks_ref) * fit.ns_per_tick)

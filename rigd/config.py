@@ -127,7 +127,8 @@ class RecordingConfig:
     rotate_s: float = field(default=600.0, metadata=_range(1.0, 1e6))
     #: write every n-th camera image (1: all; samples are always written)
     image_every_n: int = field(default=1, metadata=_range(1, 10_000))
-    compression: str = field(default="none", metadata=_choices("none", "lz4", "zstd"))
+    #: chunk compression; zstd is refused: ~2.3 ms per 640x480 image is too slow at 100 Hz
+    compression: str = field(default="none", metadata=_choices("none", "lz4"))
 
 
 @dataclass(frozen=True, slots=True)

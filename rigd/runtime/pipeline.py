@@ -17,6 +17,9 @@
                             publishers (recorder, live view) get the sample, the image and
                             the stage times
 
+The acquisition thread also hands every frame to `on_frame` (the recorder's non-blocking
+`log_image`) before queueing it, so the recording has the frames the queue dropped.
+
 Every stage's time and the frame-to-CAN latency (host receive time -> CAN send returned)
 go into `HealthMonitor`.
 """
@@ -37,16 +40,12 @@ import numpy as np
 import numpy.typing as npt
 
 from drivers.camera.base import Camera, Frame, FrameStatus
-from drivers.camera.errors import CameraDisconnected, CameraError, CameraTimeout
+from drivers.camera.errors import CameraDisconnected, CameraError, CameraTimeout, EndOfStream
 from rigd.measure.types import Reason, SlipSample
 from rigd.runtime.frame_queue import FrameQueue, QueueClosed
 from rigd.runtime.health import HealthMonitor, StageTimes
 
 log = logging.getLogger(__name__)
-
-
-class EndOfStream(CameraError):
-    """A finite source (a replayed recording) has no more frames: the pipeline drains."""
 
 
 class Estimator(Protocol):
@@ -197,6 +196,7 @@ class Pipeline:
         health: HealthMonitor | None = None,
         options: PipelineOptions | None = None,
         on_first_frame: Callable[[], None] | None = None,
+        on_frame: Callable[[Frame], object] | None = None,
     ) -> None:
         self.options = options or PipelineOptions()
         self.camera = camera
@@ -205,6 +205,9 @@ class Pipeline:
         self.publishers = list(publishers)
         self.health = health or HealthMonitor()
         self._on_first_frame = on_first_frame
+        # every frame received, before the queue can drop it (the recorder: a recording
+        # keeps the frames the measurement had to skip, so a replay can process them)
+        self._on_frame = on_frame
         opts = self.options
         self.queue: FrameQueue[Item] = FrameQueue(
             opts.queue_depth, block_when_full=opts.lossless
@@ -298,6 +301,11 @@ class Pipeline:
                 gap = 0 if last_seq is None else max(0, frame.seq - last_seq - 1)
                 last_seq = frame.seq
                 self.health.frame_arrived(frame.t_host_ns, gap)
+                if self._on_frame is not None:
+                    try:
+                        self._on_frame(frame)
+                    except Exception as err:
+                        self._publish_errors(err)
                 self._put(Item(EventKind.FRAME, frame, frame.t_host_ns, frame.seq))
                 if first:
                     first = False

@@ -1,0 +1,65 @@
+"""`rigd replay REC.mcap`: a recording through the same pipeline and publishers again."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+NAME = "replay"
+HELP = "feed a recording's frames and sensor messages through the pipeline; new recording"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recording", metavar="REC.mcap", help="a rigd recording")
+    parser.add_argument("--fast", action="store_true",
+                        help="as fast as possible, never dropping a frame (deterministic)")
+    parser.add_argument("-o", "--output", metavar="DIR", default=None,
+                        help="directory of the new recording (default: ./replays)")
+    parser.add_argument("--config", metavar="FILE", default=None,
+                        help="configuration for CAN, pipeline and recording (default: the "
+                             "embedded simulated rig, with the recording's [measure])")
+    parser.add_argument("--can-log", metavar="FILE", default=None,
+                        help="log every CAN frame sent and received (.asc, .blf, ...)")
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from rigd.config import MeasureSection, load_config, log_resolved
+    from rigd.errors import RigdError
+    from rigd.runtime.daemon import Daemon, format_summary
+    from rigd.runtime.replay import ReplayCamera
+
+    path = Path(args.recording)
+    holder: list[Daemon] = []
+
+    def forward(topic: str, log_ns: int, pub_ns: int, obj: object) -> None:
+        import time
+
+        rec = holder[0].recorder if holder else None
+        if rec is not None:
+            rec.log(topic, obj, time.monotonic_ns(), pub_ns)
+
+    try:
+        cfg = load_config(args.config)
+        camera = ReplayCamera(path, fast=args.fast, on_message=forward)
+        recorded = camera.recorded_config()
+        if args.config is None and recorded and isinstance(recorded.get("measure"), dict):
+            # the measurement as it was configured when the file was recorded
+            cfg = dataclasses.replace(cfg, measure=MeasureSection(dict(recorded["measure"])))
+        cfg = dataclasses.replace(
+            cfg, recording=dataclasses.replace(cfg.recording, enabled=True, image_every_n=1))
+        log_resolved(cfg)
+        daemon = Daemon(cfg, camera=camera, can_log=args.can_log,
+                        record_dir=args.output or "replays", record_prefix="replay",
+                        lossless=args.fast, readout=sys.stdout)
+        holder.append(daemon)
+        summary = daemon.run()
+    except RigdError as err:
+        print(f"rigd replay: {err}", file=sys.stderr)
+        return 2
+    print(format_summary(summary))
+    print(f"replayed {camera.frames_read} frames and {camera.messages_forwarded} sensor "
+          f"messages from {path}")
+    return 0

@@ -1,0 +1,86 @@
+"""`rigd run`: the daemon (with no --config, the simulated rig)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+from types import FrameType
+
+NAME = "run"
+HELP = "run the daemon: camera -> slip on CAN and MCAP (default: the simulated rig)"
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", metavar="FILE",
+                        help="TOML configuration (default: the embedded simulated rig)")
+    parser.add_argument("--duration", metavar="S", type=float, default=None,
+                        help="stop cleanly after S seconds (default: until SIGINT/SIGTERM)")
+    parser.add_argument("--can-log", metavar="FILE", default=None,
+                        help="log every CAN frame sent and received (.asc, .blf, ...)")
+    parser.add_argument("--record-dir", metavar="DIR", default=None,
+                        help="override recording.directory")
+    parser.add_argument("--no-record", action="store_true", help="do not record MCAP")
+    parser.add_argument("--view", choices=("off", "serve", "save"), default=None,
+                        help="live view (rerun): override view.mode")
+    parser.add_argument("--view-file", metavar="FILE", default=None,
+                        help="with --view save: the .rrd file")
+
+
+def install_stop_handlers(stop: object) -> dict[int, object]:
+    """SIGINT/SIGTERM call `stop()` (which only sets an Event); returns the old handlers."""
+
+    def handler(signum: int, _frame: FrameType | None) -> None:
+        log.warning("%s: stopping", signal.Signals(signum).name)
+        stop()  # type: ignore[operator]
+
+    old: dict[int, object] = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        old[sig] = signal.signal(sig, handler)
+    return old
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from rigd.config import load_config, log_resolved
+    from rigd.errors import RigdError
+    from rigd.runtime.daemon import Daemon, format_summary
+
+    try:
+        cfg = load_config(args.config)
+        if args.no_record:
+            cfg = dataclasses.replace(
+                cfg, recording=dataclasses.replace(cfg.recording, enabled=False))
+        if args.view is not None or args.view_file is not None:
+            view = dataclasses.replace(
+                cfg.view,
+                mode=args.view if args.view is not None else cfg.view.mode,
+                file=args.view_file if args.view_file is not None else cfg.view.file,
+            )
+            if view.mode == "save" and not view.file:
+                print("rigd run: --view save needs --view-file FILE", file=sys.stderr)
+                return 2
+            cfg = dataclasses.replace(cfg, view=view)
+    except RigdError as err:
+        print(f"rigd run: {err}", file=sys.stderr)
+        return 2
+    # the one-line-per-second status goes to the log when stdout is not a terminal
+    logging.getLogger("rigd.status").setLevel(logging.INFO)
+    log_resolved(cfg)
+    daemon = Daemon(cfg, can_log=args.can_log, record_dir=args.record_dir,
+                    readout=sys.stdout)
+    old = install_stop_handlers(daemon.request_stop)
+    try:
+        summary = daemon.run(args.duration)
+    except RigdError as err:
+        print(f"rigd run: {err}", file=sys.stderr)
+        return 2
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)  # type: ignore[arg-type]
+    print(format_summary(summary))
+    return 0

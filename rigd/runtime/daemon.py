@@ -1,0 +1,445 @@
+"""The daemon: builds camera, estimator, CAN, recorder and health from a `Config` and runs.
+
+    Daemon(config).run(duration_s=None) -> RunSummary
+
+`run` returns when `duration_s` has passed, `request_stop()` was called (the `rigd run`
+command's SIGINT/SIGTERM handlers do that), or a finite camera (replay) ran out. Stopping
+is orderly: the acquisition thread ends, the queued frames are processed and published,
+then the recorder finishes its file, then CAN closes.
+
+Besides the pipeline's threads the daemon runs one health loop: RigdStatus at
+`can.status_hz`, sd_notify (READY once the camera streams, WATCHDOG only while frames
+arrive and CAN sends succeed, STATUS with fps and drops), the once-a-second diagnostics in
+the recording, and the live readout (one refreshed line on a tty, else a log line per
+second on the `rigd.status` logger).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import can
+
+from drivers.camera import open_camera
+from drivers.camera.base import Camera
+from drivers.camera.errors import CameraError
+from rigd.config import Config, to_dict
+from rigd.errors import ConfigError, RigdError
+from rigd.runtime.health import (
+    HealthMonitor,
+    HealthSnapshot,
+    Percentiles,
+    SdNotifier,
+    status_text,
+)
+from rigd.runtime.pipeline import Estimator, Pipeline, PipelineOptions, Publisher
+
+log = logging.getLogger(__name__)
+status_log = logging.getLogger("rigd.status")
+
+
+def rss_bytes() -> int:
+    """Resident memory of this process (Linux /proc), 0 where unknown."""
+    try:
+        with open("/proc/self/statm", encoding="ascii") as f:
+            pages = int(f.read().split()[1])
+    except (OSError, ValueError, IndexError):
+        return 0
+    return pages * os.sysconf("SC_PAGE_SIZE")
+
+
+@dataclass(frozen=True, slots=True)
+class RunSummary:
+    duration_s: float
+    frames: int
+    samples: int
+    valid: int
+    queue_drops: int
+    seq_gaps: int
+    stalls: int
+    disconnects: int
+    bad_frames: int
+    can_sent: int
+    can_failed: int
+    status_sent: int
+    latency_ms: Percentiles
+    stage_ms: dict[str, Percentiles]
+    recordings: tuple[Path, ...]
+    recorder: dict[str, Any] = field(default_factory=dict)
+    rss_start_bytes: int = 0
+    rss_end_bytes: int = 0
+
+    @property
+    def fps(self) -> float:
+        return self.frames / self.duration_s if self.duration_s > 0 else 0.0
+
+    @property
+    def drops(self) -> int:
+        return self.queue_drops + self.seq_gaps
+
+
+def build_estimator(cfg: Config) -> Estimator:
+    """The measurement's stateful estimator, configured from `[measure]` and `[calibration]`."""
+    from rigd.measure.config import MeasureConfig
+    from rigd.measure.estimator import SlipEstimator
+
+    measure = MeasureConfig.from_mapping(dict(cfg.measure.overrides), cfg.source, "measure")
+    calibration = None
+    if cfg.calibration.file:
+        calibration = _load_calibration(cfg)
+    est: Estimator = SlipEstimator(measure, calibration)
+    return est
+
+
+def _load_calibration(cfg: Config) -> Any:
+    try:
+        from rigd.measure import calibration as calib_mod  # type: ignore[attr-defined]
+    except ImportError as err:
+        raise ConfigError(cfg.source, "calibration.file",
+                          f"calibration files cannot be loaded yet ({err})") from err
+    loader = getattr(calib_mod, "load_calibration", None)
+    if loader is None:
+        raise ConfigError(cfg.source, "calibration.file",
+                          "rigd.measure.calibration has no load_calibration()")
+    try:
+        return loader(cfg.calibration.file)
+    except (OSError, ValueError) as err:
+        raise ConfigError(cfg.source, "calibration.file", str(err)) from err
+
+
+def build_camera(cfg: Config) -> Camera:
+    try:
+        return open_camera(cfg.camera.backend, **cfg.camera.options)
+    except TypeError as err:
+        # a misspelt or unsupported backend option
+        raise ConfigError(cfg.source, "camera.options", str(err)) from err
+
+
+class Daemon:
+    """Everything `rigd run` runs. Build with a `Config`; components can be injected."""
+
+    def __init__(
+        self,
+        config: Config,
+        *,
+        camera: Camera | None = None,
+        estimator: Estimator | None = None,
+        can_log: str | None = None,
+        record_dir: str | None = None,
+        record_prefix: str = "rigd",
+        lossless: bool = False,
+        readout: IO[str] | None = None,
+        notifier: SdNotifier | None = None,
+        extra_publishers: list[Publisher] | None = None,
+    ) -> None:
+        self.config = config
+        self._camera = camera
+        self._estimator = estimator
+        self._can_log_path = can_log if can_log is not None else (config.can.log_file or None)
+        self._record_dir = record_dir
+        self._record_prefix = record_prefix
+        self._lossless = lossless
+        self._readout = readout
+        self.notifier = notifier if notifier is not None else SdNotifier()
+        self._extra = list(extra_publishers or [])
+        self.health = HealthMonitor(config.health.window)
+        self._stop = threading.Event()
+        self._ready_sent = False
+        self.recorder: Any = None
+        self.pipeline: Pipeline | None = None
+        self._closers: list[tuple[str, Callable[[], Any]]] = []
+        self._threads: list[threading.Thread] = []
+        self._sender: Any = None
+        self._status: Any = None
+        self._recpub: Any = None
+        self._bus: can.BusABC | None = None
+
+    # -- control ----------------------------------------------------------------------
+    def request_stop(self) -> None:
+        """Safe from a signal handler: sets an Event, nothing else."""
+        self._stop.set()
+
+    # -- building ---------------------------------------------------------------------
+    def _build(self) -> Pipeline:
+        cfg = self.config
+        from rigd.canbus.bus import CanLog, CanSender, open_bus
+        from rigd.canbus.dbc import load_dbc
+        from rigd.runtime.publishers import (
+            CanSlipPublisher,
+            RecorderPublisher,
+            StatusPublisher,
+        )
+
+        estimator = self._estimator or build_estimator(cfg)
+        camera = self._camera or build_camera(cfg)
+        db = load_dbc(cfg.can.dbc or None)
+
+        publishers: list[Publisher] = []
+        if cfg.recording.enabled:
+            from rigd.record.writer import Recorder, RecorderError
+
+            directory = self._record_dir or cfg.recording.directory
+            try:
+                self.recorder = Recorder(
+                    directory,
+                    prefix=self._record_prefix,
+                    rotate_bytes=int(cfg.recording.rotate_mb * 1024 * 1024),
+                    rotate_s=cfg.recording.rotate_s,
+                    image_every_n=cfg.recording.image_every_n,
+                    compression=cfg.recording.compression,
+                    config=to_dict(cfg),
+                ).start()
+            except RecorderError as err:
+                raise ConfigError(cfg.source, "recording.directory", str(err)) from err
+            self._closers.append(("recorder", self.recorder.close))
+            self._recpub = RecorderPublisher(self.recorder)
+            publishers.append(self._recpub)
+        publishers.extend(self._extra)
+
+        def opener() -> can.BusABC:
+            return open_bus(cfg.can.interface, cfg.can.channel, cfg.can.bitrate)
+
+        self._bus = opener()
+        can_log = CanLog(self._can_log_path) if self._can_log_path else None
+        self._sender = CanSender(self._bus, can_log, opener=opener)
+        # closers run in reverse: the sender (bus) closes before the log flushes
+        if can_log is not None:
+            self._closers.append(("can log", can_log.close))
+        self._closers.append(("can", self._sender.close))
+        on_frame = self._recpub.can_frame if self._recpub is not None else None
+        slip = CanSlipPublisher(self._sender, db, cfg.can.slip_id, on_frame)
+        self._status = StatusPublisher(self._sender, db, self.health, cfg.can.status_id, on_frame)
+        self._can_log = can_log
+
+        opts = PipelineOptions(
+            queue_depth=cfg.pipeline.queue_depth,
+            workers=cfg.pipeline.workers,
+            stall_timeout_s=cfg.camera.stall_timeout_s,
+            reconnect_interval_s=cfg.camera.reconnect_interval_s,
+            lossless=self._lossless,
+        )
+        self.pipeline = Pipeline(
+            camera, estimator, can=slip, publishers=publishers, health=self.health,
+            options=opts, on_first_frame=self._on_first_frame,
+            on_frame=self.recorder.log_image if self.recorder is not None else None,
+        )
+        self._camera = camera
+        return self.pipeline
+
+    def _on_first_frame(self) -> None:
+        if not self._ready_sent:
+            self._ready_sent = True
+            self.notifier.ready(status="camera streaming")
+            log.info("camera streaming: READY")
+
+    # -- running ----------------------------------------------------------------------
+    def run(self, duration_s: float | None = None) -> RunSummary:
+        """Run until `duration_s` passes, a stop is requested, or the source ends."""
+        rss_start = rss_bytes()
+        t0 = time.monotonic()
+        elapsed = 0.0
+        try:
+            pipeline = self._build()
+            camera = self._camera
+            assert camera is not None
+            try:
+                camera.open()
+            except CameraError as err:
+                raise RigdError(f"camera {self.config.camera.backend}: cannot open: {err}") from err
+            self._closers.append(("camera", camera.close))
+            self._start_can_rx()
+            t0 = time.monotonic()
+            pipeline.start()
+            health_thread = threading.Thread(
+                target=self._health_loop, name="rigd-health", daemon=True
+            )
+            health_thread.start()
+            self._threads.append(health_thread)
+            deadline = None if duration_s is None else t0 + duration_s
+            while not self._stop.is_set() and not pipeline.done.is_set():
+                wait = 0.2 if deadline is None else min(0.2, deadline - time.monotonic())
+                if wait <= 0:
+                    break
+                self._stop.wait(wait)
+            elapsed = time.monotonic() - t0
+            self.notifier.stopping()
+            pipeline.stop()
+            if not pipeline.join(timeout_s=30.0):
+                log.error("pipeline threads did not stop within 30 s")
+        finally:
+            self._stop.set()
+            for t in self._threads:
+                t.join(timeout=5.0)
+            self._close_all()
+            self.notifier.close()
+        return self._summary(elapsed, rss_start)
+
+    def _close_all(self) -> None:
+        for name, close in reversed(self._closers):
+            try:
+                close()
+            except Exception:
+                log.exception("closing %s failed", name)
+        self._closers.clear()
+        self._end_readout()
+
+    def _summary(self, elapsed_s: float, rss_start: int) -> RunSummary:
+        s = self.health.snapshot()
+        rec = self.recorder
+        counters = self._sender.counters() if self._sender is not None else {}
+        paths: tuple[Path, ...] = tuple(rec.paths) if rec is not None else ()
+        recstats: dict[str, Any] = {}
+        if rec is not None:
+            st = rec.stats()
+            recstats = {"written": st.written, "dropped": st.dropped, "files": st.files,
+                        "bytes": st.bytes_written, "errors": st.errors, "alarm": st.alarm}
+        return RunSummary(
+            duration_s=elapsed_s,
+            frames=s.frames,
+            samples=s.samples,
+            valid=s.valid,
+            queue_drops=s.queue_drops,
+            seq_gaps=s.seq_gaps,
+            stalls=s.stalls,
+            disconnects=s.disconnects,
+            bad_frames=s.bad_frames,
+            can_sent=counters.get("sent", 0),
+            can_failed=counters.get("failed", 0),
+            status_sent=self._status.sent if self._status is not None else 0,
+            latency_ms=s.latency_ms,
+            stage_ms=s.stage_ms,
+            recordings=paths,
+            recorder=recstats,
+            rss_start_bytes=rss_start,
+            rss_end_bytes=rss_bytes(),
+        )
+
+    # -- CAN receive ------------------------------------------------------------------
+    def _start_can_rx(self) -> None:
+        """Receive thread: every frame on the bus goes to the CAN log and the recording."""
+        if self._bus is None:
+            return
+        t = threading.Thread(target=self._can_rx_loop, name="rigd-can-rx", daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def _can_rx_loop(self) -> None:
+        while not self._stop.is_set():
+            sender = self._sender
+            if sender is None:
+                return
+            try:
+                msg = sender.bus.recv(timeout=0.1)
+            except (can.CanError, OSError) as err:
+                # bus-off or the interface went down: the sender reopens; keep listening
+                log.debug("CAN receive failed: %s", err)
+                self._stop.wait(0.1)
+                continue
+            except Exception:  # the bus was shut down under us during stop
+                if self._stop.is_set():
+                    return
+                raise
+            if msg is None:
+                continue
+            if self._can_log is not None:
+                self._can_log.write(msg, rx=True)
+            if self._recpub is not None:
+                self._recpub.can_frame(msg, "rx")
+
+    # -- health loop: status on CAN, sd_notify, readout, diagnostics --------------------
+    def _health_loop(self) -> None:
+        cfg = self.config
+        period_s = 1.0 / cfg.can.status_hz
+        wd_interval = SdNotifier.watchdog_interval_s() if cfg.health.watchdog else None
+        next_tick = time.monotonic()
+        next_second = next_tick + 1.0
+        next_wd = next_tick
+        while not self._stop.is_set():
+            next_tick += period_s
+            now = time.monotonic()
+            if next_tick < now:  # fell behind (suspended?): don't burst to catch up
+                next_tick = now + period_s
+            if self._stop.wait(max(0.0, next_tick - now)):
+                break
+            snap = self.health.snapshot()
+            try:
+                if self._status is not None:
+                    self._status.tick(snap)
+            except Exception:
+                log.exception("status publisher failed")
+            now = time.monotonic()
+            if wd_interval is not None and now >= next_wd:
+                if self._watchdog_ok(snap):
+                    self.notifier.watchdog()
+                next_wd = now + wd_interval
+            if now >= next_second:
+                next_second = now + 1.0
+                self._every_second(snap)
+
+    def _watchdog_ok(self, s: HealthSnapshot) -> bool:
+        limit = self.config.health.max_silence_s
+        return s.since_frame_s <= limit and s.since_can_ok_s <= limit
+
+    def _every_second(self, snap: HealthSnapshot) -> None:
+        line = status_text(snap)
+        self.notifier.status(f"fps {snap.fps:.1f} drops {snap.drops} "
+                             f"p99 {_fmt(snap.latency_ms.p99)} ms {snap.camera_state.name}")
+        if self._recpub is not None:
+            try:
+                self._recpub.health(snap)
+            except Exception:
+                log.exception("diagnostics to the recording failed")
+        out = self._readout
+        if out is not None and out.isatty():
+            out.write("\r\x1b[2K" + line)
+            out.flush()
+        else:
+            status_log.info("%s", line)
+
+    def _end_readout(self) -> None:
+        out = self._readout
+        if out is not None and out.isatty():
+            out.write("\n")
+            out.flush()
+
+
+def _fmt(x: float) -> str:
+    return "nan" if not math.isfinite(x) else f"{x:.1f}"
+
+
+def default_readout() -> IO[str]:
+    return sys.stdout
+
+
+def format_summary(s: RunSummary) -> str:
+    """The end-of-run figures, as `rigd run` and `rigd bench` print them."""
+    lat = s.latency_ms
+    lines = [
+        f"ran {s.duration_s:.1f} s: {s.frames} frames ({s.fps:.1f} fps), "
+        f"{s.samples} samples ({s.valid} valid)",
+        f"drops {s.drops} (queue {s.queue_drops}, camera seq gaps {s.seq_gaps}); "
+        f"stalls {s.stalls}, disconnects {s.disconnects}, bad frames {s.bad_frames}",
+        f"frame-to-CAN latency ms: p50 {_fmt(lat.p50)} p99 {_fmt(lat.p99)} max {_fmt(lat.max)}"
+        f" (last {lat.n} frames)",
+        "stage ms p50/p99: " + ", ".join(
+            f"{name.removesuffix('_ms')} {_fmt(p.p50)}/{_fmt(p.p99)}"
+            for name, p in s.stage_ms.items()
+        ),
+        f"CAN: {s.can_sent} frames sent, {s.can_failed} failed, {s.status_sent} status",
+    ]
+    if s.recordings:
+        lines.append("recording: " + ", ".join(str(p) for p in s.recordings)
+                     + f" ({s.recorder.get('written', 0)} messages, "
+                     f"{s.recorder.get('dropped', 0)} dropped)")
+    if s.recorder.get("alarm"):
+        lines.append(f"RECORDING ALARM: {s.recorder['alarm']}")
+    return "\n".join(lines)

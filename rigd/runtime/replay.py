@@ -1,0 +1,131 @@
+"""Replay: a recording's frames (and sensor messages) through the live pipeline again.
+
+`ReplayCamera` is a `Camera` backend over a recording's `/camera/image` messages, so the
+frames take exactly the live path (frame queue, pool, ordered stage, CAN, recorder).
+Paced mode sleeps to the recorded host times (and a gap longer than the stall timeout is
+a stall, as it was live); `fast` mode reads as fast as the pipeline takes frames, the
+frame queue blocks instead of dropping, and there are no timeouts, so the same file gives
+the same slip samples every time.
+
+Sensor messages (GPS, laser, WFT, reference slip) are passed to `on_message` in recorded
+order as the frames around them are read, and the daemon writes them into the new
+recording.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+from drivers.camera.base import Camera, Frame, FrameStatus
+from drivers.camera.errors import CameraTimeout, EndOfStream
+from rigd.errors import InputError
+from rigd.record.reader import Recording, open_recording
+from rigd.record.schemas import IMAGE_TOPIC, RecordedImage
+
+log = logging.getLogger(__name__)
+
+#: topics replayed besides the images (the sensor inputs of a run)
+SENSOR_TOPICS = ("/gps", "/laser", "/wft", "/slip/reference")
+
+MessageHook = Callable[[str, int, int, Any], None]
+
+
+class ReplayCamera(Camera):
+    """Frames from a recording. `fast`: no pacing; else paced by the recorded host times."""
+
+    backend = "replay"
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        fast: bool = False,
+        on_message: MessageHook | None = None,
+    ) -> None:
+        super().__init__()
+        self.path = Path(path)
+        self.fast = fast
+        self._on_message = on_message
+        self._recording: Recording | None = None
+        self._messages: Iterator[tuple[str, int, int, Any]] | None = None
+        self._pending: tuple[str, int, int, Any] | None = None
+        self._t0_rec_ns: int | None = None
+        self._t0_host_ns = 0
+        self.frames_read = 0
+        self.messages_forwarded = 0
+
+    def _open(self) -> None:
+        if self._recording is not None:
+            return  # reopened after a (replayed) disconnect: continue where we were
+        self._recording = open_recording(self.path)
+        if IMAGE_TOPIC not in self._recording.topics():
+            raise InputError(f"{self.path}: no {IMAGE_TOPIC} messages to replay")
+        self._messages = self._recording.iter([IMAGE_TOPIC, *SENSOR_TOPICS])
+
+    def _close(self) -> None:
+        pass
+
+    def recorded_config(self) -> dict[str, Any] | None:
+        """The configuration stored in the recording's `rigd` metadata, if any."""
+        rec = self._recording or open_recording(self.path)
+        meta = rec.metadata().get("rigd", {})
+        try:
+            cfg = json.loads(meta["config"])
+        except (KeyError, ValueError):
+            return None
+        return cfg if isinstance(cfg, dict) else None
+
+    def _next(self) -> tuple[str, int, int, Any] | None:
+        if self._pending is not None:
+            msg, self._pending = self._pending, None
+            return msg
+        assert self._messages is not None
+        return next(self._messages, None)
+
+    def _read_internal(self, timeout_s: float) -> Frame:
+        if self._messages is None:
+            raise EndOfStream(f"{self.path}: not open")
+        while True:
+            msg = self._next()
+            if msg is None:
+                raise EndOfStream(f"{self.path}: end of recording")
+            topic, log_ns, pub_ns, obj = msg
+            if not self.fast and not self._wait_until(log_ns, timeout_s):
+                self._pending = msg  # not due yet: a stall, as it was when recorded
+                raise CameraTimeout(f"{self.path}: recorded gap")
+            if topic != IMAGE_TOPIC:
+                if self._on_message is not None:
+                    self._on_message(topic, log_ns, pub_ns, obj)
+                    self.messages_forwarded += 1
+                continue
+            if not isinstance(obj, RecordedImage):
+                continue  # counted by the reader
+            self.frames_read += 1
+            return Frame(
+                seq=obj.seq,
+                t_device_ns=pub_ns,
+                t_host_ns=time.monotonic_ns(),
+                image=obj.image,
+                status=FrameStatus.OK,
+            )
+
+    def _wait_until(self, log_ns: int, timeout_s: float) -> bool:
+        """Sleep until the message is due (recorded offset from the first); False if it is
+        more than `timeout_s` away (then only `timeout_s` was slept)."""
+        now = time.monotonic_ns()
+        if self._t0_rec_ns is None:
+            self._t0_rec_ns = log_ns
+            self._t0_host_ns = now
+        due = self._t0_host_ns + (log_ns - self._t0_rec_ns)
+        wait_s = (due - now) * 1e-9
+        if wait_s > timeout_s:
+            time.sleep(timeout_s)
+            return False
+        if wait_s > 0:
+            time.sleep(wait_s)
+        return True

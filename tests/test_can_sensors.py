@@ -127,14 +127,12 @@ def test_decoder_never_raises_on_random_frames(db) -> None:  # type: ignore[no-u
 
     rng = random.Random(5)
     dec = CanSensorDecoder(db)
-    n = 0
-    for _ in range(3000):
+    for n in range(3000):
         fid = rng.choice([0x300, 0x301, 0x302, 0x310, 0x311, 0x123])
         data = bytes(rng.randrange(256) for _ in range(rng.choice([0, 3, 8, 8, 8])))
         r = dec.feed(can.Message(arbitration_id=fid, data=data, is_extended_id=False), n)
         if isinstance(r, WftReading):
             assert all(math.isfinite(v) for v in (r.fx_n, r.mz_nm, r.wheel_angle_rad))
-        n += 1
     assert dec.counters()["unknown_id"] > 0
 
 

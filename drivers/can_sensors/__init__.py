@@ -20,6 +20,8 @@ from drivers.can_sensors.encode import gnss_frame, laser_frame, wft_frames
 from drivers.can_sensors.reader import CanSensorReader
 from drivers.can_sensors.types import WftReading
 
-__all__ = ["CanSensorDecoder", "CanSensorError", "CanSensorReader", "GnssCanDecoder",
-           "LaserCanDecoder", "SensorReading", "WftDecoder", "WftReading", "gnss_frame", "laser_frame", "load_dbc",
-           "wft_frames"]
+__all__ = [
+    "CanSensorDecoder", "CanSensorError", "CanSensorReader", "GnssCanDecoder",
+    "LaserCanDecoder", "SensorReading", "WftDecoder", "WftReading", "gnss_frame",
+    "laser_frame", "load_dbc", "wft_frames",
+]

@@ -14,6 +14,7 @@ number, re-bootstrap, re-apply the configuration and carry on (counted as reconn
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from dataclasses import dataclass
@@ -237,8 +238,19 @@ class U3VCamera(Camera):
             _log.warning("%s", alarm)
             self.count("link_alarm")
         xml, cached = load_xml(session.gencp, boot.manifest_address, boot.model, self.cache_dir)
+        try:
+            session.features = Features.load(xml, session.gencp)
+        except CameraProtocolError:
+            if not cached:
+                raise
+            # a damaged cache file: read the device's own copy (and rewrite the cache)
+            _log.warning("camera %s: cached GenICam file does not load; reading the device's",
+                         boot.serial)
+            self.count("xml_cache_bad")
+            xml, cached = load_xml(session.gencp, boot.manifest_address, boot.model,
+                                   self.cache_dir, use_cache=False)
+            session.features = Features.load(xml, session.gencp)
         self.xml_from_cache = cached
-        session.features = Features.load(xml, session.gencp)
         _log.info("camera %s %s serial %s, firmware %s, GenICam file %s", boot.manufacturer,
                   boot.model, boot.serial, boot.device_version,
                   "from cache" if cached else "read from the device")
@@ -354,15 +366,11 @@ class U3VCamera(Camera):
     def _release(self, session: _Session) -> None:
         """Release what was claimed; never raises (the device may be gone)."""
         for intf in session.claimed:
-            try:
+            with contextlib.suppress(usb.core.USBError, usb.core.NoBackendError):
                 usb.util.release_interface(session.dev, intf)
-            except (usb.core.USBError, usb.core.NoBackendError):
-                pass
         session.claimed = ()
-        try:
+        with contextlib.suppress(usb.core.USBError, usb.core.NoBackendError):
             usb.util.dispose_resources(session.dev)
-        except (usb.core.USBError, usb.core.NoBackendError):
-            pass
 
     def _lost(self, err: BaseException) -> None:
         session, self._session = self._session, None

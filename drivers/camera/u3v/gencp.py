@@ -26,7 +26,7 @@ PREFIX = 0x43563355  # "U3VC"
 HEADER = struct.Struct("<IHHHH")
 FLAG_ACK_REQUESTED = 0x4000
 #: before SBRM is read, stay within what every device accepts
-DEFAULT_MAX_TRANSFER = 128
+DEFAULT_MAX_TRANSFER = 64
 
 
 class Cmd(enum.IntEnum):

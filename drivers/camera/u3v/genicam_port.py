@@ -73,11 +73,12 @@ def cache_path(cache_dir: Path, model: str, entry: ManifestEntry) -> Path:
 
 
 def load_xml(port: GenCP, manifest_address: int, model: str,
-             cache_dir: Path | None = DEFAULT_CACHE_DIR) -> tuple[str, bool]:
+             cache_dir: Path | None = DEFAULT_CACHE_DIR, *,
+             use_cache: bool = True) -> tuple[str, bool]:
     """The description file text and whether it came from the cache."""
     entry = read_manifest(port, manifest_address)
     path = cache_path(cache_dir, model, entry) if cache_dir is not None else None
-    if path is not None and path.is_file():
+    if use_cache and path is not None and path.is_file():
         try:
             return path.read_text("utf-8"), True
         except OSError:
@@ -94,7 +95,7 @@ def load_xml(port: GenCP, manifest_address: int, model: str,
     return xml, False
 
 
-class GenCPPort(genapi.AbstractPort):  # type: ignore[misc]
+class GenCPPort(genapi.AbstractPort):
     """The GenApi port "Device" over GenCP. Errors are kept for the caller to re-raise."""
 
     def __init__(self, gencp: GenCP) -> None:
@@ -144,7 +145,7 @@ class Features:
     def has(self, name: str) -> bool:
         return bool(self.nodemap.has_node(name))
 
-    def _wrap(self, name: str, action: str, err: Exception) -> Exception:
+    def _wrap(self, name: str, action: str, err: Exception) -> BaseException:
         cause = self.port.last_error
         self.port.last_error = None
         if cause is not None:

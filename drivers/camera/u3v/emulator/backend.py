@@ -64,7 +64,7 @@ def _usb_error(text: str, err: int) -> usb.core.USBError:
     return usb.core.USBError(text, None, err)
 
 
-class EmulatorBackend(usb.backend.IBackend):  # type: ignore[misc]
+class EmulatorBackend(usb.backend.IBackend):
     """The USB bus the emulated cameras are plugged into."""
 
     def __init__(self, *cameras: EmulatedCamera) -> None:

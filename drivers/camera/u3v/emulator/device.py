@@ -59,9 +59,10 @@ def moving_pattern(seed: int = 7) -> ImageSource:
         key = (height, width)
         tex = cache.get(key)
         if tex is None:
-            coarse = rng.integers(0, 256, (height // 4 + 2, (width + 4096) // 4 + 2))
-            tex = np.repeat(np.repeat(coarse, 4, 0), 4, 1)[:height, : width + 4096]
-            tex = np.ascontiguousarray(tex.astype(np.uint8))
+            coarse = rng.integers(0, 256, (height // 4 + 2, (width + 4096) // 4 + 2),
+                                  dtype=np.uint8)
+            tex = np.ascontiguousarray(
+                np.repeat(np.repeat(coarse, 4, 0), 4, 1)[:height, : width + 4096])
             cache[key] = tex
         off = 4096 - (3 * index) % 4096
         return np.ascontiguousarray(tex[:, off : off + width])
@@ -71,7 +72,8 @@ def moving_pattern(seed: int = 7) -> ImageSource:
 
 def scene_source() -> ImageSource:
     """Frames from `drivers.sim.scene.Scene` (constant scenario), cropped/padded to size."""
-    from drivers.sim.scene import Scene, get_scenario  # type: ignore[import-not-found]
+    from drivers.sim.scenarios import get_scenario
+    from drivers.sim.scene import Scene
 
     scene = Scene(get_scenario("constant"))
 
@@ -110,9 +112,9 @@ class DeviceStats:
     commands: int = 0
     xml_reads: int = 0  # READMEM commands touching the description file
     produce_cpu_ns: int = 0  # thread CPU time spent building frames
-    sent: collections.deque[tuple[int, int, int]] = field(
+    sent: collections.deque[tuple[int, int, int, int]] = field(
         default_factory=lambda: collections.deque(maxlen=4096)
-    )  # (block id, frame counter, timestamp ticks)
+    )  # (block id, frame counter, timestamp ticks, host monotonic ns of the trigger)
 
 
 class DeviceGone(Exception):
@@ -490,7 +492,7 @@ class EmulatedCamera:
             self._stream.append(trailer)
             self._stream_frames += 1
             self.stats.frames_sent += 1
-            self.stats.sent.append((block_id, counter, ticks))
+            self.stats.sent.append((block_id, counter, ticks, t_host))
             self.stats.produce_cpu_ns += time.thread_time_ns() - cpu0
             self._cv.notify_all()
         return True

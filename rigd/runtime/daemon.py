@@ -162,6 +162,7 @@ class Daemon:
         self._status: Any = None
         self._recpub: Any = None
         self._bus: can.BusABC | None = None
+        self.sensors: Any = None
 
     # -- control ----------------------------------------------------------------------
     def request_stop(self) -> None:
@@ -215,6 +216,9 @@ class Daemon:
         if can_log is not None:
             self._closers.append(("can log", can_log.close))
         self._closers.append(("can", self._sender.close))
+        from rigd.runtime.sensors import SensorHub
+
+        self.sensors = SensorHub(cfg, db, self._sensor_reading)
         on_frame = self._recpub.can_frame if self._recpub is not None else None
         slip = CanSlipPublisher(self._sender, db, cfg.can.slip_id, on_frame)
         self._status = StatusPublisher(self._sender, db, self.health, cfg.can.status_id, on_frame)
@@ -234,6 +238,10 @@ class Daemon:
         )
         self._camera = camera
         return self.pipeline
+
+    def _sensor_reading(self, topic: str, reading: Any) -> None:
+        if self.recorder is not None:
+            self.recorder.log(topic, reading, reading.t_ns)
 
     def _on_first_frame(self) -> None:
         if not self._ready_sent:
@@ -256,6 +264,8 @@ class Daemon:
             except CameraError as err:
                 raise RigdError(f"camera {self.config.camera.backend}: cannot open: {err}") from err
             self._closers.append(("camera", camera.close))
+            self.sensors.start()
+            self._closers.append(("sensors", self.sensors.stop))
             self._start_can_rx()
             t0 = time.monotonic()
             pipeline.start()
@@ -352,6 +362,8 @@ class Daemon:
                 continue
             if self._can_log is not None:
                 self._can_log.write(msg, rx=True)
+            if self.sensors is not None:
+                self.sensors.feed_can(msg)
             if self._recpub is not None:
                 self._recpub.can_frame(msg, "rx")
 

@@ -237,7 +237,7 @@ def test_overflow_drops_oldest_counts_and_bounds_latency() -> None:
     assert published == sorted(published)
     assert snap.queue_high_water <= depth
     # latency is bounded in frames: when a frame is published, at most the queue plus the
-    # in-flight items (2 per worker) plus the one being read came after it
-    bound = depth + 2 * workers + 2
+    # in-flight items (workers + 1) plus the one being read came after it
+    bound = depth + workers + 1 + 2
     for frame, reads_then in zip(published, reads, strict=True):
         assert reads_then - (frame + 1) <= bound

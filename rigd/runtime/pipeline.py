@@ -6,7 +6,7 @@
     FrameQueue (bounded)
          |
     dispatcher thread       numbers every item (the sequence counter) and submits frames
-         |                  to the pool; at most `2 * workers` items in flight, so a slow
+         |                  to the pool; at most `workers + 1` items in flight, so a slow
          |                  pool backs up into the FrameQueue, where drops are counted
     ThreadPoolExecutor      `estimator.extract(image)` (pure; OpenCV releases the GIL)
          |
@@ -213,7 +213,7 @@ class Pipeline:
             opts.queue_depth, block_when_full=opts.lossless
         )
         self._reorder = Reorderer()
-        self._in_flight = threading.BoundedSemaphore(2 * opts.workers)
+        self._in_flight = threading.BoundedSemaphore(opts.workers + 1)
         self._pool = concurrent.futures.ThreadPoolExecutor(
             max_workers=opts.workers, thread_name_prefix="rigd-extract"
         )

@@ -1,0 +1,243 @@
+"""`sim` backend: the synthetic contact-patch scene, rendered live, behind the camera API.
+
+An emulated hardware trigger fires at `fps` on the monotonic clock from `open()`: frame
+`seq` is the trigger count and `t_device_ns` the trigger time (on the host's monotonic
+clock, as the rig's trigger line timestamps every sensor). A frame becomes readable
+`transfer_latency_s` after its trigger. Like a real camera, the device buffers at most
+`buffer_frames` frames: a reader that falls behind loses the oldest (counted as
+`overruns`, and visible as sequence gaps).
+
+Faults (all deterministic by `seed`), times in seconds since `open()`:
+
+* `drop_probability`, `drop_seqs`: frames lost in transfer (sequence gaps).
+* `late_probability`, `late_seqs`, `late_delay_s`: frames delivered late.
+* `stall_s=(t0, t1)`: the trigger stops between t0 and t1 (no frames; `read_frame`
+  raises `CameraTimeout` once its timeout passes); the count continues afterwards.
+* `disconnect_s=(t0, t1)`: the device is gone: `read_frame` raises `CameraDisconnected`
+  during the outage; afterwards frames continue (triggers kept counting, so the
+  sequence jumps) and `reconnects` is incremented.
+* `jitter_s`: trigger-time jitter (std); the truth has the real times.
+
+`realtime=False` runs on a virtual clock (no sleeping) for fast tests and batch runs;
+the timestamps are the same as in real time.
+
+Ground truth of any delivered frame: `truth_for(seq)`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from drivers.camera.base import Camera, CameraState, Frame, host_now_ns
+from drivers.camera.errors import CameraDisconnected, CameraError, CameraTimeout
+from drivers.sim.scenarios import get_scenario
+from drivers.sim.scene import Scene
+from drivers.sim.truth import TruthRow
+
+
+def _window(name: str, value: Sequence[float] | None) -> tuple[float, float] | None:
+    if value is None:
+        return None
+    if len(value) != 2 or not (0 <= float(value[0]) < float(value[1])):
+        raise CameraError(f"sim camera: {name} must be [t0, t1] with 0 <= t0 < t1 (seconds), "
+                          f"got {value!r}")
+    return float(value[0]), float(value[1])
+
+
+class SimCamera(Camera):
+    backend = "sim"
+
+    def __init__(
+        self,
+        scenario: str = "braking-ramp",
+        fps: float = 100.0,
+        width: int = 640,
+        height: int = 480,
+        seed: int = 1,
+        duration_s: float | None = None,
+        overrides: dict[str, Any] | None = None,
+        drop_probability: float = 0.0,
+        drop_seqs: Sequence[int] = (),
+        late_probability: float = 0.0,
+        late_seqs: Sequence[int] = (),
+        late_delay_s: float = 0.02,
+        stall_s: Sequence[float] | None = None,
+        disconnect_s: Sequence[float] | None = None,
+        jitter_s: float = 0.0,
+        buffer_frames: int = 4,
+        transfer_latency_s: float = 0.002,
+        realtime: bool = True,
+    ) -> None:
+        super().__init__()
+        if not fps > 0:
+            raise CameraError(f"sim camera: fps must be > 0, got {fps}")
+        if not 0.0 <= drop_probability < 1.0 or not 0.0 <= late_probability <= 1.0:
+            raise CameraError("sim camera: probabilities must be in [0, 1)")
+        if buffer_frames < 1:
+            raise CameraError(f"sim camera: buffer_frames must be >= 1, got {buffer_frames}")
+        extra: dict[str, Any] = dict(overrides or {})
+        extra.update(fps=float(fps), seed=int(seed), jitter_s=float(jitter_s))
+        if (width, height) != (640, 480):
+            extra.update(width_px=int(width), height_px=int(height))
+        if duration_s is not None:
+            extra["duration_s"] = float(duration_s)
+        try:
+            self.config = get_scenario(scenario, **extra)
+        except (KeyError, ValueError, TypeError) as err:
+            raise CameraError(f"sim camera: {err}") from err
+        self.fps = float(fps)
+        self.seed = int(seed)
+        self.drop_probability = float(drop_probability)
+        self.drop_seqs = frozenset(int(s) for s in drop_seqs)
+        self.late_probability = float(late_probability)
+        self.late_seqs = frozenset(int(s) for s in late_seqs)
+        self.late_delay_s = float(late_delay_s)
+        self.stall = _window("stall_s", stall_s)
+        self.disconnect = _window("disconnect_s", disconnect_s)
+        self.buffer_frames = int(buffer_frames)
+        self.transfer_latency_s = float(transfer_latency_s)
+        self.realtime = bool(realtime)
+        self._scene: Scene | None = None
+        self._t0_ns = 0
+        self._virtual_now_s = 0.0
+        self._next_seq = 0
+        self._in_outage = False
+        self._rendered: tuple[int, npt.NDArray[np.uint8]] | None = None
+        self._stall_seq = (
+            math.ceil(self.stall[0] * self.fps - 1e-9) if self.stall is not None else None
+        )
+
+    # -- backend hooks ----------------------------------------------------------------
+    def _open(self) -> None:
+        if self._scene is None:
+            self._scene = Scene(self.config)  # the expensive part: textures and ray maps
+        self._t0_ns = host_now_ns()
+        self._virtual_now_s = 0.0
+        self._next_seq = 0
+        self._in_outage = False
+        self._rendered = None
+
+    def _close(self) -> None:
+        self._rendered = None
+
+    @property
+    def scene(self) -> Scene:
+        if self._scene is None:
+            self._scene = Scene(self.config)
+        return self._scene
+
+    # -- trigger clock ----------------------------------------------------------------
+    def trigger_time_s(self, seq: int) -> float:
+        """Seconds after `open()` of trigger `seq` (stall and jitter included)."""
+        k = int(seq)
+        if self._stall_seq is not None and self.stall is not None and k >= self._stall_seq:
+            nominal = self.stall[1] + (k - self._stall_seq) / self.fps
+        else:
+            nominal = k / self.fps
+        jitter = self.scene.time_s(k) - k / self.fps  # the scene's seeded trigger jitter
+        return max(0.0, nominal + jitter)
+
+    def truth_for(self, seq: int) -> TruthRow:
+        """Ground truth of frame `seq` (image quantities in the undistorted image)."""
+        return self.scene.truth_at(self.trigger_time_s(seq), frame=int(seq))
+
+    def _now_s(self) -> float:
+        if self.realtime:
+            return (time.monotonic_ns() - self._t0_ns) * 1e-9
+        return self._virtual_now_s
+
+    def _sleep_until(self, t_s: float) -> None:
+        if self.realtime:
+            dt = t_s - self._now_s()
+            if dt > 0:
+                time.sleep(dt)
+        else:
+            self._virtual_now_s = max(self._virtual_now_s, t_s)
+
+    def _dropped(self, seq: int) -> bool:
+        if seq in self.drop_seqs:
+            return True
+        if self.drop_probability > 0:
+            u = np.random.default_rng([self.seed, 11, seq]).random()
+            return bool(u < self.drop_probability)
+        return False
+
+    def _late_s(self, seq: int) -> float:
+        late = seq in self.late_seqs
+        if not late and self.late_probability > 0:
+            late = bool(np.random.default_rng([self.seed, 12, seq]).random()
+                        < self.late_probability)
+        return self.late_delay_s if late else 0.0
+
+    def _in_window(self, window: tuple[float, float] | None, t_s: float) -> bool:
+        return window is not None and window[0] <= t_s < window[1]
+
+    # -- reading ----------------------------------------------------------------------
+    def _read_internal(self, timeout_s: float) -> Frame:
+        deadline = self._now_s() + max(0.0, timeout_s)
+        while True:
+            now = self._now_s()
+            if self._in_window(self.disconnect, now):
+                assert self.disconnect is not None
+                self._in_outage = True
+                self.state = CameraState.DISCONNECTED
+                # A driver notices a vanished device quickly (I/O error), not at once.
+                self._sleep_until(min(deadline, self.disconnect[1], now + 0.02))
+                raise CameraDisconnected("sim camera: device disconnected (injected fault)")
+            if self._in_outage:
+                self._in_outage = False
+                self.note_reconnect()
+            seq = self._next_seq
+            t_trig = self.trigger_time_s(seq)
+            if self._in_window(self.disconnect, t_trig):
+                assert self.disconnect is not None
+                if now < self.disconnect[0]:
+                    # The outage has not begun: wait for it (or for the timeout).
+                    if deadline < self.disconnect[0]:
+                        self._sleep_until(deadline)
+                        raise CameraTimeout(f"sim camera: no frame within {timeout_s:.3f} s")
+                    self._sleep_until(self.disconnect[0])
+                    continue
+                self.count("lost_disconnected")  # triggered while the device was away
+                self._next_seq += 1
+                continue
+            # The device keeps `buffer_frames` frames; older ones are overwritten.
+            oldest_kept = now - self.buffer_frames / self.fps
+            if t_trig + self.transfer_latency_s < oldest_kept:
+                self.count("overruns")
+                self._next_seq += 1
+                continue
+            if self._dropped(seq):
+                self.count("dropped_injected")
+                self._next_seq += 1
+                continue
+            t_avail = t_trig + self.transfer_latency_s + self._late_s(seq)
+            if self._rendered is None or self._rendered[0] != seq:
+                # Render ahead of the deadline, so the delivery time is the trigger's.
+                self._rendered = (seq, self.scene.render_at(t_trig, noise_key=seq))
+            if t_avail > deadline:
+                self._sleep_until(deadline)
+                raise CameraTimeout(
+                    f"sim camera: no frame within {timeout_s:.3f} s (trigger stopped?)"
+                )
+            self._sleep_until(t_avail)
+            if self._in_window(self.disconnect, self._now_s()):
+                continue  # the device vanished while the frame was in transfer
+            image = self._rendered[1]
+            self._rendered = None
+            self._next_seq = seq + 1
+            if self._late_s(seq) > 0:
+                self.count("late_injected")
+            t_host = host_now_ns() if self.realtime else self._t0_ns + round(self._now_s() * 1e9)
+            return Frame(
+                seq=seq,
+                t_device_ns=self._t0_ns + round(t_trig * 1e9),
+                t_host_ns=t_host,
+                image=image,
+            )

@@ -80,8 +80,9 @@ class TimeMap:
             else:
                 icpt = float(np.median(y[keep] - slope * x[keep]))
             resid = y - (slope * x + icpt)
-            mad = float(np.median(np.abs(resid[keep] - np.median(resid[keep]))))
-            new_keep = np.abs(resid) <= max(5.0 * 1.4826 * mad, 20_000.0)
+            centre = float(np.median(resid[keep]))
+            mad = float(np.median(np.abs(resid[keep] - centre)))
+            new_keep = np.abs(resid - centre) <= max(5.0 * 1.4826 * mad, 20_000.0)
             if np.array_equal(new_keep, keep) or new_keep.sum() < 2:
                 break
             keep = new_keep

@@ -101,19 +101,15 @@ def build_estimator(cfg: Config) -> Estimator:
 
 
 def _load_calibration(cfg: Config) -> Any:
+    from rigd.measure.undistort import Calibration
+
     try:
-        from rigd.measure import calibration as calib_mod  # type: ignore[attr-defined]
-    except ImportError as err:
-        raise ConfigError(cfg.source, "calibration.file",
-                          f"calibration files cannot be loaded yet ({err})") from err
-    loader = getattr(calib_mod, "load_calibration", None)
-    if loader is None:
-        raise ConfigError(cfg.source, "calibration.file",
-                          "rigd.measure.calibration has no load_calibration()")
-    try:
-        return loader(cfg.calibration.file)
-    except (OSError, ValueError) as err:
+        return Calibration.load(cfg.calibration.file)
+    except RigdError as err:
         raise ConfigError(cfg.source, "calibration.file", str(err)) from err
+    except (OSError, ValueError, KeyError) as err:
+        raise ConfigError(cfg.source, "calibration.file",
+                          f"{cfg.calibration.file}: {err}") from err
 
 
 def build_camera(cfg: Config) -> Camera:

@@ -123,7 +123,8 @@ def test_device_time_is_mapped_to_host_time_with_its_drift(tmp_path: Path) -> No
     assert len(errors_ns) == 50
     assert abs(float(np.median(errors_ns))) < 2_000_000  # within 2 ms of the trigger time
     # exposure precedes reception (1 ms allowed for the latch round-trip asymmetry)
-    assert all(t_dev is not None and t_dev <= t_host + 1_000_000 for _, t_dev, t_host in frames[-50:])
+    assert all(t_dev is not None and t_dev <= t_host + 1_000_000
+               for _, t_dev, t_host in frames[-50:])
 
 
 def test_time_map_fit_ignores_outliers_and_slow_round_trips() -> None:

@@ -152,11 +152,12 @@ def _find_board(path: Path, board: tuple[int, int]) -> tuple[F32 | None, tuple[i
     if not ok:
         return None, size
     c = corners.reshape(-1, 2)
-    # Refinement window scaled to the squares: a window spanning two squares biases the
+    # Refinement window scaled to the squares (0.3 of a square, at most 15x15): a window
+    # reaching the neighbouring corners biases the
     # corners, a tiny one ignores most of the edge information.
     cols = board[0]
     spacing = float(np.median(np.hypot(*(c[1:cols] - c[: cols - 1]).T)))
-    half = int(min(11, max(2, math.floor(spacing * 0.4))))
+    half = int(min(7, max(2, math.floor(spacing * 0.3))))
     refined = cv2.cornerSubPix(
         img, corners, (half, half), (-1, -1),
         (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-4),

@@ -6,7 +6,11 @@
   differenced modulo 2 pi into (-pi, pi] (so the 0/2 pi wrap of a within-revolution angle
   and the jump of a wrapped revolution counter both vanish; this needs |omega| * dt < pi,
   i.e. up to 314 rad/s at 100 Hz WFT rate) and divided by the true time between the
-  readings. The raw derivative is smoothed by a causal first-order low-pass with cutoff
+  readings: the transducer's own sample clock (`WftReading.device_time_us`, 16-bit
+  microseconds) when it has one and the readings are less than 60 ms apart by the host
+  clock (inside the counter's 65 ms wrap), else the host receive times, whose jitter
+  would otherwise show up as omega noise. The raw derivative is smoothed by a causal
+  first-order low-pass with cutoff
   `omega_cutoff_hz` (time constant tau = 1 / (2 pi f_c), its coefficient adapted to each
   reading's dt). Its delay for signals well below the cutoff is tau: 32 ms at 5 Hz. A gap
   in WFT readings longer than `max_wft_gap_s` restarts the derivative and the filter.
@@ -32,6 +36,7 @@ from drivers.gps.types import GpsReading
 from drivers.laser.types import LaserReading
 
 TWO_PI = 2.0 * math.pi
+_DEVICE_CLOCK_SPAN_S = 0.060  # the WFT's 16-bit us clock wraps after 65.5 ms
 
 
 class ReferenceReason(enum.IntEnum):
@@ -100,6 +105,7 @@ class ReferenceSlip:
         self._tau_s = self.config.omega_delay_s
         self._angle_rad: float | None = None
         self._angle_t_ns = 0
+        self._angle_dev_us: int | None = None
         self._omega: float = math.nan
         self._omega_n = 0
         self._wft_t_ns: int | None = None
@@ -122,15 +128,20 @@ class ReferenceSlip:
         if not math.isfinite(angle):
             return
         if self._angle_rad is None:
-            self._restart(angle, r.t_ns)
+            self._restart(angle, r.t_ns, r.device_time_us)
             return
-        dt_s = (r.t_ns - self._angle_t_ns) * 1e-9
+        host_dt_s = (r.t_ns - self._angle_t_ns) * 1e-9
+        if host_dt_s > self.config.max_wft_gap_s:
+            self.counts["restarts"] += 1
+            self._restart(angle, r.t_ns, r.device_time_us)
+            return
+        if (r.device_time_us is not None and self._angle_dev_us is not None
+                and host_dt_s < _DEVICE_CLOCK_SPAN_S):
+            dt_s = ((r.device_time_us - self._angle_dev_us) % 65536) * 1e-6
+        else:
+            dt_s = host_dt_s
         if dt_s <= 0.0:
             self.counts["out_of_order"] += 1
-            return
-        if dt_s > self.config.max_wft_gap_s:
-            self.counts["restarts"] += 1
-            self._restart(angle, r.t_ns)
             return
         raw = wrap_pi(angle - self._angle_rad) / dt_s
         if self._omega_n == 0:
@@ -141,11 +152,13 @@ class ReferenceSlip:
         self._omega_n += 1
         self._angle_rad = angle
         self._angle_t_ns = r.t_ns
+        self._angle_dev_us = r.device_time_us
         self._wft_t_ns = r.t_ns
 
-    def _restart(self, angle: float, t_ns: int) -> None:
+    def _restart(self, angle: float, t_ns: int, dev_us: int | None) -> None:
         self._angle_rad = angle
         self._angle_t_ns = t_ns
+        self._angle_dev_us = dev_us
         self._wft_t_ns = t_ns
         self._omega = math.nan
         self._omega_n = 0

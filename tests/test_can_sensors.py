@@ -35,7 +35,7 @@ def db():  # type: ignore[no-untyped-def]
 
 
 def _raw_wft(seq: int, fx: int, fy: int, fz: int, mx: int, my: int, mz: int,
-             angle: int, revs: int) -> list[can.Message]:
+             angle: int, revs: int, time_us: int = 0) -> list[can.Message]:
     """WFT frames packed by hand (little endian), independent of cantools."""
     return [
         can.Message(arbitration_id=0x300, is_extended_id=False,
@@ -43,7 +43,7 @@ def _raw_wft(seq: int, fx: int, fy: int, fz: int, mx: int, my: int, mz: int,
         can.Message(arbitration_id=0x301, is_extended_id=False,
                     data=struct.pack("<hhhBx", mx, my, mz, seq)),
         can.Message(arbitration_id=0x302, is_extended_id=False,
-                    data=struct.pack("<Hh2xBx", angle, revs, seq)),
+                    data=struct.pack("<HhHBx", angle, revs, time_us, seq)),
     ]
 
 
@@ -69,7 +69,7 @@ def test_wft_on_virtual_bus_decoded_exactly(db) -> None:  # type: ignore[no-unty
     rig = can.Bus(interface="virtual", channel=channel)
     rx = can.Bus(interface="virtual", channel=channel)
     frames: list[can.Message] = []
-    frames += _raw_wft(7, 1234, -20000, 32767, -1607, 5, 32767, 31416, -3)
+    frames += _raw_wft(7, 1234, -20000, 32767, -1607, 5, 32767, 31416, -3, 65000)
     frames.append(can.Message(arbitration_id=0x7FF, is_extended_id=False, data=b"\x01"))
     frames.append(can.Message(arbitration_id=0x300, is_extended_id=False, data=b"\x00" * 5))
     frames += _raw_wft(8, 0, 0, 0, 0, 0, 0, 65535, 0)[2:]  # angle 6.5535 rad: out of range
@@ -99,7 +99,7 @@ def test_wft_on_virtual_bus_decoded_exactly(db) -> None:  # type: ignore[no-unty
     assert a.mx_nm == pytest.approx(-321.4, abs=1e-9)
     assert a.my_nm == pytest.approx(1.0, abs=1e-9) and a.mz_nm == pytest.approx(6553.4)
     assert a.wheel_angle_rad == pytest.approx(-3 * TWO_PI + 3.1416, abs=1e-12)
-    assert a.seq == 7
+    assert a.seq == 7 and a.device_time_us == 65000
     b = wft[1]
     assert (b.fx_n, b.fy_n, b.fz_n) == (-5000.0, 250.0, 4100.0)
     assert (b.mx_nm, b.my_nm, b.mz_nm) == pytest.approx((-1500.2, 12.4, -0.6), abs=1e-9)

@@ -128,3 +128,27 @@ def test_wrap_pi() -> None:
     assert wrap_pi(-TWO_PI + 0.1) == pytest.approx(0.1)
     assert wrap_pi(-math.pi) == math.pi
     assert wrap_pi(65536 * TWO_PI + 0.3) == pytest.approx(0.3, abs=1e-9)
+
+
+def test_device_clock_beats_receive_jitter() -> None:
+    """Receive times jittered by +-2 ms; the WFT's us clock gives the true interval."""
+    import random
+
+    rng = random.Random(1)
+    ref = ReferenceSlip(ReferenceConfig(laser_offset_m=0.0))
+    host_only = ReferenceSlip(ReferenceConfig(laser_offset_m=0.0))
+    omega = 30.0
+    errs_dev: list[float] = []
+    errs_host: list[float] = []
+    for k in range(300):
+        t_true_s = k * 0.01
+        t_host = round((t_true_s + rng.uniform(0.0, 0.004)) * 1e9)
+        angle = (omega * t_true_s) % TWO_PI
+        dev_us = round(t_true_s * 1e6) % 65536
+        ref.add(WftReading(t_host, 0, 0, 0, 0, 0, 0, angle, k % 256, dev_us))
+        host_only.add(WftReading(t_host, 0, 0, 0, 0, 0, 0, angle, k % 256, None))
+        if k > 50:
+            errs_dev.append(abs(ref.omega_rad_s - omega))
+            errs_host.append(abs(host_only.omega_rad_s - omega))
+    assert max(errs_dev) < 1e-6
+    assert max(errs_host) > 0.1  # what the device clock is for

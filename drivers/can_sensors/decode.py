@@ -132,6 +132,7 @@ class WftDecoder(_Decoder):
             mx_nm=float(m["WFT_Mx"]), my_nm=float(m["WFT_My"]), mz_nm=float(m["WFT_Mz"]),
             wheel_angle_rad=int(a["WFT_Revolutions"]) * TWO_PI + angle,
             seq=seq,
+            device_time_us=int(a["WFT_SampleTime"]),
         )
 
 

@@ -46,6 +46,7 @@ def wft_frames(db: cantools.database.Database, reading: WftReading) -> list[can.
                                    "WFT_Mz": _clamp(reading.mz_nm, -mm, mm),
                                    "WFT_MomentsSeq": seq}),
         _frame(db, "WFT_Angle", {"WFT_WheelAngle": within, "WFT_Revolutions": revs,
+                                 "WFT_SampleTime": (reading.device_time_us or 0) % 65536,
                                  "WFT_AngleSeq": seq}),
     ]
 

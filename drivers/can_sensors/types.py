@@ -12,7 +12,8 @@ class WftReading:
     `wheel_angle_rad` is continuous: revolutions * 2 pi + angle in the revolution (it
     jumps only when the transducer's int16 revolution counter wraps, so differentiate it
     modulo 2 pi). `t_ns` is the host monotonic time the sample's last frame arrived;
-    `seq` the transducer's 8-bit sample counter.
+    `seq` the transducer's 8-bit sample counter; `device_time_us` its 16-bit microsecond
+    sample clock (wraps at 65536; None if the source has none).
     """
 
     t_ns: int
@@ -24,3 +25,4 @@ class WftReading:
     mz_nm: float
     wheel_angle_rad: float
     seq: int = 0
+    device_time_us: int | None = None

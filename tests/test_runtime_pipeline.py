@@ -203,8 +203,9 @@ def test_stall_and_disconnect_become_invalid_samples_in_order() -> None:
     assert [s.reason for s in can.sent] == [k[1] for k in kinds]
     snap = health.snapshot()
     assert (snap.stalls, snap.disconnects, snap.bad_frames) == (2, 1, 1)
-    # the reconnect closed and reopened the camera, and the seq jump after it is no gap
-    assert cam.opens == 2
+    # the backend reconnects itself: the pipeline never reopens it; the seq jump after
+    # the outage is not counted as a gap (the camera counts what it lost meanwhile)
+    assert cam.opens == 1
     assert snap.seq_gaps == 0
     assert snap.frames == 9
 

@@ -226,6 +226,9 @@ class Pipeline:
         self._can_errors = _RateLimitedLog("CAN send failed")
         self.outputs = 0
         self._started = False
+        self._read_started = 0.0
+        self._last_disconnect_event = -1e9
+        self._disconnect_streak = 0
 
     # -- control ----------------------------------------------------------------------
     def start(self) -> None:
@@ -281,6 +284,7 @@ class Pipeline:
         first = True
         try:
             while not self._stop.is_set():
+                self._read_started = time.monotonic()
                 try:
                     frame = self.camera.read_frame(opts.stall_timeout_s)
                 except CameraTimeout:
@@ -298,6 +302,9 @@ class Pipeline:
                     self._lost_camera(err, last_seq)
                     last_seq = None
                     continue
+                if self._disconnect_streak:
+                    log.warning("camera back after %d failed reads", self._disconnect_streak)
+                    self._disconnect_streak = 0
                 gap = 0 if last_seq is None else max(0, frame.seq - last_seq - 1)
                 last_seq = frame.seq
                 self.health.frame_arrived(frame.t_host_ns, gap)
@@ -320,30 +327,24 @@ class Pipeline:
         self.health.queue(st.depth, st.high_water, st.dropped)
 
     def _lost_camera(self, err: BaseException, last_seq: int | None) -> None:
-        log.warning("camera lost: %s; reconnecting every %.2f s", err,
-                    self.options.reconnect_interval_s)
-        self.health.disconnected()
-        self._put(Item(EventKind.DISCONNECT, None, time.monotonic_ns(), last_seq or 0))
-        # A backend that reconnects by itself keeps raising until the device is back;
-        # one that cannot is closed and reopened here. Each failed attempt is one more
-        # invalid sample (CAMERA_DISCONNECTED), so the brake controller keeps hearing why.
-        while not self._stop.is_set():
-            if self._stop.wait(self.options.reconnect_interval_s):
-                return
-            try:
-                self.camera.close()
-            except CameraError as close_err:
-                log.debug("close after disconnect: %s", close_err)
-            try:
-                self.camera.open()
-            except CameraError as open_err:
-                log.debug("reopen failed: %s", open_err)
-                self.health.disconnected()
-                self._put(Item(EventKind.DISCONNECT, None, time.monotonic_ns(), last_seq or 0))
-                continue
-            self.camera.note_reconnect()
-            log.warning("camera reconnected")
-            return
+        """One invalid sample (CAMERA_DISCONNECTED) per failed read, at most one per stall
+        timeout, so the brake controller keeps hearing why while the camera is away.
+
+        Backends reconnect by themselves inside `read_frame` (u3v polls for the same
+        serial number and re-bootstraps, sim resumes after its outage), so the camera is
+        not closed and reopened here; a read that fails at once is retried after
+        `reconnect_interval_s`, never in a busy loop.
+        """
+        now = time.monotonic()
+        if now - self._last_disconnect_event >= self.options.stall_timeout_s:
+            self._last_disconnect_event = now
+            if self._disconnect_streak == 0:
+                log.warning("camera lost: %s", err)
+            self.health.disconnected()
+            self._put(Item(EventKind.DISCONNECT, None, time.monotonic_ns(), last_seq or 0))
+        self._disconnect_streak += 1
+        if time.monotonic() - self._read_started < 0.005:
+            self._stop.wait(self.options.reconnect_interval_s)
 
     # -- dispatch to the pool ---------------------------------------------------------
     def _dispatch_loop(self) -> None:

@@ -49,12 +49,20 @@ def normalise(features: FloatArray, extra: FloatArray | None = None
 
 
 def cluster(features: FloatArray, road_seed: npt.NDArray[np.bool_], tyre_seed: FloatArray,
-            *, threshold: float) -> Clusters:
+            *, threshold: float, linkage_k: int = 3) -> Clusters:
     """Agglomerate `features` (N, 3) onto a road and a tyre cluster.
 
     `road_seed` marks matches that start in the road cluster; `tyre_seed` holds feature
     vectors (M, 3) in the same raw units that start the tyre cluster (they may be points of
     the previous frame, so they are not among the N matches).
+
+    The distance of a point to a main cluster is the mean distance to the cluster's
+    `linkage_k` nearest members: a local centroid. The paper's global centroid works for
+    compact clusters, but the road cluster is long (parallax makes its speed change with
+    the row), so its far end sits far from its centroid, and matches of the road just below
+    the contact point would be pulled into the tyre cluster at low slip. The local centroid
+    lets both clusters grow along their own surface, meeting at the contact line.
+    `linkage_k=0` gives the paper's global centroid.
     """
     n = features.shape[0]
     labels = np.zeros(n, dtype=np.int8)
@@ -62,23 +70,77 @@ def cluster(features: FloatArray, road_seed: npt.NDArray[np.bool_], tyre_seed: F
         return Clusters(labels, 0)
     fn, seeds = normalise(features, tyre_seed if tyre_seed.size else None)
     labels[road_seed] = Label.ROAD
-    sums = {Label.ROAD: fn[road_seed].sum(axis=0), Label.TYRE: np.zeros(fn.shape[1])}
-    counts = {Label.ROAD: int(road_seed.sum()), Label.TYRE: 0}
+    free = ~road_seed.copy()
+    if linkage_k <= 0:
+        return _cluster_centroid(fn, seeds, labels, free, threshold)
+    k = linkage_k
+    inf = np.inf
+    # For every point, the k smallest distances to each cluster's members (sorted).
+    near = {Label.TYRE: np.full((n, k), inf), Label.ROAD: np.full((n, k), inf)}
+
+    def absorb(label: Label, members: FloatArray) -> None:
+        if members.shape[0] == 0:
+            return
+        diff = fn[:, None, :] - members[None, :, :]
+        d = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
+        near[label] = np.sort(np.concatenate([near[label], d], axis=1), axis=1)[:, :k]
+
+    absorb(Label.ROAD, fn[road_seed])
+    if seeds is not None:
+        absorb(Label.TYRE, seeds)
+
+    def linkage(label: Label) -> FloatArray:
+        m = near[label]
+        counts = np.minimum(np.isfinite(m).sum(axis=1), k)
+        with np.errstate(invalid="ignore"):
+            total = np.where(np.isfinite(m), m, 0.0).sum(axis=1)
+            out = np.where(counts > 0, total / np.maximum(counts, 1), inf)
+        return np.asarray(out)
+
+    dist = np.column_stack([linkage(Label.TYRE), linkage(Label.ROAD)])
+    dist[~free] = inf
+    joined_tyre = 0
+    for _ in range(n):
+        flat = int(np.argmin(dist))
+        i, col = divmod(flat, 2)
+        if not dist[i, col] <= threshold:
+            break
+        label = Label.TYRE if col == 0 else Label.ROAD
+        labels[i] = label
+        joined_tyre += label is Label.TYRE
+        free[i] = False
+        # Insert the new member's distance into every point's k nearest for that cluster.
+        d_new = np.sqrt(np.einsum("ij,ij->i", fn - fn[i], fn - fn[i]))
+        m = near[label]
+        ins = d_new < m[:, -1]
+        if ins.any():
+            merged = np.sort(np.concatenate([m[ins], d_new[ins, None]], axis=1), axis=1)[:, :k]
+            m[ins] = merged
+            dist[ins, col] = linkage(label)[ins]
+        dist[i] = inf
+        dist[~free] = inf
+    return Clusters(labels, joined_tyre)
+
+
+def _cluster_centroid(fn: FloatArray, seeds: FloatArray | None, labels: npt.NDArray[np.int8],
+                      free: npt.NDArray[np.bool_], threshold: float) -> Clusters:
+    """The paper's rule: distance to the main clusters' centroids."""
+    n = fn.shape[0]
+    road = labels == Label.ROAD
+    sums = {Label.ROAD: fn[road].sum(axis=0), Label.TYRE: np.zeros(fn.shape[1])}
+    counts = {Label.ROAD: int(road.sum()), Label.TYRE: 0}
     if seeds is not None:
         sums[Label.TYRE] = seeds.sum(axis=0)
         counts[Label.TYRE] = seeds.shape[0]
-
     inf = np.inf
-    dist = np.full((n, 2), inf)  # column 0: tyre, column 1: road
-    free = labels == Label.OUTLIER
+    dist = np.full((n, 2), inf)
 
     def refresh(label: Label) -> None:
         col = 0 if label is Label.TYRE else 1
         if counts[label] == 0:
             dist[:, col] = inf
             return
-        centre = sums[label] / counts[label]
-        diff = fn - centre
+        diff = fn - sums[label] / counts[label]
         dist[:, col] = np.sqrt(np.einsum("ij,ij->i", diff, diff))
 
     refresh(Label.TYRE)

@@ -12,7 +12,7 @@ from typing import Any
 from rigd.errors import ConfigError
 
 TRACKERS = ("lk", "sift")
-CONTACT_METHODS = ("midpoint", "boundary")
+CONTACT_METHODS = ("midpoint", "boundary", "changepoint")
 
 
 @dataclass(frozen=True, slots=True)
@@ -28,6 +28,8 @@ class MeasureConfig:
     initial_contact_y_px: float | None = None  # None: the middle of the image
     window_half_height_px: int = 70  # tyre above / road below the contact point
     window_margin_x_px: int = 16  # keep keypoints away from the left/right borders
+    contact_x_px: float | None = None  # the window's centre column; None: image centre
+    window_half_width_px: int = 220  # a small window: the road beside the tyre stays out
     road_gap_px: int = 12  # the road-only region starts this far below the contact
     road_height_px: int = 90  # and is this tall (clipped to the image)
     # -- step 3: vertical outliers --------------------------------------------------------
@@ -38,13 +40,19 @@ class MeasureConfig:
     road_seed_error_px: float = 0.35  # "very low" homography error that seeds the road
     # -- step 5: clustering ------------------------------------------------------------------
     cluster_threshold: float = 0.6  # in normalised units (zero mean, unit variance)
+    cluster_linkage_k: int = 3  # distance to the k nearest members (0: global centroid)
     error_clip_px: float = 12.0  # homography errors are clipped before normalising
     tyre_seed_count: int = 6  # highest tyre points carried to seed the next frame
     tyre_seed_range_px: float = 60.0  # first frame: tyre seeds this far above the road
     tyre_seed_speed_tol: float = 0.15  # first frame: |v - v_road| / |v_road| (no slip)
     # -- step 6: contact point ---------------------------------------------------------------
-    contact_gain: float = 0.5  # c in eq. 7
-    contact_method: str = "boundary"  # "midpoint" (paper) or "boundary" (separating row)
+    contact_gain: float = 0.2  # c in eq. 7
+    contact_max_step_px: float = 3.0  # per frame; a wild estimate cannot throw R_y
+    contact_max_innovation_px: float = 15.0  # beyond: the sample is not valid
+    # "midpoint" (the paper: halfway between the clusters' centres), "boundary" (the row
+    # separating tyre from road points) or "changepoint" (where the velocity profile
+    # changes from the tyre's line to the road's: see contact.changepoint_row)
+    contact_method: str = "changepoint"
     # -- steps 7, 8: velocities ----------------------------------------------------------------
     line_ransac_rel: float = 0.02  # inlier band of the velocity lines, relative to |v|
     line_ransac_min_px_s: float = 8.0  # ... but never narrower than this

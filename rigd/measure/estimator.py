@@ -134,7 +134,8 @@ class SlipEstimator:
         h_img, w_img = features.image.shape[:2]
         if self.contact is None:
             y0 = c.initial_contact_y_px if c.initial_contact_y_px is not None else h_img / 2
-            self.contact = ContactPoint(y0, c.contact_gain, c.contact_method)
+            self.contact = ContactPoint(y0, c.contact_gain, c.contact_method,
+                                        c.contact_max_step_px)
         contact = self.contact
 
         # Partner frame: longer baselines at low speed (variable frequency sampling).
@@ -167,7 +168,10 @@ class SlipEstimator:
         road = (min(float(h_img) - 1, r + c.road_gap_px),
                 min(float(h_img), r + c.road_gap_px + c.road_height_px))
         p = f0.points
-        in_x = (p[:, 0] >= c.window_margin_x_px) & (p[:, 0] < w_img - c.window_margin_x_px)
+        x_c = c.contact_x_px if c.contact_x_px is not None else w_img / 2
+        x_lo = max(float(c.window_margin_x_px), x_c - c.window_half_width_px)
+        x_hi = min(float(w_img - c.window_margin_x_px), x_c + c.window_half_width_px)
+        in_x = (p[:, 0] >= x_lo) & (p[:, 0] < x_hi)
         rows = (p[:, 1] >= win[0]) & (p[:, 1] < max(win[1], road[1]))
         select = np.flatnonzero(in_x & rows)
         guess = self._predict_displacement(f0, f1, p[select], dt, r, road)
@@ -204,14 +208,23 @@ class SlipEstimator:
             road_seed &= y_mid > r
         tyre_seed = self._tyre_seed if self._tyre_seed.shape[0] else self._initial_tyre_seed(
             m, feats, road_seed, seed_err)
-        clusters = cluster(feats, road_seed, tyre_seed, threshold=c.cluster_threshold)
+        clusters = cluster(feats, road_seed, tyre_seed, threshold=c.cluster_threshold,
+                           linkage_k=c.cluster_linkage_k)
         tyre_mask = clusters.mask(Label.TYRE)
         road_mask = clusters.mask(Label.ROAD)
         t = times.add("cluster", t)
 
         # Step 6: contact point (eq. 7) from the points inside the symmetric window.
+        # Road seen beside the tyre (above the contact row) would bias it: only the road
+        # points in the columns the tyre points occupy count.
         in_win = (y_mid >= win[0]) & (y_mid < win[1])
-        contact.update(y_mid[tyre_mask & in_win], y_mid[road_mask & in_win])
+        if tyre_mask.sum() >= 3:
+            tx = m.p0[tyre_mask, 0]
+            lo, hi = np.percentile(tx, [10, 90])
+            in_win &= (m.p0[:, 0] >= lo) & (m.p0[:, 0] <= hi)
+        profile_pts = in_win & (tyre_mask | road_mask)
+        contact.update(y_mid[tyre_mask & in_win], y_mid[road_mask & in_win],
+                       profile=(y_mid[profile_pts], vx[profile_pts]))
         r_new = contact.y_px
 
         # Steps 7, 8: velocities at the contact point.
@@ -254,6 +267,8 @@ class SlipEstimator:
             reason = Reason.TOO_FEW_TYRE
         elif not (c.slip_range[0] <= slip <= c.slip_range[1]) or not sigma <= c.max_slip_sigma:
             reason = Reason.INCONSISTENT
+        elif abs(contact.last_innovation_px) > c.contact_max_innovation_px:
+            reason = Reason.INCONSISTENT  # the contact point is not where the data says
         times.add("slip", t)
         return self._sample(frame, t_ns, dt, reason, slip=slip, v_tyre=tyre_v.v_px_s,
                             v_road=road_v.v_px_s, road_rms=road_v.rms_px_s,

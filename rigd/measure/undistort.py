@@ -153,8 +153,7 @@ def _find_board(path: Path, board: tuple[int, int]) -> tuple[F32 | None, tuple[i
         return None, size
     c = corners.reshape(-1, 2)
     # Refinement window scaled to the squares (0.3 of a square, at most 15x15): a window
-    # reaching the neighbouring corners biases the
-    # corners, a tiny one ignores most of the edge information.
+    # reaching the neighbouring corners biases them, a tiny one ignores most of the edges.
     cols = board[0]
     spacing = float(np.median(np.hypot(*(c[1:cols] - c[: cols - 1]).T)))
     half = int(min(7, max(2, math.floor(spacing * 0.3))))

@@ -260,7 +260,7 @@ class Daemon:
             except CameraError as err:
                 raise RigdError(f"camera {self.config.camera.backend}: cannot open: {err}") from err
             self._closers.append(("camera", camera.close))
-            self.sensors.start()
+            self.sensors.start(camera)
             self._closers.append(("sensors", self.sensors.stop))
             self._start_can_rx()
             t0 = time.monotonic()

@@ -5,11 +5,16 @@ Each sensor's `source` chooses where its readings come from:
   `drivers.laser.LaserReader`), parsing NMEA/UBX or ASCII/ILD;
 - ``can``: frames on the daemon's bus, decoded through the DBC
   (`drivers.can_sensors.CanSensorDecoder`), fed by the daemon's one CAN receive thread;
-- ``sim``: the simulated twins driven by the simulated scene (when available);
+- ``sim``: the simulated twins (`drivers.sim_sensors`) driven by the simulated camera's
+  scene truth, through the same parsing code: GPS and laser bytes over pyserial
+  `loop://` into the real readers, WFT frames onto the virtual CAN bus (decoded by the
+  daemon's receive thread as if they came from the transducer);
 - ``off``: not read.
 
-Every reading goes to the sinks (the recorder's /gps, /laser, /wft topics). Readers
-never raise into the daemon: port failures are counted by the readers and reopened.
+Every reading goes to the sink (the recorder's /gps, /laser, /wft topics) and into the
+traditional slip estimate (`rigd.reference.ReferenceSlip`, eq. 1), evaluated at each WFT
+sample and recorded on /slip/reference. Readers never raise into the daemon: port
+failures are counted by the readers and reopened.
 """
 
 from __future__ import annotations
@@ -23,11 +28,13 @@ from typing import Any
 import can
 import cantools.database
 
+from drivers.camera.base import Camera
 from drivers.can_sensors import CanSensorDecoder, WftReading
 from drivers.gps.types import GpsReading
 from drivers.laser.types import LaserReading
 from rigd.config import Config
 from rigd.errors import ConfigError
+from rigd.reference import ReferenceSlip
 
 log = logging.getLogger(__name__)
 
@@ -49,14 +56,22 @@ class SensorHub:
         self.sink_errors = 0
         s = cfg.sensors
         self.can_decoder: CanSensorDecoder | None = None
+        # the simulated WFT sends real frames on the (virtual) bus: decoded like the real one
         on_can = {name: getattr(s, name).source == "can" for name in ("gps", "laser", "wft")}
+        on_can["wft"] = s.wft.source in ("can", "sim")
         if any(on_can.values()):
             self.can_decoder = CanSensorDecoder(
                 db, wft=on_can["wft"], gnss=on_can["gps"], laser=on_can["laser"]
             )
         self.unavailable: list[str] = []
+        self.reference = ReferenceSlip()
+        self.references = 0
+        self._db = db
+        self._links: list[Any] = []
+        self._runner: Any = None
+        self._twin_bus: can.BusABC | None = None
 
-    def start(self) -> None:
+    def start(self, camera: Camera | None = None) -> None:
         s = self.cfg.sensors
         if s.gps.source == "serial":
             from drivers.gps.reader import GpsReader
@@ -70,13 +85,50 @@ class SensorHub:
                             sink=self._deliver),
                 "laser",
             )
-        for name in ("gps", "laser", "wft"):
-            if getattr(s, name).source == "sim":
-                # the simulated twins come with the simulated camera's scene; without
-                # them the sensor is simply not read (said once, not an error)
-                self.unavailable.append(name)
-        if self.unavailable:
-            log.info("simulated sensors not wired: %s", ", ".join(self.unavailable))
+        sims = [n for n in ("gps", "laser", "wft") if getattr(s, n).source == "sim"]
+        if sims:
+            self._start_twins(sims, camera)
+
+    def _start_twins(self, names: list[str], camera: Camera | None) -> None:
+        from drivers.camera.sim import SimCamera
+
+        if not isinstance(camera, SimCamera):
+            # no simulated scene to drive them (e.g. a replay, whose recorded sensor
+            # messages are replayed instead): said once, not an error
+            self.unavailable.extend(names)
+            log.info("simulated sensors %s not started: the camera is not simulated",
+                     ", ".join(names))
+            return
+        from drivers.gps.reader import GpsReader
+        from drivers.laser.reader import LaserReader
+        from drivers.sim_sensors import LoopLink, SimGps, SimLaser, SimSensorRunner, SimWft
+
+        s = self.cfg.sensors
+        truth_at = camera.scene.truth_at
+        twins: list[Any] = []
+        if "gps" in names:
+            link = LoopLink()
+            self._links.append(link)
+            twins.append(SimGps(truth_at, link.write, protocol=s.gps.protocol))
+            self._add(GpsReader(port=link.port, sink=self._deliver), "gps")
+        if "laser" in names:
+            link = LoopLink()
+            self._links.append(link)
+            twins.append(SimLaser(truth_at, link.write, protocol=s.laser.protocol))
+            self._add(LaserReader(port=link.port, protocol=s.laser.protocol,
+                                  sink=self._deliver), "laser")
+        if "wft" in names:
+            can_cfg = self.cfg.can
+            if can_cfg.interface != "virtual":
+                # simulated forces must never reach a real bus
+                raise ConfigError(self.cfg.source, "sensors.wft.source",
+                                  "'sim' needs can.interface = 'virtual'")
+            self._twin_bus = can.Bus(interface="virtual", channel=can_cfg.channel)
+            twins.append(SimWft(truth_at, self._twin_bus, self._db))
+        t0 = time.monotonic()
+        # the scene's clock: seconds since the camera opened (its trigger time base)
+        self._runner = SimSensorRunner(twins, clock=lambda: time.monotonic() - t0)
+        self._runner.start()
 
     def _add(self, reader: Any, name: str) -> None:
         try:
@@ -97,25 +149,41 @@ class SensorHub:
         topic = TOPIC_OF.get(type(reading))
         if topic is None:
             return
-        with self._lock:
+        ref = None
+        with self._lock:  # readings arrive from the serial threads and the CAN thread
             self.readings[topic] += 1
+            self.reference.add(reading)
+            if isinstance(reading, WftReading):
+                ref = self.reference.sample(reading.t_ns)
+                self.references += 1
         try:
             self._sink(topic, reading)
+            if ref is not None:
+                self._sink("/slip/reference", ref)
         except Exception:
             self.sink_errors += 1
             if self.sink_errors == 1:
                 log.exception("sensor reading sink failed")
 
     def stop(self) -> None:
+        if self._runner is not None:
+            self._runner.stop()
+            self._runner = None
+        if self._twin_bus is not None:
+            self._twin_bus.shutdown()
+            self._twin_bus = None
         for r in self._readers:
             try:
                 r.stop()
             except Exception:
                 log.exception("stopping a sensor reader failed")
         self._readers.clear()
+        for link in self._links:
+            link.close()
+        self._links.clear()
 
     def counters(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"readings": dict(self.readings)}
+        out: dict[str, Any] = {"readings": dict(self.readings), "reference": self.references}
         for r in self._readers:
             out[getattr(r, "_name", "reader")] = r.counters()
         if self.can_decoder is not None:

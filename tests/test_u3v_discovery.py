@@ -87,3 +87,13 @@ def test_registry_builds_the_driver_from_a_camera_table(tmp_path: Path) -> None:
         U3VCamera(exposure_us=-1.0)
     with pytest.raises(ValueError, match="unknown u3v option"):
         U3VCamera(widht=64)
+
+
+def test_rigd_devices_lists_the_emulated_cameras(capsys: pytest.CaptureFixture[str]) -> None:
+    from rigd.cli import main
+
+    assert main(["devices", "--emulated", "--can-timeout", "0.5"]) == 0
+    out = capsys.readouterr().out
+    assert "Flea3 FL3-U3-13E4M serial 13374201" in out
+    assert "serial 13374202" in out and "UNUSABLE: not USB3 Vision firmware" in out
+    assert "serial ports:" in out and "CAN interfaces:" in out

@@ -227,6 +227,7 @@ class U3VCamera(Camera):
             raise
         self._session = session
         self._disconnected = False
+        self._seq_offset = 0  # a new session may restart the device's counters
 
     def _bootstrap(self, session: _Session) -> None:
         boot = read_bootstrap(session.gencp)

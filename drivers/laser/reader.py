@@ -14,9 +14,12 @@ from drivers.serial_sensor import SerialSensorReader, StreamParser
 PROTOCOLS = ("ascii", "ild")
 
 
-def make_parser(protocol: str, measuring_range_m: float = 0.2,
+def make_parser(protocol: str, measuring_range_m: float = 0.5,
                 start_of_range_m: float = 0.1) -> StreamParser[LaserReading]:
-    """The parser for `protocol` ("ascii" or "ild"; MR/SMR only matter for "ild")."""
+    """The parser for `protocol` ("ascii" or "ild"; MR/SMR only matter for "ild").
+
+    The defaults are an ILD1420-500's (SMR 100 mm, MR 500 mm); set the rig's sensor's.
+    """
     if protocol == "ascii":
         return LaserAsciiParser()
     if protocol == "ild":
@@ -32,7 +35,7 @@ class LaserReader(SerialSensorReader[LaserReading]):
         protocol: str = "ascii",
         port: serial.SerialBase | None = None,
         baudrate: int = 115_200,
-        measuring_range_m: float = 0.2,
+        measuring_range_m: float = 0.5,
         start_of_range_m: float = 0.1,
         sink: Callable[[LaserReading], None] | None = None,
         max_queue: int = 256,

@@ -23,7 +23,7 @@ class SimLaser:
 
     def __init__(self, truth_at: TruthFn, write: Callable[[bytes], object], *,
                  protocol: str = "ascii", rate_hz: float = 100.0, mount_offset_m: float = 0.0,
-                 measuring_range_m: float = 0.2, start_of_range_m: float = 0.1,
+                 measuring_range_m: float = 0.5, start_of_range_m: float = 0.1,
                  noise_m: float = 0.0, garbage_every: int = 0, seed: int = 0) -> None:
         if protocol not in ("ascii", "ild"):
             raise ValueError(f"laser protocol must be 'ascii' or 'ild', got {protocol!r}")

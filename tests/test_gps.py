@@ -42,6 +42,25 @@ def _xor_ok(line: str) -> bool:
 _TIME_FIELD = {"RMC": 1, "GGA": 1, "GLL": 5, "ZDA": 1, "GBS": 1, "GST": 1, "GNS": 1}
 
 
+def _sentence_speeds(chk: Path) -> dict[int, float]:
+    """{sentence index: speed in m/s} read straight from the RMC/VTG text of a .chk file
+    (knots preferred, km/h else), for every receiver speed, including those gpsd did not
+    report in a TPV."""
+    out: dict[int, float] = {}
+    index = 0
+    for line in chk.read_text(errors="replace").splitlines():
+        if not (line.startswith("$") and _xor_ok(line)):
+            continue
+        fields = line[: line.rfind("*")].split(",")
+        kind = fields[0][3:]
+        if kind == "RMC" and len(fields) > 7 and fields[7]:
+            out[index] = float(fields[7]) * 1852 / 3600
+        elif kind == "VTG" and len(fields) > 7 and (fields[5] or fields[7]):
+            out[index] = float(fields[5]) * 1852 / 3600 if fields[5] else float(fields[7]) / 3.6
+        index += 1
+    return out
+
+
 def _expected_speeds(chk: Path) -> tuple[int, list[tuple[int, float]]]:
     """(number of good sentences, [(sentence index, gpsd TPV speed)]) from a .chk file.
 
@@ -117,6 +136,12 @@ def test_nmea_speeds_match_gpsd(log: Path) -> None:
         assert abs(r.speed_m_s - speed) <= 0.0005 + 1e-9, (seq, r, speed)
     minimum = {"hemi.log": 0, "skytraq-err.log": 0}.get(log.name, 10)
     assert len(pairs) >= minimum
+    # and every speed the receiver sent, whether or not gpsd reported it
+    text_speeds = _sentence_speeds(log.with_suffix(".log.chk"))
+    finite = {r.seq: r.speed_m_s for r in readings if math.isfinite(r.speed_m_s)}
+    assert finite.keys() == text_speeds.keys()
+    for seq, speed in text_speeds.items():
+        assert finite[seq] == pytest.approx(speed, rel=1e-12, abs=1e-12)
 
 
 @needs_data
@@ -245,3 +270,11 @@ def test_real_log_through_a_pty() -> None:
     assert [(r.seq, r.speed_m_s, r.source) for r in got] == [
         (r.seq, r.speed_m_s, r.source) for r in expected
     ]
+
+
+def test_false_ubx_sync_does_not_hold_back_nmea() -> None:
+    vtg = with_checksum("GPVTG,,T,,M,1.000,N,1.852,K,A").encode() + b"\r\n"
+    p = GpsParser()
+    readings = p.feed(b"\xb5\x62\x99\xff\xff" + vtg, 0)  # class 0x99 does not exist
+    assert len(readings) == 1 and readings[0].speed_m_s == pytest.approx(1852 / 3600)
+    assert p.counters()["garbage_bytes"] == 5

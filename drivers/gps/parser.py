@@ -4,7 +4,9 @@ Receivers interleave NMEA text with binary protocols (UBX, and on other receiver
 TSIP, which this parser does not decode). The parser looks for '$' (NMEA) and 0xB5 0x62
 (UBX); everything else is counted as garbage and skipped. NMEA lines are bounded
 (`max_line_bytes`), must be printable ASCII, and must carry a good checksum; UBX payloads
-are bounded (`max_ubx_payload`) and checked with their Fletcher checksum. A sentence or
+are bounded (`max_ubx_payload`), must be of a known message class, and are checked with
+their Fletcher checksum (a false sync in binary data of another protocol can delay the
+parsing of what follows by up to its claimed length, never lose or corrupt it). A sentence or
 frame cut by a binary byte or by a new '$' is dropped and counted. Nothing raises.
 
 Readings: one `GpsReading` per RMC, VTG and NAV-PVT message; GGA updates the fix quality
@@ -149,6 +151,11 @@ class GpsParser:
         if n - i < 2:
             return 0
         if buf[i + 1] != 0x62:
+            self._counts["garbage_bytes"] += 1
+            return 1
+        if n - i < 3:
+            return 0
+        if buf[i + 2] not in ubx.CLASSES:
             self._counts["garbage_bytes"] += 1
             return 1
         if n - i < 6:

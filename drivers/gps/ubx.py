@@ -11,6 +11,10 @@ from drivers.gps.types import FixQuality
 SYNC = b"\xb5\x62"
 NAV_PVT = (0x01, 0x07)
 NAV_PVT_LEN = 92
+#: the message classes u-blox receivers use; a "sync" followed by another class byte is
+#: taken as binary noise at once instead of waiting for a frame of its claimed length
+CLASSES = frozenset({0x01, 0x02, 0x04, 0x05, 0x06, 0x09, 0x0A, 0x0B, 0x0D, 0x10, 0x13,
+                     0x21, 0x27, 0x28, 0x29})
 
 
 def ubx_checksum(body: bytes) -> bytes:

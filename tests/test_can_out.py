@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import uuid
 from pathlib import Path
+from typing import Any
 
 import can
 import cantools
@@ -37,6 +38,12 @@ def _crc_bitwise(data: bytes) -> int:
     return crc ^ 0xFF
 
 
+def _decode(msg_def: cantools.database.Message, data: bytes) -> dict[str, Any]:
+    values = msg_def.decode(data, decode_choices=False)
+    assert isinstance(values, dict)
+    return values
+
+
 def _sample(frame: int, slip: float, valid: bool = True, reason: Reason = Reason.OK,
             n_tyre: int = 40, n_road: int = 300) -> SlipSample:
     return SlipSample(
@@ -61,10 +68,13 @@ def test_crc_check_value() -> None:
 
 def test_dbc_loads_strict_and_reason_table_matches() -> None:
     db = cantools.database.load_file(str(DEFAULT_DBC_PATH), strict=True)
+    assert isinstance(db, cantools.database.can.Database)
     slip = db.get_message_by_name("RigdSlip")
     choices = slip.get_signal_by_name("SlipReason").choices
+    assert choices is not None
     assert {int(k): str(v) for k, v in choices.items()} == {int(r): r.name for r in Reason}
     state = db.get_message_by_name("RigdStatus").get_signal_by_name("StatusCameraState")
+    assert state.choices is not None
     assert {int(k): str(v) for k, v in state.choices.items()} == {
         int(s): s.name for s in CameraState
     }
@@ -113,7 +123,7 @@ def test_brake_controller_decodes_slip_stream(channel: str, tmp_path: Path) -> N
             assert data[0] == _crc_bitwise(SLIP_DATA_ID.to_bytes(2, "little") + data[1:])
             check = rx.check(data, t_ns=i * 10_000_000)
             assert check.status is (E2eStatus.INITIAL if i == 0 else E2eStatus.OK)
-            fields = msg_def.decode(data, decode_choices=False)
+            fields = _decode(msg_def, data)
             counters.append(int(fields["SlipCounter"]))
             assert fields["SlipFrameSeq"] == i % 256
             if i in (11, 12):
@@ -186,7 +196,7 @@ def test_status_decodes(channel: str) -> None:
             got = controller.recv(timeout=1.0)
             assert got is not None and got.arbitration_id == 0x121
             assert rx.check(bytes(got.data), i).usable
-            out.append(msg_def.decode(bytes(got.data), decode_choices=False))
+            out.append(_decode(msg_def, bytes(got.data)))
     finally:
         bus.shutdown()
         controller.shutdown()
@@ -219,7 +229,7 @@ def test_sender_counts_failures_and_reopens(channel: str) -> None:
     assert sender.counters()["failed"] == 3 and sender.counters()["reopens"] == 1
     assert sender.state is SendState.FAILING
     assert sender.send(tx.message(_sample(3, -0.2)))
-    assert sender.state is SendState.OK and sender.consecutive_failures == 0
+    assert sender.counters()["state"] == SendState.OK and sender.consecutive_failures == 0
     sender.close()
     assert not sender.send(tx.message(_sample(4, -0.2)))
 

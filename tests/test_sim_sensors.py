@@ -139,7 +139,7 @@ def test_wft_twin_and_reference_slip_end_to_end() -> None:
     rig = can.Bus(interface="virtual", channel=channel)
     rx = can.Bus(interface="virtual", channel=channel)
     gps_link, laser_link = LoopLink(), LoopLink()
-    wft = SimWft(truth, rig, db, rate_hz=100.0)
+    wft = SimWft(truth, rig, db, rate_hz=100.0, garbage_every=10)
     gps = SimGps(truth, gps_link.write, protocol="nmea")
     laser = SimLaser(truth, laser_link.write, protocol="ascii", mount_offset_m=0.1)
     ref = ReferenceSlip(ReferenceConfig(laser_offset_m=0.1))
@@ -156,12 +156,15 @@ def test_wft_twin_and_reference_slip_end_to_end() -> None:
             wfts: list[WftReading] = _collect(wft_reader.get, 100)
             laser_readings = _collect(laser_reader.get, 100)
             gps_readings = _collect(gps_reader.get, 20)
+            can_counters = wft_reader.counters()
     finally:
         rig.shutdown()
         rx.shutdown()
         gps_link.close()
         laser_link.close()
     assert len(wfts) == 100 and len(laser_readings) == 100 and len(gps_readings) == 20
+    assert wft.garbage_injected == 20
+    assert can_counters["unknown_id"] == 10 and can_counters["wft_bad_dlc"] == 10
     assert wfts[10].fx_n == -3000.0 and wfts[10].my_nm == pytest.approx(900.0, abs=0.2)
     for r in sorted([*wfts, *laser_readings, *gps_readings], key=lambda r: r.t_ns):
         ref.add(r)

@@ -20,6 +20,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _cameras(emulated: bool) -> list[str]:
     import usb.core
 
+    from drivers.camera.errors import BackendUnavailable
     from drivers.camera.u3v import list_cameras
 
     backend = None
@@ -30,7 +31,7 @@ def _cameras(emulated: bool) -> list[str]:
                                   EmulatedCamera("13374202", legacy_firmware=True))
     try:
         found = list_cameras(backend)
-    except usb.core.NoBackendError:
+    except BackendUnavailable:
         return ["  (no libusb backend: install libusb-1.0 to see USB cameras)"]
     except usb.core.USBError as err:
         return [f"  (cannot enumerate USB devices: {err}; permissions? see "

@@ -15,16 +15,17 @@ number, re-bootstrap, re-apply the configuration and carry on (counted as reconn
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import usb.core
 import usb.util
 
-from drivers.camera.base import Camera, CameraState, Frame, FrameStatus
+from drivers.camera.base import Camera, CameraState, Frame
 from drivers.camera.errors import (
     CameraDisconnected,
     CameraError,
@@ -34,8 +35,9 @@ from drivers.camera.errors import (
 )
 from drivers.camera.u3v import descriptors, stream
 from drivers.camera.u3v.bootstrap import (
+    TIMESTAMP_LATCH_BIT,
+    Abrm,
     Bootstrap,
-    latch_timestamp,
     link_alarm_message,
     read_bootstrap,
 )
@@ -142,7 +144,10 @@ class U3VCamera(Camera):
         self.xml_from_cache: bool | None = None
         self._seq_offset = 0  # FrameCounter - block id, learned from chunked frames
         self._next_latch = 0.0
-        self._disconnected = False
+        self._ts_id: int | None = None  # chunk ids of ChunkTimestamp / ChunkFrameCounter
+        self._fc_id: int | None = None
+        #: the last frame's raw device timestamp (ticks), for diagnostics
+        self.last_device_ticks: int | None = None
 
     # -- Camera hooks -----------------------------------------------------------------
     def _open(self) -> None:
@@ -166,8 +171,6 @@ class U3VCamera(Camera):
         assert session is not None and session.reader is not None
         try:
             raw = session.reader.read(max(deadline - time.monotonic(), 0.001))
-            if time.monotonic() >= self._next_latch:
-                self._latch(session)
         except CameraTimeout as err:
             trig = f"is the hardware trigger on {self.trigger} running?" if self.trigger \
                 else "is the camera free-running?"
@@ -178,6 +181,8 @@ class U3VCamera(Camera):
             if is_disconnect(err):
                 self._lost(err)
             raise CameraProtocolError(f"camera {self._bound_serial}: USB error: {err}") from err
+        if time.monotonic() >= self._next_latch:
+            self._latch(session)
         return self._to_frame(raw)
 
     # -- frames -----------------------------------------------------------------------
@@ -189,15 +194,22 @@ class U3VCamera(Camera):
         self.last_device_ticks = ticks
         return Frame(seq, self.timemap.to_host_ns(ticks), raw.t_host_ns, raw.image, raw.status)
 
-    last_device_ticks: int | None = None
-
     def _latch(self, session: _Session) -> None:
-        before = time.monotonic_ns()
-        ticks = latch_timestamp(session.gencp)
-        after = time.monotonic_ns()
+        """One clock sample. A failure costs the sample, never the frame just read: a
+        disconnect shows on the next stream read."""
+        self._next_latch = time.monotonic() + self.latch_interval_s
+        try:
+            before = time.monotonic_ns()
+            # the device latches while handling the write: its round trip brackets the latch
+            session.gencp.write_u32(Abrm.TIMESTAMP_LATCH, TIMESTAMP_LATCH_BIT)
+            after = time.monotonic_ns()
+            ticks = session.gencp.read_u64(Abrm.TIMESTAMP)
+        except (CameraError, usb.core.USBError, usb.core.NoBackendError) as err:
+            self.count("latch_errors")
+            _log.debug("camera %s: timestamp latch failed: %s", self._bound_serial, err)
+            return
         if not self.timemap.add(ticks, before, after):
             self.count("latch_rejected")
-        self._next_latch = time.monotonic() + self.latch_interval_s
 
     # -- connection -------------------------------------------------------------------
     def _connect(self) -> None:
@@ -218,15 +230,16 @@ class U3VCamera(Camera):
             self._configure(session)
             self._start(session)
         except BaseException as err:
+            self._stop(session)  # best effort: do not leave it streaming into nothing
             self._release(session)
             if isinstance(err, (usb.core.USBError, usb.core.NoBackendError)):
                 if is_disconnect(err):
                     raise CameraDisconnected(
                         f"camera {info.serial} went away while opening: {err}") from err
-                raise CameraProtocolError(f"camera {info.serial}: USB error: {err}") from err
+                raise CameraProtocolError(
+                    f"camera {info.serial}: USB error: {err}{_usb_hint(err)}") from err
             raise
         self._session = session
-        self._disconnected = False
         self._seq_offset = 0  # a new session may restart the device's counters
 
     def _bootstrap(self, session: _Session) -> None:
@@ -275,6 +288,8 @@ class U3VCamera(Camera):
         self.applied = {}
         f.execute("AcquisitionStop")  # a previous run may have left it streaming
         stream.set_stream_enable(session.gencp, self._sirm(session), False)
+        if f.has("AcquisitionMode") and "Continuous" in f.entries("AcquisitionMode"):
+            self._set(f, "AcquisitionMode", "Continuous")
         self._set(f, "PixelFormat", "Mono8")
         # offsets to 0 first so that any width/height fits, then the window
         self._set(f, "OffsetX", 0)
@@ -291,12 +306,9 @@ class U3VCamera(Camera):
             self._set(f, "Gain", float(self.gain_db))
         self._configure_trigger(f)
         self._configure_chunks(f)
-        self._ts_id = f.chunk_id("ChunkTimestamp") if self.applied.get("ChunkModeActive") else None
-        self._fc_id = (f.chunk_id("ChunkFrameCounter")
-                       if self.applied.get("ChunkModeActive") else None)
-
-    _ts_id: int | None = None
-    _fc_id: int | None = None
+        chunks = bool(self.applied.get("ChunkModeActive"))
+        self._ts_id = f.chunk_id("ChunkTimestamp") if chunks else None
+        self._fc_id = f.chunk_id("ChunkFrameCounter") if chunks else None
 
     def _configure_trigger(self, f: Features) -> None:
         offered = f.entries("TriggerSelector")
@@ -305,6 +317,10 @@ class U3VCamera(Camera):
             raise FeatureError(
                 f"camera {self._bound_serial}: TriggerSelector offers {offered}, none of "
                 f"{', '.join(TRIGGER_SELECTOR_PREFERENCE)}")
+        for other in offered:  # a trigger left armed by another program would fire too
+            if other != selector:
+                f.set("TriggerSelector", other)
+                f.set("TriggerMode", "Off")
         self._set(f, "TriggerSelector", selector)
         self._set(f, "TriggerMode", "Off")  # source/activation can only change while off
         if self.trigger is None:
@@ -348,8 +364,8 @@ class U3VCamera(Camera):
             buffers=self.buffers, chunk_ids=(self._ts_id, self._fc_id))
         for _ in range(3):  # a first clock fit before the first frame
             self._latch(session)
+        session.streaming = True  # from here on, a failure must stop it again
         f.execute("AcquisitionStart")
-        session.streaming = True
         _log.info("camera %s streaming: payload %d bytes, transfers %s", self._bound_serial,
                   payload, layout.pieces)
 
@@ -373,48 +389,42 @@ class U3VCamera(Camera):
         with contextlib.suppress(usb.core.USBError, usb.core.NoBackendError):
             usb.util.dispose_resources(session.dev)
 
-    def _lost(self, err: BaseException) -> None:
+    def _lost(self, err: BaseException) -> NoReturn:
         session, self._session = self._session, None
         if session is not None:
             self._release(session)
-        self._disconnected = True
         self.state = CameraState.DISCONNECTED
         self.count("disconnects")
         _log.warning("camera %s disconnected (%s): will poll for it", self._bound_serial, err)
         raise CameraDisconnected(f"camera {self._bound_serial} disconnected: {err}") from err
 
     def _reconnect(self, deadline: float) -> None:
-        """Poll for the same serial until `deadline`; re-bootstrap and reconfigure."""
+        """Poll for the same serial until `deadline`; re-bootstrap and reconfigure.
+
+        Any failure while the device comes back (not enumerated yet, still booting and not
+        answering GenCP, gone again) means "not back yet"; the error is kept for the message.
+        """
+        last: CameraError | None = None
         while True:
             try:
                 self._connect()
-            except CameraNotFound:
-                pass
-            except CameraDisconnected:
-                pass  # vanished again while opening: keep polling
-            left = deadline - time.monotonic()
+            except CameraError as err:
+                last = err
             if self._session is not None:
-                self.timemap_reset_note()
                 self.note_reconnect()
                 _log.warning("camera %s reconnected, configuration re-applied",
                              self._bound_serial)
                 return
+            left = deadline - time.monotonic()
             if left <= 0:
                 self.state = CameraState.DISCONNECTED
+                why = f": {last}" if last is not None and not isinstance(
+                    last, CameraNotFound) else ""
                 raise CameraDisconnected(
-                    f"camera {self._bound_serial} still disconnected (polling for it)")
+                    f"camera {self._bound_serial} still disconnected (polling for it){why}")
             time.sleep(min(self.reconnect_poll_s, left))
 
-    def timemap_reset_note(self) -> None:
-        """After a reconnect the device clock restarted: the new fit comes from `_start`."""
-        self._seq_offset = 0
-        self._next_latch = time.monotonic() + self.latch_interval_s
-
     # -- diagnostics ------------------------------------------------------------------
-    @property
-    def frame_status_ok(self) -> FrameStatus:
-        return FrameStatus.OK
-
     def gencp_counters(self) -> dict[str, int]:
         s = self._session
         if s is None:
@@ -426,3 +436,13 @@ class U3VCamera(Camera):
     @property
     def session_gencp(self) -> GenCP | None:
         return None if self._session is None else self._session.gencp
+
+
+def _usb_hint(err: BaseException) -> str:
+    """What a user can do about the common USB errors."""
+    code = getattr(err, "errno", None)
+    if code == errno.EBUSY:
+        return " (another program holds the camera: FlyCapture, a second rigd?)"
+    if code == errno.EACCES:
+        return " (no permission: install systemd/99-rigd-camera.rules, join group rigd)"
+    return ""

@@ -17,7 +17,7 @@ from typing import Any
 import usb.core
 import usb.util
 
-from drivers.camera.errors import CameraNotFound
+from drivers.camera.errors import BackendUnavailable, CameraNotFound
 
 DEVICE_CLASS = (0xEF, 0x02, 0x01)
 CONTROL_CLASS = (0xEF, 0x05, 0x00)
@@ -173,13 +173,18 @@ def endpoints(dev: Any) -> Endpoints:
 
 
 def _find_all(backend: Any) -> Iterator[Any]:
-    return iter(usb.core.find(find_all=True, backend=backend))
+    try:
+        return iter(list(usb.core.find(find_all=True, backend=backend)))
+    except usb.core.NoBackendError as err:
+        raise BackendUnavailable(
+            "camera backend 'u3v' unavailable: pyusb finds no libusb (install libusb-1.0)"
+        ) from err
 
 
 def list_cameras(backend: Any = None) -> list[CameraListing]:
     """Every U3V camera on the bus, and old-firmware Point Grey cameras marked unusable.
 
-    Raises `usb.core.NoBackendError` when no libusb is installed (the caller reports it).
+    Raises `BackendUnavailable` when pyusb finds no libusb.
     """
     found: list[CameraListing] = []
     for dev in _find_all(backend):

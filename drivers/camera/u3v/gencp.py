@@ -146,8 +146,7 @@ class GenCP:
 
     def write(self, address: int, data: bytes) -> None:
         step = (self.max_cmd_bytes - HEADER.size - 8) & ~3
-        pos = 0
-        while pos < len(data) or (pos == 0 and not data):
+        for pos in range(0, max(len(data), 1), step):
             piece = data[pos : pos + step]
             ack = self._transact(Cmd.WRITEMEM_CMD, struct.pack("<Q", address + pos) + piece,
                                  Cmd.WRITEMEM_ACK, address + pos, "write")
@@ -157,9 +156,6 @@ class GenCP:
                     raise CameraProtocolError(
                         f"GenCP write at 0x{address + pos:X}: {written} of {len(piece)} bytes "
                         "written")
-            pos += len(piece)
-            if not data:
-                break
 
     def read_u32(self, address: int) -> int:
         return int(struct.unpack("<I", self.read(address, 4))[0])

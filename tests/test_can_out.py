@@ -79,6 +79,7 @@ def test_dbc_loads_strict_and_reason_table_matches() -> None:
         int(s): s.name for s in CameraState
     }
     assert "0x1D" in (slip.get_signal_by_name("SlipCRC").comment or "")
+    assert slip.cycle_time == 10 and db.get_message_by_name("RigdStatus").cycle_time == 100
 
 
 def test_load_dbc_errors_name_the_file(tmp_path: Path) -> None:

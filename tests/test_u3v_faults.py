@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 import usb.core
 
-from drivers.camera import CameraDisconnected, CameraState, CameraTimeout, FrameStatus
+from drivers.camera import (
+    CameraDisconnected,
+    CameraProtocolError,
+    CameraState,
+    CameraTimeout,
+    FrameStatus,
+)
 from drivers.camera.u3v import U3VCamera
 from drivers.camera.u3v.emulator import EmulatedCamera, EmulatorBackend
 from drivers.camera.u3v.emulator import genicam_xml as gx
@@ -74,6 +80,18 @@ def test_trailer_overrun_status_is_corrupt(rig: Rig) -> None:
     assert (c["trailer_errors"], c["incomplete"]) == (1, 1)
 
 
+def test_lost_trailer_shows_as_incomplete_and_the_next_frame_is_kept(rig: Rig) -> None:
+    emu, _, cam = rig
+    emu.faults.drop_trailer = 1
+    emu.trigger()
+    emu.trigger()  # its leader arrives where frame 1's trailer was due
+    f1 = cam.read_frame(1.0)
+    assert (f1.seq, f1.status) == (1, FrameStatus.INCOMPLETE)
+    f2 = cam.read_frame(1.0)
+    assert (f2.seq, f2.status) == (2, FrameStatus.OK)
+    assert np.array_equal(f2.image, emu.source(1, H, W))
+
+
 def test_pending_ack_delays_are_tolerated(rig: Rig) -> None:
     emu, _, cam = rig
     emu.faults.pending_acks, emu.faults.pending_ms = 4, 300  # longer than the 200 ms timeout
@@ -95,6 +113,14 @@ def test_stalled_endpoint_is_reset_and_streaming_resumes(rig: Rig) -> None:
     assert cam.counters()["stream_resets"] == 1
     assert not emu.stream_halted
     assert _next(emu, cam) == (3, FrameStatus.OK)
+
+
+def test_endpoint_that_keeps_stalling_is_an_error_not_a_hang(rig: Rig) -> None:
+    emu, _, cam = rig
+    emu.faults.stuck_halt = True
+    emu.halt_stream()
+    with pytest.raises(CameraProtocolError, match="keeps failing after 3 resets"):
+        cam.read_frame(1.0)
 
 
 def test_unplug_then_replug_reconnects_and_reapplies_the_configuration(rig: Rig) -> None:

@@ -38,6 +38,8 @@ MONO8 = 0x01080001
 MAX_LEADER_TRAILER = 1024
 #: larger payloads are split into several transfers (then copied into the frame buffer)
 MAX_SINGLE_TRANSFER = 32 << 20
+#: endpoint resets tolerated within one read before the stream is declared broken
+MAX_RESTARTS_PER_READ = 3
 
 
 class PayloadType(enum.IntEnum):
@@ -215,10 +217,16 @@ class StreamReader:
     def read(self, timeout_s: float) -> RawFrame:
         """The next frame (possibly flagged INCOMPLETE/CORRUPT); CameraTimeout if none."""
         deadline = time.monotonic() + timeout_s
+        restarts = 0
         while True:
             try:
                 frame = self._read_one(deadline)
-            except _Restart:
+            except _Restart as err:
+                restarts += 1
+                if restarts > MAX_RESTARTS_PER_READ:
+                    raise CameraProtocolError(
+                        f"stream endpoint 0x{self._ep:02X} keeps failing after {restarts - 1} "
+                        "resets") from err
                 continue
             if frame is not None:
                 return frame

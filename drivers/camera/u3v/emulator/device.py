@@ -100,6 +100,8 @@ class Faults:
     pending_acks: int = 0  # commands answered first with PENDING_ACK
     pending_ms: int = 50
     drop_acks: int = 0  # commands never answered (the host must retry)
+    drop_trailer: int = 0  # frames sent without their trailer (the next leader follows)
+    stuck_halt: bool = False  # a halted stream endpoint ignores clear-halt (broken device)
 
 
 @dataclass(slots=True)
@@ -425,7 +427,7 @@ class EmulatedCamera:
 
     def set_halt(self, ep: int, halted: bool) -> None:
         with self._cv:
-            if ep & 0x7F == 0x02:
+            if ep & 0x7F == 0x02 and not (self.faults.stuck_halt and not halted):
                 self.stream_halted = halted
                 if halted:
                     self._stream.clear()
@@ -489,8 +491,11 @@ class EmulatedCamera:
                 return True
             self._stream.append(leader)
             self._stream.extend(transfers)
-            self._stream.append(trailer)
-            self._stream_frames += 1
+            if self.faults.drop_trailer > 0:
+                self.faults.drop_trailer -= 1
+            else:
+                self._stream.append(trailer)
+                self._stream_frames += 1
             self.stats.frames_sent += 1
             self.stats.sent.append((block_id, counter, ticks, t_host))
             self.stats.produce_cpu_ns += time.thread_time_ns() - cpu0

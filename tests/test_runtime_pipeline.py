@@ -86,6 +86,8 @@ class ScriptCamera(Camera):
         self.period_s = period_s
         self.reads = 0
         self.opens = 0
+        self.sink: Collect | None = None
+        self.at_arrival: dict[int, int] = {}
 
     def _open(self) -> None:
         self.opens += 1
@@ -107,6 +109,8 @@ class ScriptCamera(Camera):
         if step == "bad":
             return Frame(self.reads, None, time.monotonic_ns(), _image(0), FrameStatus.INCOMPLETE)
         assert isinstance(step, int)
+        if self.sink is not None:
+            self.at_arrival[step] = len(self.sink.outputs)
         return Frame(step, step * 10_000_000, time.monotonic_ns(), _image(step))
 
 
@@ -114,12 +118,13 @@ class ScriptCamera(Camera):
 class Collect:
     outputs: list[Output]
     camera: ScriptCamera | None = None
-    reads_at_publish: list[int] | None = None
+    ahead: list[int] | None = None
 
     def publish(self, out: Output) -> None:
+        if self.camera is not None and self.ahead is not None and out.frame is not None:
+            # outputs published between this frame's arrival and its own output
+            self.ahead.append(len(self.outputs) - self.camera.at_arrival[out.frame.seq])
         self.outputs.append(out)
-        if self.camera is not None and self.reads_at_publish is not None:
-            self.reads_at_publish.append(self.camera.reads)
 
 
 class CanStandIn:
@@ -225,8 +230,9 @@ def test_overflow_drops_oldest_counts_and_bounds_latency() -> None:
     n = 300
     est = StandInEstimator({i: 0.005 for i in range(n)})
     cam = ScriptCamera(list(range(n)))
-    reads: list[int] = []
-    sink = Collect([], cam, reads)
+    ahead: list[int] = []
+    sink = Collect([], cam, ahead)
+    cam.sink = sink
     can = CanStandIn()
     depth, workers = 4, 1
     health = _run(cam, est, PipelineOptions(queue_depth=depth, workers=workers), sink, can)
@@ -237,8 +243,6 @@ def test_overflow_drops_oldest_counts_and_bounds_latency() -> None:
     assert len(published) + snap.queue_drops == n
     assert published == sorted(published)
     assert snap.queue_high_water <= depth
-    # latency is bounded in frames: when a frame is published, at most the queue plus the
-    # in-flight items (workers + 1) plus the one being read came after it
-    bound = depth + workers + 1 + 2
-    for frame, reads_then in zip(published, reads, strict=True):
-        assert reads_then - (frame + 1) <= bound
+    # bounded latency: a frame waits for at most the queue, the in-flight items
+    # (workers + 1), the one the dispatcher holds and the one being measured
+    assert ahead and max(ahead) <= depth + (workers + 1) + 2

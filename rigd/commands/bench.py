@@ -1,0 +1,81 @@
+"""`rigd bench`: the simulated rig at full rate; throughput, drops, latency, memory."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+NAME = "bench"
+HELP = "run the simulated rig and print sustained fps, drops, frame-to-CAN latency, memory"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--duration", metavar="S", type=float, default=20.0,
+                        help="seconds to run (default 20; the target is shown over 60)")
+    parser.add_argument("--config", metavar="FILE", default=None,
+                        help="configuration (default: the embedded simulated rig)")
+    parser.add_argument("--no-record", action="store_true",
+                        help="without the MCAP recorder (default: record to a temp dir)")
+    parser.add_argument("--workers", type=int, default=None, help="override pipeline.workers")
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+    import tempfile
+    import threading
+    import uuid
+
+    from rigd.config import load_config
+    from rigd.errors import RigdError
+    from rigd.runtime.daemon import Daemon, format_summary, rss_bytes
+
+    try:
+        cfg = load_config(args.config)
+    except RigdError as err:
+        print(f"rigd bench: {err}", file=sys.stderr)
+        return 2
+    if args.config is None:
+        # a private virtual CAN channel: a bench never talks to a running daemon's bus
+        cfg = dataclasses.replace(
+            cfg, can=dataclasses.replace(cfg.can, channel=f"bench-{uuid.uuid4().hex[:8]}"))
+    if args.workers is not None:
+        if args.workers < 1:
+            print("rigd bench: --workers must be >= 1", file=sys.stderr)
+            return 2
+        cfg = dataclasses.replace(
+            cfg, pipeline=dataclasses.replace(cfg.pipeline, workers=args.workers))
+    if args.no_record:
+        cfg = dataclasses.replace(cfg, recording=dataclasses.replace(cfg.recording,
+                                                                     enabled=False))
+    rss: list[int] = []
+    stop = threading.Event()
+
+    def sample_rss() -> None:
+        while not stop.wait(1.0):
+            rss.append(rss_bytes())
+
+    with tempfile.TemporaryDirectory(prefix="rigd-bench-") as tmp:
+        daemon = Daemon(cfg, record_dir=tmp, readout=None)
+        sampler = threading.Thread(target=sample_rss, daemon=True)
+        sampler.start()
+        try:
+            summary = daemon.run(args.duration)
+        except RigdError as err:
+            print(f"rigd bench: {err}", file=sys.stderr)
+            return 2
+        finally:
+            stop.set()
+            sampler.join()
+        rec_bytes = summary.recorder.get("bytes", 0)
+    mib = 1024 * 1024
+    print(format_summary(summary))
+    print(f"workers {cfg.pipeline.workers}, queue depth {cfg.pipeline.queue_depth}, "
+          f"recording {'off' if args.no_record else f'on ({rec_bytes / mib:.0f} MiB)'}")
+    print(f"RSS MiB: start {summary.rss_start_bytes / mib:.1f}, "
+          f"end {summary.rss_end_bytes / mib:.1f}", end="")
+    if len(rss) >= 4:
+        half = rss[len(rss) // 2:]
+        print(f"; second half min {min(half) / mib:.1f} max {max(half) / mib:.1f}")
+    else:
+        print()
+    return 0

@@ -1,0 +1,341 @@
+"""End to end on the simulated rig: `rigd run`, the brake controller on the same virtual CAN
+channel, the recording, SIGTERM, camera faults, queue overflow, and replay.
+
+The brake controller here is the receiver the DBC describes: it decodes RigdSlip and
+RigdStatus with configs/rigd.dbc and checks CRC and alive counter with the E2E receiver.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+import pytest
+
+from drivers.camera.base import Frame
+from drivers.camera.sim import SimCamera
+from rigd import cli
+from rigd.canbus.dbc import load_dbc
+from rigd.canbus.e2e import SLIP_DATA_ID, STATUS_DATA_ID, E2eReceiver, E2eStatus
+from rigd.config import Config, parse_config
+from rigd.measure.types import Reason
+from rigd.record.reader import open_recording
+from rigd.runtime.daemon import Daemon
+from rigd.runtime.pipeline import EventKind, Output
+
+DB = load_dbc()
+SLIP_ID = DB.get_message_by_name("RigdSlip").frame_id
+STATUS_ID = DB.get_message_by_name("RigdStatus").frame_id
+
+
+def _toml(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f'"{value}"'
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    return repr(value)
+
+
+def _config_text(channel: str, record_dir: Path, camera: dict[str, Any], *,
+                 sensors: str = "sim", record: bool = True, extra: str = "") -> str:
+    options = "\n".join(f"{k} = {_toml(v)}" for k, v in camera.items())
+    sensor_tables = "".join(f"[sensors.{n}]\nsource = \"{sensors}\"\n"
+                            for n in ("gps", "laser", "wft"))
+    return (
+        "[camera]\nbackend = \"sim\"\nstall_timeout_s = 0.1\n"
+        f"[camera.options]\n{options}\n"
+        f"[can]\ninterface = \"virtual\"\nchannel = \"{channel}\"\n"
+        f"[recording]\nenabled = {_toml(record)}\ndirectory = \"{record_dir}\"\n"
+        f"{sensor_tables}{extra}"
+    )
+
+
+def _write_config(tmp_path: Path, camera: dict[str, Any], **kw: Any) -> tuple[Path, str]:
+    channel = f"e2e-{uuid.uuid4().hex}"
+    path = tmp_path / "rig.toml"
+    path.write_text(_config_text(channel, tmp_path / "rec", camera, **kw))
+    return path, channel
+
+
+@dataclass(frozen=True)
+class Heard:
+    t_ns: int
+    msg: can.Message
+
+
+class BrakeController:
+    """Listens on the virtual channel like the brake controller would."""
+
+    def __init__(self, channel: str) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.heard: list[Heard] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self.bus.recv(timeout=0.05)
+            if msg is not None:
+                self.heard.append(Heard(time.monotonic_ns(), msg))
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.bus.shutdown()
+
+    def decoded(self, frame_id: int) -> list[dict[str, Any]]:
+        return [dict(DB.decode_message(h.msg.arbitration_id, h.msg.data, decode_choices=False))
+                for h in self.heard if h.msg.arbitration_id == frame_id]
+
+    def e2e(self, frame_id: int, data_id: int) -> list[E2eStatus]:
+        rx = E2eReceiver(data_id, timeout_ns=10 * 10**9)
+        return [rx.check(h.msg.data, h.t_ns).status
+                for h in self.heard if h.msg.arbitration_id == frame_id]
+
+
+def _slips(path: Path) -> list[dict[str, Any]]:
+    return [dict(obj) for _, _, _, obj in open_recording(path).iter(["/slip"])]
+
+
+def _only_recording(directory: Path) -> Path:
+    files = sorted(directory.glob("*.mcap"))
+    assert len(files) == 1, files
+    return files[0]
+
+
+def _check_never_wrongly_valid(slip_frames: list[dict[str, Any]]) -> None:
+    for f in slip_frames:
+        if f["SlipValid"] == 1:
+            assert int(f["SlipReason"]) == 0 and math.isfinite(float(f["SlipRatio"]))
+        else:
+            assert int(f["SlipReason"]) != 0
+            assert float(f["SlipRatio"]) == 0.0
+
+
+# -- rigd run on the simulated rig ----------------------------------------------------
+
+
+def test_rigd_run_brake_controller_sees_every_sample_and_the_recording_has_them(
+    tmp_path: Path,
+) -> None:
+    cfg, channel = _write_config(tmp_path, {"scenario": "slow-drive", "fps": 25.0})
+    brake = BrakeController(channel)
+    try:
+        status = cli.main(["run", "--config", str(cfg), "--duration", "3"])
+    finally:
+        brake.stop()
+    assert status == 0
+    rec = _only_recording(tmp_path / "rec")
+    recording = open_recording(rec)
+    assert recording.finished
+    counts = recording.message_counts()
+    assert counts.get("/camera/image", 0) > 0
+    samples = _slips(rec)
+    assert samples, "no /slip in the recording"
+
+    slip_frames = brake.decoded(SLIP_ID)
+    # one RigdSlip per published sample, in the same order, nothing lost on the way
+    assert len(slip_frames) == len(samples)
+    statuses = brake.e2e(SLIP_ID, SLIP_DATA_ID)
+    assert statuses[0] is E2eStatus.INITIAL
+    assert set(statuses[1:]) == {E2eStatus.OK}
+    for f, s in zip(slip_frames, samples, strict=True):
+        assert f["SlipFrameSeq"] == s["frame"] % 256
+        # a sample is sent as valid exactly when it is valid, and with its reason
+        assert f["SlipValid"] == int(bool(s["valid"]))
+        if not s["valid"]:
+            assert int(f["SlipReason"]) == s["reason"] != 0
+        else:
+            assert abs(float(f["SlipRatio"]) - s["slip"]) < 1e-3
+    _check_never_wrongly_valid(slip_frames)
+    # every frame received is in the recording; each has a sample unless the queue dropped it
+    assert counts["/camera/image"] >= len(samples)
+    # the status message, with its own counter
+    st = brake.e2e(STATUS_ID, STATUS_DATA_ID)
+    assert len(st) >= 5 and set(st[1:]) == {E2eStatus.OK}
+    # the simulated sensors went through their real parsers into the recording
+    assert counts.get("/gps", 0) > 0 and counts.get("/laser", 0) > 0
+    assert counts.get("/wft", 0) > 0 and counts.get("/slip/reference", 0) > 0
+
+
+def test_sigterm_mid_run_leaves_a_clean_finished_file(tmp_path: Path) -> None:
+    cfg, channel = _write_config(tmp_path, {"scenario": "slow-drive", "fps": 25.0},
+                                 sensors="off")
+    rec_dir = tmp_path / "rec"
+    brake = BrakeController(channel)
+
+    def terminate() -> None:
+        # wait until frames are being processed, then stop the daemon as systemd does
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not any(
+            h.msg.arbitration_id == SLIP_ID for h in brake.heard
+        ):
+            time.sleep(0.05)
+        time.sleep(1.0)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    killer = threading.Thread(target=terminate)
+    killer.start()
+    t0 = time.monotonic()
+    try:
+        status = cli.main(["run", "--config", str(cfg), "--duration", "120"])
+    finally:
+        killer.join()
+        brake.stop()
+    assert status == 0
+    assert time.monotonic() - t0 < 120, "SIGTERM did not stop the run"
+    rec = _only_recording(rec_dir)
+    recording = open_recording(rec)
+    assert recording.finished and recording.indexed
+    samples = _slips(rec)
+    # the queued frames were processed and recorded before the file was finished
+    assert len(samples) == len(brake.decoded(SLIP_ID)) > 0
+
+
+# -- faults -------------------------------------------------------------------------
+
+
+def _fault_config(tmp_path: Path, camera: dict[str, Any], extra: str = "") -> tuple[Config, str]:
+    channel = f"e2e-{uuid.uuid4().hex}"
+    text = _config_text(channel, tmp_path / "rec", camera, sensors="off", record=False,
+                        extra=extra)
+    return parse_config(text, "fault.toml"), channel
+
+
+def test_camera_stall_and_disconnect_then_valid_again(tmp_path: Path) -> None:
+    # a virtual-clock camera and a lossless queue: every frame is measured, so the
+    # sequence of reasons on CAN is the camera's story, not the machine's load
+    cfg, channel = _fault_config(tmp_path, {})
+    cam = SimCamera("slow-drive", fps=25.0, realtime=False,
+                    stall_s=(0.8, 1.2), disconnect_s=(2.0, 2.4), duration_s=4.0)
+    brake = BrakeController(channel)
+    daemon = Daemon(cfg, camera=cam, lossless=True)
+    seen: list[Output] = []
+
+    class Watch:
+        def publish(self, out: Output) -> None:
+            seen.append(out)
+            if out.kind is EventKind.FRAME and out.frame is not None \
+                    and cam.trigger_time_s(out.frame.seq) > 3.0:
+                daemon.request_stop()
+
+    daemon._extra.append(Watch())
+    try:
+        summary = daemon.run(duration_s=60)
+    finally:
+        brake.stop()
+    frames = brake.decoded(SLIP_ID)
+    assert len(frames) == summary.samples == len(seen)
+    assert set(brake.e2e(SLIP_ID, SLIP_DATA_ID)[1:]) == {E2eStatus.OK}
+    _check_never_wrongly_valid(frames)
+    reasons = [int(f["SlipReason"]) for f in frames]
+    valid = [f["SlipValid"] == 1 for f in frames]
+    stalled = [i for i, r in enumerate(reasons) if r == Reason.CAMERA_STALLED]
+    gone = [i for i, r in enumerate(reasons) if r == Reason.CAMERA_DISCONNECTED]
+    assert stalled and gone
+    assert summary.stalls == len(stalled) and summary.disconnects == len(gone)
+    # valid before the stall, again between stall and disconnect, and after it
+    assert any(valid[: stalled[0]])
+    assert any(valid[stalled[-1] + 1: gone[0]])
+    assert any(valid[gone[-1] + 1:])
+    # the invalid samples during the faults are contiguous runs of the fault's reason
+    assert stalled == list(range(stalled[0], stalled[-1] + 1))
+    assert gone == list(range(gone[0], gone[-1] + 1))
+    # the first frame after each fault starts a new pair: never valid
+    assert not valid[stalled[-1] + 1] and not valid[gone[-1] + 1]
+
+
+class _OrderedSim(SimCamera):
+    """SimCamera noting, per frame, how many outputs had been published when it arrived."""
+
+    def __init__(self, **kw: Any) -> None:
+        super().__init__(**kw)
+        self.published = 0
+        self.at_arrival: dict[int, int] = {}
+
+    def read_frame(self, timeout_s: float = 1.0) -> Frame:
+        frame = super().read_frame(timeout_s)
+        self.at_arrival[frame.seq] = self.published
+        return frame
+
+
+def test_queue_overflow_is_counted_and_latency_stays_bounded(tmp_path: Path) -> None:
+    depth, workers = 2, 1
+    cfg, channel = _fault_config(
+        tmp_path, {}, extra=f"[pipeline]\nqueue_depth = {depth}\nworkers = {workers}\n")
+    cam = _OrderedSim(scenario="braking-ramp", fps=100.0)
+    ahead: list[int] = []
+
+    class Watch:
+        def publish(self, out: Output) -> None:
+            if out.kind is EventKind.FRAME and out.frame is not None:
+                # outputs published between this frame's arrival and its own output: the
+                # items that were ahead of it (queued, in flight, being processed)
+                ahead.append(cam.published - cam.at_arrival[out.frame.seq])
+            cam.published += 1
+
+    brake = BrakeController(channel)
+    daemon = Daemon(cfg, camera=cam, extra_publishers=[Watch()])
+    try:
+        summary = daemon.run(duration_s=2.5)
+    finally:
+        brake.stop()
+    # the measurement cannot keep up with 100 Hz on one worker here: the queue sheds
+    assert summary.queue_drops > 0
+    # every queued item is either published or counted as dropped
+    assert summary.samples == (summary.frames + summary.stalls + summary.disconnects
+                               - summary.queue_drops)
+    assert len(brake.decoded(SLIP_ID)) == summary.samples
+    # bounded latency: however far behind, a frame never waits for more than the queue,
+    # the items in flight (workers + 1), the one the dispatcher holds and the one being
+    # measured; so its latency is at most that many measurement times
+    assert ahead and max(ahead) <= depth + (workers + 1) + 2
+
+
+# -- replay -------------------------------------------------------------------------
+
+
+def test_replay_fast_twice_gives_identical_slip(tmp_path: Path) -> None:
+    cfg, _ = _write_config(tmp_path, {"scenario": "slow-drive", "fps": 25.0})
+    assert cli.main(["run", "--config", str(cfg), "--duration", "2"]) == 0
+    original = _only_recording(tmp_path / "rec")
+    n_images = open_recording(original).message_counts()["/camera/image"]
+    runs = []
+    for i in range(2):
+        out = tmp_path / f"replay{i}"
+        assert cli.main(["replay", str(original), "--fast", "--config", str(cfg),
+                         "-o", str(out)]) == 0
+        rec = _only_recording(out)
+        assert open_recording(rec).finished
+        runs.append(rec)
+    a, b = (_slips(r) for r in runs)
+    # every recorded frame was measured (fast replay never drops) ...
+    assert len(a) == n_images
+    # ... and the same input gave the same output, field for field (NaN == NaN here)
+    assert [_nan_safe(s) for s in a] == [_nan_safe(s) for s in b]
+    assert any(s["valid"] for s in a)
+    # the recorded sensor messages went into the new recording too
+    counts = open_recording(runs[0]).message_counts()
+    assert counts.get("/gps", 0) > 0 and counts.get("/wft", 0) > 0
+
+
+def _nan_safe(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: ("nan" if isinstance(v, float) and math.isnan(v) else v) for k, v in d.items()}
+
+
+def test_replay_of_a_missing_file_names_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                           ) -> None:
+    missing = tmp_path / "nope.mcap"
+    assert cli.main(["replay", str(missing), "--fast", "-o", str(tmp_path / "o")]) == 2
+    assert str(missing) in capsys.readouterr().err

@@ -95,8 +95,13 @@ class BrakeController:
         self.bus.shutdown()
 
     def decoded(self, frame_id: int) -> list[dict[str, Any]]:
-        return [dict(DB.decode_message(h.msg.arbitration_id, h.msg.data, decode_choices=False))
-                for h in self.heard if h.msg.arbitration_id == frame_id]
+        out: list[dict[str, Any]] = []
+        for h in self.heard:
+            if h.msg.arbitration_id == frame_id:
+                values = DB.decode_message(frame_id, bytes(h.msg.data), decode_choices=False)
+                assert isinstance(values, dict)
+                out.append(dict(values))
+        return out
 
     def e2e(self, frame_id: int, data_id: int) -> list[E2eStatus]:
         rx = E2eReceiver(data_id, timeout_ns=10 * 10**9)

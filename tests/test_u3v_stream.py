@@ -152,3 +152,22 @@ def test_no_device_time_before_the_first_latch() -> None:
     now = time.monotonic_ns()
     tm.add(1000, now, now + 10)
     assert tm.to_host_ns(1001) == now + 5 + 8
+
+
+def test_emulator_can_stream_the_simulated_scene(tmp_path: Path) -> None:
+    pytest.importorskip("drivers.sim.scene", reason="drivers.sim not available")
+    from drivers.camera.u3v.emulator import scene_source
+
+    source = scene_source("constant", 160, 120)
+    emu = EmulatedCamera(source=source)
+    cam = _open(emu, tmp_path, width=160, height=120)
+    try:
+        emu.trigger()
+        emu.trigger()
+        frames = [cam.read_frame(2.0) for _ in range(2)]
+    finally:
+        cam.close()
+    for f in frames:
+        assert f.status is FrameStatus.OK
+        assert np.array_equal(f.image, source(f.seq - 1, 120, 160))
+    assert not np.array_equal(frames[0].image, frames[1].image)  # consecutive frames differ

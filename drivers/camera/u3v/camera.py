@@ -66,7 +66,29 @@ class _Session:
 
 
 class U3VCamera(Camera):
-    """A USB3 Vision camera; keyword arguments mirror the `[camera]` TOML table."""
+    """A USB3 Vision camera; keyword arguments mirror the `[camera.options]` TOML table.
+
+    serial: the camera's serial number (None: the only camera on the bus).
+    width/height/offset_x/offset_y: the sensor window (None: the full sensor).
+    exposure_us, gain_db: fixed exposure and gain (None: leave the camera's setting).
+    trigger: the trigger input ("Line0"); None for free-running (TriggerMode Off).
+    trigger_activation: "RisingEdge" by default.
+    chunks: enable Timestamp and FrameCounter chunk data when the camera offers it.
+    fps: the trigger sets the frame rate; only used to pace the emulator's trigger.
+    emulated: use an emulated Flea3 (`emulator`) instead of libusb; `emulator_scene`
+        renders that scenario of `drivers.sim` instead of a moving pattern.
+    backend / usb_backend: a pyusb backend object (tests inject an `EmulatorBackend`);
+        the string "u3v" (the `[camera]` table's own key) is accepted and ignored.
+    cache_dir: where GenICam files are cached (None: no cache).
+    buffers: frame buffers in the pool (frames held by consumers at once).
+    latch_interval_s: how often the device clock is sampled for the time map.
+    reconnect_poll_s, gencp_timeout_ms, max_transfer_bytes: transport tuning.
+
+    Diagnostics: `counters()` (base counters plus completed, payload_incomplete,
+    size_mismatch, block_id_gaps, underruns, trailer_errors, stream_resets, link_alarm,
+    disconnects, latch_errors ...), `link_alarm`/`link_alarm_text`, `applied` (every
+    feature value read back), `timemap.fit`.
+    """
 
     backend = "u3v"
 
@@ -85,6 +107,7 @@ class U3VCamera(Camera):
         chunks: bool = True,
         fps: float | None = None,
         emulated: bool = False,
+        emulator_scene: str | None = None,
         backend: Any = None,
         usb_backend: Any = None,
         cache_dir: str | Path | None = DEFAULT_CACHE_DIR,
@@ -133,7 +156,12 @@ class U3VCamera(Camera):
         if emulated and self._usb_backend is None:
             from drivers.camera.u3v.emulator import EmulatedCamera, EmulatorBackend
 
-            self.emulator = EmulatedCamera(self.serial or "13374201")
+            source = None
+            if emulator_scene is not None:  # the synthetic contact patch instead of a pattern
+                from drivers.camera.u3v.emulator import scene_source
+
+                source = scene_source(emulator_scene, width or 640, height or 480)
+            self.emulator = EmulatedCamera(self.serial or "13374201", source=source)
             self._usb_backend = EmulatorBackend(self.emulator)
         self._session: _Session | None = None
         self._bound_serial: str | None = self.serial  # the camera we reconnect to

@@ -70,20 +70,30 @@ def moving_pattern(seed: int = 7) -> ImageSource:
     return render
 
 
-def scene_source() -> ImageSource:
-    """Frames from `drivers.sim.scene.Scene` (constant scenario), cropped/padded to size."""
+def scene_source(scenario: str = "constant", width: int = 640, height: int = 480,
+                 **overrides: object) -> ImageSource:
+    """Frames of `drivers.sim.scene.Scene` (the synthetic contact patch), frame i = render(i).
+
+    Imported lazily: the emulator works without `drivers.sim`. Rendered at the sensor
+    window asked for; a frame of another size is cropped or zero-padded.
+    """
     from drivers.sim.scenarios import get_scenario
     from drivers.sim.scene import Scene
 
-    scene = Scene(get_scenario("constant"))
+    extra: dict[str, object] = dict(overrides)
+    if (width, height) != (640, 480):
+        extra.update(width_px=width, height_px=height)
+    scene = Scene(get_scenario(scenario, **extra))
 
-    def render(index: int, height: int, width: int) -> npt.NDArray[np.uint8]:
+    def render(index: int, h: int, w: int) -> npt.NDArray[np.uint8]:
         img = np.asarray(scene.render(index))
         if img.ndim == 3:
             img = img[..., 0]
-        out = np.zeros((height, width), np.uint8)
-        h, w = min(height, img.shape[0]), min(width, img.shape[1])
-        out[:h, :w] = img[:h, :w]
+        if img.shape == (h, w):
+            return np.ascontiguousarray(img, dtype=np.uint8)
+        out = np.zeros((h, w), np.uint8)
+        hh, ww = min(h, img.shape[0]), min(w, img.shape[1])
+        out[:hh, :ww] = img[:hh, :ww]
         return out
 
     return render

@@ -4,7 +4,7 @@
     braking-ramp  4 m/s, slip 0 -> -0.30 over 3 s, bounce 2.3 + 4.1 Hz, load-transfer drift
     lockup        4 m/s, braking to s = -1 (locked) then -1.1 (wheel turning backwards)
     slow-drive    1 m/s, driving slip +0.1 .. +0.2
-    fast-blur     13 m/s, 1.5 ms exposure (motion blur), JPEG quality 70, mild distortion
+    fast-blur     13-14 m/s, 0.5 ms exposure (motion blur 4-13 px), JPEG quality 70, mild lens
     distorted     4 m/s, slip sine, strong barrel lens k1 = -0.3 (with checkerboards)
     sine-slip     6 m/s, slip oscillating -0.15 +- 0.1 at 1.5 Hz, speed ramp 6 -> 5 m/s
 """
@@ -86,7 +86,7 @@ def _fast_blur() -> SceneConfig:
             bounce=_bounce(0.7, 0.005),
         ),
         camera=CameraConfig(dist_coeffs=(-0.08, 0.02, 0.0, 0.0, 0.0)),
-        imaging=ImagingConfig(exposure_s=0.0015, noise_sigma_dn=3.0, jpeg_quality=70),
+        imaging=ImagingConfig(exposure_s=0.0005, noise_sigma_dn=3.0, jpeg_quality=70),
     )
 
 

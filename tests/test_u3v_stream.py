@@ -45,6 +45,31 @@ def test_frames_carry_sequence_numbers_and_the_source_images(tmp_path: Path) -> 
         cam.close()
 
 
+def test_seq_and_timestamp_come_from_the_chunk_data(tmp_path: Path) -> None:
+    emu = EmulatedCamera(frame_counter_start=1000)  # FrameCounter != block id
+    cam = _open(emu, tmp_path)
+    try:
+        emu.trigger()
+        f1 = cam.read_frame(1.0)
+        assert f1.seq == 1001 and cam.last_device_ticks == emu.stats.sent[-1][2]
+        emu.faults.short_payload = 1  # no chunk data in this one: seq from block id + offset
+        emu.trigger()
+        emu.trigger()
+        seqs = [(f.seq, f.status) for f in (cam.read_frame(1.0), cam.read_frame(1.0))]
+        assert seqs == [(1002, FrameStatus.INCOMPLETE), (1003, FrameStatus.OK)]
+        assert cam.counters()["seq_gaps"] == 0
+    finally:
+        cam.close()
+    plain = EmulatedCamera(frame_counter_start=1000)
+    cam = _open(plain, tmp_path, chunks=False)  # without chunks: the block id
+    try:
+        assert cam.applied["ChunkModeActive"] is False
+        plain.trigger()
+        assert cam.read_frame(1.0).seq == 1
+    finally:
+        cam.close()
+
+
 def test_held_frames_are_never_overwritten_and_exhausted_pool_counts_underruns(
         tmp_path: Path) -> None:
     emu = EmulatedCamera()

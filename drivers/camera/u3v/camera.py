@@ -358,10 +358,13 @@ class U3VCamera(Camera):
         self._set(f, "TriggerMode", "On")
 
     def _configure_chunks(self, f: Features) -> None:
-        if not self.chunks or not f.has("ChunkModeActive"):
+        if not f.has("ChunkModeActive"):
             if self.chunks:
                 _log.warning("camera %s has no chunk data: frame counter from the block id, "
                              "timestamp from the leader", self._bound_serial)
+            return
+        if not self.chunks:
+            self._set(f, "ChunkModeActive", False)  # it may be left on by another program
             return
         self._set(f, "ChunkModeActive", True)
         for name in ("Timestamp", "FrameCounter"):

@@ -136,6 +136,7 @@ class Features:
             raise CameraProtocolError(f"the camera's GenICam file does not load: {err}") from err
         self.port = GenCPPort(gencp)
         self.nodemap.connect(self.port, "Device")
+        self._xml_text = xml
 
     def _node(self, name: str) -> Any:
         if not self.nodemap.has_node(name):
@@ -188,22 +189,33 @@ class Features:
             raise self._wrap(name, "list entries", err) from err
 
     def chunk_id(self, name: str) -> int | None:
-        """The chunk id of a chunk feature (`ChunkTimestamp`), from its port, or None."""
-        m = re.search(rf'<Integer Name="{name}">.*?<pValue>(\w+)</pValue>', self._xml_text,
-                      re.S)
-        if not m:
-            return None
-        reg = re.search(rf'Name="{m.group(1)}">.*?<pPort>(\w+)</pPort>', self._xml_text, re.S)
-        if not reg:
-            return None
-        port = re.search(rf'<Port Name="{reg.group(1)}">\s*<ChunkID>([0-9A-Fa-f]+)</ChunkID>',
-                         self._xml_text)
-        return int(port.group(1), 16) if port else None
+        """The chunk id of a chunk feature (`ChunkTimestamp`), or None if not found.
 
-    _xml_text: str = ""
+        Followed in the XML text: feature -> its pValue register -> that register's pPort
+        -> the Port's ChunkID (the node map does not expose a port's ChunkID).
+        """
+        feature = _element(self._xml_text, name)
+        reg = _child(feature, "pValue") if feature else None
+        register = _element(self._xml_text, reg) if reg else None
+        port = _child(register, "pPort") if register else None
+        port_el = _element(self._xml_text, port) if port else None
+        chunk = _child(port_el, "ChunkID") if port_el else None
+        try:
+            return int(chunk, 16) if chunk else None
+        except ValueError:
+            return None
 
     @classmethod
     def load(cls, xml: str, gencp: GenCP) -> Features:
-        f = cls(xml, gencp)
-        f._xml_text = xml
-        return f
+        return cls(xml, gencp)
+
+
+def _element(xml: str, name: str) -> str | None:
+    """The body of the element whose Name attribute is `name` (first match)."""
+    m = re.search(rf'<(\w+)\s+Name="{re.escape(name)}"[^>]*?(?:/>|>(.*?)</\1>)', xml, re.S)
+    return None if m is None else (m.group(2) or "")
+
+
+def _child(body: str, tag: str) -> str | None:
+    m = re.search(rf"<{tag}>\s*([^<\s]+)\s*</{tag}>", body)
+    return None if m is None else m.group(1)

@@ -160,6 +160,7 @@ class EmulatedCamera:
         report_zero_leader_trailer: bool = True,
         xml_zipped: bool = True,
         xml_version: tuple[int, int, int] = (1, 0, 3),
+        frame_counter_start: int = 0,
     ) -> None:
         self.serial = serial
         self.vendor = vendor
@@ -175,6 +176,8 @@ class EmulatedCamera:
         self.clock_drift_ppm = clock_drift_ppm
         self.clock_offset_ns = clock_offset_ns
         self.queue_frames = queue_frames
+        # the FrameCounter chunk need not equal the block id (a counter kept across streams)
+        self.frame_counter_start = frame_counter_start
         self.report_zero_leader_trailer = report_zero_leader_trailer
         self.faults = Faults()
         self.stats = DeviceStats()
@@ -199,7 +202,7 @@ class EmulatedCamera:
     def _power_on(self) -> None:
         self.mem = bytearray(XML_ADDR + len(self.xml_file))
         self._block_id = 0
-        self._frame_counter = 0
+        self._frame_counter = self.frame_counter_start
         self.acquiring = False
         self._acks.clear()
         self._stream.clear()

@@ -200,6 +200,12 @@ class Daemon:
             self._closers.append(("recorder", self.recorder.close))
             self._recpub = RecorderPublisher(self.recorder)
             publishers.append(self._recpub)
+        if cfg.view.mode != "off":
+            from rigd.runtime.view import LiveView
+
+            view = LiveView(cfg.view.mode, cfg.view.every_n, cfg.view.file, cfg.source)
+            self._closers.append(("live view", view.close))
+            publishers.append(view)
         publishers.extend(self._extra)
 
         def opener() -> can.BusABC:

@@ -84,7 +84,7 @@ class LiveView:
         if frame is not None and frame.seq % self.every_n == 0:
             self.rec.log("camera/image", rr.Image(frame.image))
             if math.isfinite(s.contact_y_px):
-                h, w = frame.image.shape[:2]
+                w = frame.image.shape[1]
                 self.rec.log("camera/image/contact",
                              rr.LineStrips2D([[[0.0, s.contact_y_px], [float(w), s.contact_y_px]]]))
 

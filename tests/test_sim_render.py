@@ -120,7 +120,7 @@ def test_read_truth_rejects_broken_files(tmp_path: Path) -> None:
         read_truth(p)
     header = ",".join(FIELDS)
     p.write_text(header + "\n" + ",".join(["0"] + ["x"] * (len(FIELDS) - 1)) + "\n")
-    with pytest.raises(ValueError, match=r"truth.csv:2: column t_s"):
+    with pytest.raises(ValueError, match=r"truth\.csv:2: column t_s"):
         read_truth(p)
 
 

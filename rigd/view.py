@@ -152,6 +152,8 @@ class LiveView:
 
         InputError for anything else (naming the option) or an unwritable file.
         """
+        if every_n < 1:
+            raise InputError(f"live view: show every N-th image needs N >= 1, got {every_n}")
         stream = rr.RecordingStream(application_id=app)
         if not option or option == "serve":
             url = stream.serve_grpc(grpc_port=grpc_port or DEFAULT_GRPC_PORT,

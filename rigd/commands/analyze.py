@@ -21,6 +21,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plot", type=Path, help="PNG: slip and contact height, and Figure 3")
     p.add_argument("--truth", type=Path, help="truth.csv of a simulated scene, for the plot "
                    "and an error summary (default: truth.csv beside the input)")
+    p.add_argument("--view", nargs="?", const="", default=None, metavar="FILE.rrd",
+                   help="live view with rerun: save to FILE.rrd, or with no FILE serve on "
+                   "gRPC port 9876 for `rerun rerun+http://127.0.0.1:9876/proxy`")
+    p.add_argument("--view-every", type=int, default=5, metavar="N",
+                   help="with --view: show every N-th image (default 5)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -58,8 +63,20 @@ def _run(args: argparse.Namespace) -> int:
         except ImportError as err:
             raise InputError(f"calibration support missing: {err}") from err
         calibration = Calibration.load(args.calibration)
-    estimator = SlipEstimator(config, calibration)
-    result = analyze(args.input, estimator, fps=args.fps)
+    if args.view is None:
+        estimator = SlipEstimator(config, calibration)
+        result = analyze(args.input, estimator, fps=args.fps)
+    else:
+        from rigd.view import LiveView, TappedEstimator
+
+        tapped = TappedEstimator(config, calibration)
+        view = LiveView.from_option(args.view, "rigd-analyze", every_n=args.view_every)
+        try:
+            result = analyze(args.input, tapped, fps=args.fps, on_sample=lambda s: view.log_sample(
+                s, tapped.last_debug, tapped.last_image))
+        finally:
+            view.close()
+        print(f"live view: {view.target}")
     write_csv(result.samples, args.output)
 
     truth = _load_truth(args.truth or args.input.parent / "truth.csv"

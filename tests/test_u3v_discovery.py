@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import usb.core
 
-from drivers.camera import CameraNotFound, open_camera
+from drivers.camera import CameraError, CameraNotFound, open_camera
 from drivers.camera.u3v import OLD_FIRMWARE_MESSAGE, NotU3VFirmware, U3VCamera, list_cameras
 from drivers.camera.u3v.descriptors import device_info, parse_device_info
 from drivers.camera.u3v.emulator import EmulatedCamera, EmulatorBackend
@@ -83,6 +83,8 @@ def test_registry_builds_the_driver_from_a_camera_table(tmp_path: Path) -> None:
     with cam:
         frame = cam.read_frame(2.0)
         assert frame.image.shape == (48, 64)
+    with pytest.raises(CameraError, match="not open"):
+        cam.read_frame(0.1)  # closed: no silent reconnect
     with pytest.raises(ValueError, match="exposure_us"):
         U3VCamera(exposure_us=-1.0)
     with pytest.raises(ValueError, match="unknown u3v option"):

@@ -164,6 +164,7 @@ class U3VCamera(Camera):
             self.emulator = EmulatedCamera(self.serial or "13374201", source=source)
             self._usb_backend = EmulatorBackend(self.emulator)
         self._session: _Session | None = None
+        self._opened = False  # between open() and close(), connected or not
         self._bound_serial: str | None = self.serial  # the camera we reconnect to
         self.timemap = TimeMap()
         self.applied: dict[str, Any] = {}  # feature -> value read back after configuration
@@ -180,10 +181,12 @@ class U3VCamera(Camera):
     # -- Camera hooks -----------------------------------------------------------------
     def _open(self) -> None:
         self._connect()
+        self._opened = True
         if self.emulator is not None:
             self.emulator.start_trigger(self.fps or 100.0)
 
     def _close(self) -> None:
+        self._opened = False
         if self.emulator is not None:
             self.emulator.stop_trigger()
         session, self._session = self._session, None
@@ -193,6 +196,8 @@ class U3VCamera(Camera):
 
     def _read_internal(self, timeout_s: float) -> Frame:
         deadline = time.monotonic() + timeout_s
+        if not self._opened:
+            raise CameraError(f"camera {self._bound_serial or '(any)'} is not open")
         if self._session is None:
             self._reconnect(deadline)
         session = self._session

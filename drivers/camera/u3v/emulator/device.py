@@ -190,7 +190,8 @@ class EmulatedCamera:
         self.xml_file = gx.zip_xml(xml) if xml_zipped else xml.encode()
         self.xml_zipped = xml_zipped
         self._cv = threading.Condition()
-        self._acks: collections.deque[tuple[float, bytes]] = collections.deque()
+        # acks not yet read by the host; a real device keeps one or two, the rest are lost
+        self._acks: collections.deque[tuple[float, bytes]] = collections.deque(maxlen=16)
         self._stream: collections.deque[bytes | memoryview] = collections.deque()
         self._stream_frames = 0
         self._t0_ns = time.monotonic_ns()

@@ -7,15 +7,17 @@ RigdStatus with configs/rigd.dbc and checks CRC and alive counter with the E2E r
 
 from __future__ import annotations
 
+import errno
 import math
 import os
 import signal
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, Any, cast
 
 import can
 import pytest
@@ -344,3 +346,55 @@ def test_replay_of_a_missing_file_names_it(tmp_path: Path, capsys: pytest.Captur
     missing = tmp_path / "nope.mcap"
     assert cli.main(["replay", str(missing), "--fast", "-o", str(tmp_path / "o")]) == 2
     assert str(missing) in capsys.readouterr().err
+
+
+class _FillingDisk:
+    """A file on a disk that is full after `capacity` bytes (ENOSPC, as the kernel says)."""
+
+    def __init__(self, path: Path, capacity: int) -> None:
+        self._f = open(path, "xb", buffering=0)  # noqa: SIM115 (closed in close())
+        self.left = capacity
+
+    def write(self, data: Any) -> int:
+        n = len(data)
+        if n > self.left:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        self.left -= n
+        written = self._f.write(data)
+        return n if written is None else written
+
+    def tell(self) -> int:
+        return self._f.tell()
+
+    def fileno(self) -> int:
+        return self._f.fileno()
+
+    def flush(self) -> None:
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def _filling_disk(capacity: int) -> Callable[[Path], IO[bytes]]:
+    return lambda path: cast("IO[bytes]", _FillingDisk(path, capacity))
+
+
+def test_disk_full_stops_the_recording_with_an_alarm_and_can_goes_on(tmp_path: Path) -> None:
+    cfg_path, channel = _write_config(tmp_path, {"scenario": "slow-drive", "fps": 25.0},
+                                      sensors="off")
+    from rigd.config import load_config
+
+    cfg = load_config(cfg_path)
+    brake = BrakeController(channel)
+    daemon = Daemon(cfg, recorder_open_file=_filling_disk(3 * 1024 * 1024))
+    try:
+        summary = daemon.run(duration_s=3.0)
+    finally:
+        brake.stop()
+    assert summary.recorder["alarm"], "the full disk went unnoticed"
+    assert summary.recorder["errors"] >= 1
+    # the brake controller kept getting every sample, in sequence
+    frames = brake.decoded(SLIP_ID)
+    assert len(frames) == summary.samples > 0
+    assert set(brake.e2e(SLIP_ID, SLIP_DATA_ID)[1:]) == {E2eStatus.OK}

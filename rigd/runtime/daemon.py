@@ -136,6 +136,7 @@ class Daemon:
         readout: IO[str] | None = None,
         notifier: SdNotifier | None = None,
         extra_publishers: list[Publisher] | None = None,
+        recorder_open_file: Callable[[Path], IO[bytes]] | None = None,
     ) -> None:
         self.config = config
         self._camera = camera
@@ -147,9 +148,12 @@ class Daemon:
         self._readout = readout
         self.notifier = notifier if notifier is not None else SdNotifier()
         self._extra = list(extra_publishers or [])
+        # where the recorder's bytes go (tests inject a disk that fills up)
+        self._recorder_open_file = recorder_open_file
         self.health = HealthMonitor(config.health.window)
         self._stop = threading.Event()
         self._ready_sent = False
+        self._alarm_reported = False
         self.recorder: Any = None
         self.pipeline: Pipeline | None = None
         self._closers: list[tuple[str, Callable[[], Any]]] = []
@@ -194,6 +198,7 @@ class Daemon:
                     image_every_n=cfg.recording.image_every_n,
                     compression=cfg.recording.compression,
                     config=to_dict(cfg),
+                    open_file=self._recorder_open_file,
                 ).start()
             except RecorderError as err:
                 raise ConfigError(cfg.source, "recording.directory", str(err)) from err
@@ -405,6 +410,13 @@ class Daemon:
 
     def _every_second(self, snap: HealthSnapshot) -> None:
         line = status_text(snap)
+        alarm = self.recorder.alarm if self.recorder is not None else None
+        if alarm:
+            # the recording stopped (disk full, device gone); measurement and CAN go on
+            line += " REC ALARM"
+            if not self._alarm_reported:
+                self._alarm_reported = True
+                log.error("recording stopped: %s (measurement and CAN output continue)", alarm)
         self.notifier.status(f"fps {snap.fps:.1f} drops {snap.drops} "
                              f"p99 {_fmt(snap.latency_ms.p99)} ms {snap.camera_state.name}")
         if self._recpub is not None:

@@ -117,11 +117,12 @@ class SimCamera(Camera):
     def _open(self) -> None:
         if self._scene is None:
             self._scene = Scene(self.config)  # the expensive part: textures and ray maps
+        # Warm up (first-touch of the textures) before the trigger starts, and keep it.
+        self._rendered = (0, self._scene.render_at(self.trigger_time_s(0), noise_key=0))
         self._t0_ns = host_now_ns()
         self._virtual_now_s = 0.0
         self._next_seq = 0
         self._in_outage = False
-        self._rendered = None
 
     def _close(self) -> None:
         self._rendered = None

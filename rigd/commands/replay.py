@@ -18,7 +18,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="directory of the new recording (default: ./replays)")
     parser.add_argument("--config", metavar="FILE", default=None,
                         help="configuration for CAN, pipeline and recording (default: the "
-                             "embedded simulated rig, with the recording's [measure])")
+                             "embedded simulated rig, with the recording's [measure] and "
+                             "[calibration])")
     parser.add_argument("--can-log", metavar="FILE", default=None,
                         help="log every CAN frame sent and received (.asc, .blf, ...)")
 
@@ -26,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from rigd.config import MeasureSection, load_config, log_resolved
+    from rigd.config import CalibrationConfig, MeasureSection, load_config, log_resolved
     from rigd.errors import RigdError
     from rigd.runtime.daemon import Daemon, format_summary
     from rigd.runtime.replay import ReplayCamera
@@ -45,9 +46,14 @@ def run(args: argparse.Namespace) -> int:
         cfg = load_config(args.config)
         camera = ReplayCamera(path, fast=args.fast, on_message=forward)
         recorded = camera.recorded_config()
-        if args.config is None and recorded and isinstance(recorded.get("measure"), dict):
+        if args.config is None and recorded:
             # the measurement as it was configured when the file was recorded
-            cfg = dataclasses.replace(cfg, measure=MeasureSection(dict(recorded["measure"])))
+            if isinstance(recorded.get("measure"), dict):
+                cfg = dataclasses.replace(cfg, measure=MeasureSection(dict(recorded["measure"])))
+            calib = recorded.get("calibration")
+            if isinstance(calib, dict) and isinstance(calib.get("file"), str):
+                cfg = dataclasses.replace(
+                    cfg, calibration=CalibrationConfig(file=calib["file"]))
         cfg = dataclasses.replace(
             cfg, recording=dataclasses.replace(cfg.recording, enabled=True, image_every_n=1))
         log_resolved(cfg)

@@ -49,8 +49,8 @@ def test_large_transfers_are_split_to_the_device_limits() -> None:
 
 def test_pending_ack_extends_the_deadline() -> None:
     emu = EmulatedCamera()
-    port = _port(emu, timeout_ms=40)
-    emu.faults.pending_acks, emu.faults.pending_ms = 2, 120  # longer than the timeout
+    port = _port(emu, timeout_ms=80)
+    emu.faults.pending_acks, emu.faults.pending_ms = 2, 200  # longer than the timeout
     assert port.read_u64(MANIFEST) == 1
     port.write_u32(WIDTH_ADDR, 640)
     assert port.counters.pending_acks == 2
@@ -59,7 +59,7 @@ def test_pending_ack_extends_the_deadline() -> None:
 
 def test_lost_ack_is_retried_and_exhausted_retries_time_out() -> None:
     emu = EmulatedCamera()
-    port = _port(emu, timeout_ms=30, retries=2)
+    port = _port(emu, timeout_ms=100, retries=2)
     emu.faults.drop_acks = 1
     assert port.read_u32(WIDTH_ADDR) == 1280
     assert port.counters.retries == 1

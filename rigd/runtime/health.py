@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.camera.base import CameraState
+from rigd.measure.types import Reason
 
 log = logging.getLogger(__name__)
 
@@ -307,8 +308,13 @@ def status_text(s: HealthSnapshot) -> str:
     """One line for STATUS= and the log."""
     slip = "   nan" if s.last_slip != s.last_slip else f"{s.last_slip:+.3f}"
     p99 = s.latency_ms.p99
+    try:
+        reason = Reason(s.last_reason).name
+    except ValueError:
+        reason = str(s.last_reason)
+    validity = "valid" if s.last_valid else f"INVALID ({reason})"
     return (
-        f"slip {slip} {'valid' if s.last_valid else 'INVALID':7s} "
+        f"slip {slip} {validity:26s} "
         f"fps {s.fps:5.1f} drops {s.drops} (queue {s.queue_drops}, seq {s.seq_gaps}) "
         f"latency p99 {p99:5.1f} ms camera {s.camera_state.name.lower()}"
     )

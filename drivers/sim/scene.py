@@ -126,6 +126,12 @@ class Scene:
         reach = np.hypot(a_m, b_m) * self.config.camera.height_m
         scale = np.where(reach > _FAR_ROAD_M, _FAR_ROAD_M / np.maximum(reach, 1e-9), 1.0)
         a_m, b_m = a_m * scale, b_m * scale
+        # Pixels the tyre always covers (sidewall above the road level even at the lowest
+        # wheel-centre height of the scene, with margin) need no road lookup.
+        t_span = np.linspace(0.0, self.config.duration_s + 2.0, 20001)
+        h_low = float(np.min(self.kinematics.height_m(t_span))) - 0.01
+        always_tyre = disc & (z_sw > -h_low)
+        down = down & ~always_tyre
         self._road_mask = down
         # Footprint (texels per pixel, geometric mean of the two image directions) at
         # nominal height picks the level of detail; clamped at the horizon.

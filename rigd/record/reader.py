@@ -208,7 +208,8 @@ class Recording:
 
     def _iter_indexed(self, wanted: frozenset[str] | None) -> Iterator[RawMessage]:
         with self._open() as f:
-            reader = make_reader(f)
+            # CRCs checked: a flipped bit on disk must not come back as a valid image.
+            reader = make_reader(f, validate_crcs=True)
             try:
                 for schema, channel, message in reader.iter_messages(
                         topics=None if wanted is None else list(wanted), log_time_order=True):

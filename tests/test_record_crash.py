@@ -1,0 +1,227 @@
+"""Crash safety: a recorder killed with SIGKILL, reading the unfinished file, `rigd recover`,
+and files that are not MCAP at all."""
+
+from __future__ import annotations
+
+import io
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from rigd.cli import main as rigd_main
+from rigd.errors import InputError
+from rigd.record.reader import open_recording
+from rigd.record.recover import default_output, recover
+from rigd.record.writer import Recorder
+from test_record_writer import doctor, frames  # sibling module (rootdir-less import)
+
+REPO = Path(__file__).resolve().parents[1]
+
+_CHILD = """
+import sys, time
+import numpy as np
+from drivers.camera.base import Frame
+from rigd.record.writer import Recorder
+# chunk_size far above what 2.5 s of data fills: every chunk end is the timed one
+rec = Recorder(sys.argv[1], chunk_size=256 * 1024 * 1024, fsync_interval_s=1.0).start()
+rng = np.random.default_rng(0)
+images = [rng.integers(0, 256, (480, 640), dtype=np.uint8) for _ in range(4)]
+print("READY", flush=True)
+i = 0
+next_t = time.monotonic()
+while True:
+    t = time.monotonic_ns()
+    rec.log_image(Frame(i, t, t, images[i % 4]))
+    rec.log("/slip/reference", {"t_ns": t, "slip": 0.01, "omega_rad_s": 40.0, "r_e_m": 0.3,
+                                "speed_m_s": 12.0, "valid": True}, t)
+    rec.log("/can", {"arbitration_id": 0x123, "is_extended": False, "dlc": 2, "data": b"\\x01\\x02",
+                     "direction": "tx", "channel": "vcan0"}, t)
+    i += 1
+    next_t += 0.01
+    time.sleep(max(0.0, next_t - time.monotonic()))
+"""
+
+
+@pytest.fixture(scope="module")
+def crashed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
+    """A recording whose writer was SIGKILLed after ~2.5 s at 100 Hz; and the kill time."""
+    directory = tmp_path_factory.mktemp("crash")
+    with subprocess.Popen([sys.executable, "-c", _CHILD, str(directory)], cwd=REPO,
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as child:
+        try:
+            assert child.stdout is not None
+            ready = child.stdout.readline().strip()
+            assert ready == "READY", child.communicate(timeout=30)[1]
+            time.sleep(2.5)
+            kill_ns = time.monotonic_ns()  # CLOCK_MONOTONIC is system-wide: the child's base
+            child.send_signal(signal.SIGKILL)
+            _, err = child.communicate(timeout=30)
+        finally:
+            if child.poll() is None:
+                child.kill()
+                child.communicate()
+    assert child.returncode == -signal.SIGKILL, err
+    [path] = list(directory.glob("rigd-*.mcap"))
+    return path, kill_ns
+
+
+def test_killed_recording_is_readable_up_to_about_a_second_before_the_kill(
+        crashed: tuple[Path, int]) -> None:
+    path, kill_ns = crashed
+    with open(path, "rb") as f, pytest.raises(Exception):  # noqa: B017  (mcap's own errors)
+        make_reader(f).get_summary()  # no footer: mcap's indexed reader cannot open it
+    recording = open_recording(path)
+    assert not recording.finished and not recording.indexed
+    assert recording.salvage is not None and recording.salvage.chunks >= 1
+    got = list(recording.iter())
+    assert recording.last_read.corrupt_records == 0
+    last_ns = max(t for _, t, _, _ in got)
+    lost_s = (kill_ns - last_ns) * 1e-9
+    print(f"salvaged {len(got)} messages, {recording.salvage.complete_bytes} of "
+          f"{recording.salvage.file_bytes} bytes; last message {lost_s:.3f} s before the kill")
+    assert 0 < lost_s < 1.2
+    images = [o for t, _, _, o in got if t == "/camera/image"]
+    assert len(images) >= 100  # 100 Hz for more than a second
+    assert [im.seq for im in images] == list(range(len(images)))  # nothing lost in between
+    assert all(im.image.shape == (480, 640) for im in images)
+    times = [t for _, t, _, _ in got]
+    assert times == sorted(times)
+
+
+def test_rigd_recover_makes_a_finished_file(crashed: tuple[Path, int], tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    path, _ = crashed
+    salvaged = sum(1 for _ in open_recording(path).iter_raw())
+    out = tmp_path / "fixed.mcap"
+    assert rigd_main(["recover", str(path), "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert f"salvaged {salvaged} messages" in printed and str(out) in printed
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count == salvaged
+        assert {c.topic for c in summary.channels.values()} >= {"/camera/image", "/can"}
+        assert [m.name for m in reader.iter_metadata()] == ["rigd"]
+    result = doctor(out)
+    assert result.returncode == 0, result.stdout + result.stderr
+    fixed = open_recording(out)
+    assert fixed.finished and fixed.indexed
+    assert [(t, lt) for t, lt, _, _ in fixed.iter()] == \
+        [(t, lt) for t, lt, _, _ in open_recording(path).iter()]
+    # an existing output is not overwritten without --force
+    assert rigd_main(["recover", str(path), "-o", str(out)]) == 2
+    assert "exists" in capsys.readouterr().err
+
+
+def test_default_output_name() -> None:
+    assert default_output("/x/rigd-1.mcap") == Path("/x/rigd-1.recovered.mcap")
+    assert default_output("raw.bin") == Path("raw.bin.recovered.mcap")
+
+
+@pytest.mark.parametrize("content", [b"", b"hello, not a recording\n" * 10, b"\x89MCAP0\r\n",
+                                     b"\x89MCAP0\r\n" + b"\x00" * 64])
+def test_non_mcap_or_empty_file_is_an_input_error_naming_it(
+        tmp_path: Path, content: bytes, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "bad.mcap"
+    path.write_bytes(content)
+    with pytest.raises(InputError, match="bad.mcap"):
+        open_recording(path)
+    assert rigd_main(["recover", str(path)]) == 2
+    assert "bad.mcap" in capsys.readouterr().err
+    assert not default_output(path).exists()
+
+
+def test_missing_file_is_an_input_error(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="nothing.mcap"):
+        open_recording(tmp_path / "nothing.mcap")
+
+
+def _small_recording(tmp_path: Path, n: int = 12) -> Path:
+    with Recorder(tmp_path, chunk_size=600_000) as rec:  # about two frames per chunk
+        for frame in frames(n):
+            rec.log_image(frame)
+    return rec.paths[0]
+
+
+def test_truncated_at_any_point_keeps_complete_chunks(tmp_path: Path) -> None:
+    path = _small_recording(tmp_path)
+    data = path.read_bytes()
+    full = [o.seq for t, _, _, o in open_recording(path).iter(["/camera/image"])]
+    assert full == list(range(100, 112))
+    previous = -1
+    for cut in range(200, len(data), len(data) // 23):
+        cut_path = tmp_path / f"cut{cut}.mcap"
+        cut_path.write_bytes(data[:cut])
+        recording = open_recording(cut_path)
+        assert recording.salvage is not None and recording.salvage.file_bytes == cut
+        seqs = [o.seq for t, _, _, o in recording.iter(["/camera/image"])]
+        assert seqs == full[: len(seqs)]  # a prefix, never a wrong frame
+        assert len(seqs) >= previous
+        previous = len(seqs)
+    assert previous >= 10
+
+
+def test_corrupt_chunk_is_skipped_and_counted(tmp_path: Path) -> None:
+    path = _small_recording(tmp_path)
+    data = bytearray(path.read_bytes())
+    # flip bytes in the middle of an image of the third chunk: its CRC no longer matches
+    with open(path, "rb") as f:
+        chunk = make_reader(f).get_summary().chunk_indexes[2]  # type: ignore[union-attr]
+    data[chunk.chunk_start_offset + chunk.chunk_length // 2] ^= 0xFF
+    bad = tmp_path / "bad-chunk.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(InputError, match="bad-chunk.mcap.*rigd recover"):
+        list(open_recording(bad).iter())  # the indexed reader checks no CRC: decode fails
+    report = recover(bad, tmp_path / "fixed.mcap")
+    assert report.corrupt_records == 1 and report.src_finished
+    seqs = [o.seq for t, _, _, o in open_recording(report.dst).iter(["/camera/image"])]
+    assert 0 < len(seqs) < 12 and seqs == sorted(seqs)
+
+
+def test_messages_out_of_order_come_back_in_total_order(tmp_path: Path) -> None:
+    # log times jump back and forth across chunk boundaries; both reader paths must give
+    # log time order, ties in the order written
+    times = [50, 10, 30, 30, 20, 90, 10, 60, 60, 40, 15, 80, 70, 30, 5, 100] * 5
+    with Recorder(tmp_path, chunk_size=200) as rec:
+        for i, t in enumerate(times):
+            rec.log("/laser", {"distance_m": float(i), "valid": True}, t)
+    expected = [float(i) for i, _ in sorted(enumerate(times), key=lambda p: (p[1], p[0]))]
+    indexed = open_recording(rec.paths[0])
+    scanned = open_recording(rec.paths[0], salvage=True)
+    assert indexed.indexed and not scanned.indexed
+    for recording in (indexed, scanned):
+        got = [o["distance_m"] for _, _, _, o in recording.iter(["/laser"])]
+        assert got == expected
+
+
+def test_unfinished_file_without_messages_cannot_be_recovered(tmp_path: Path) -> None:
+    buf = io.BytesIO()
+    writer = Writer(buf, compression=CompressionType.NONE)
+    writer.start()
+    writer.add_metadata("rigd", {"rigd_version": "0"})
+    path = tmp_path / "early.mcap"
+    path.write_bytes(buf.getvalue())
+    recording = open_recording(path)
+    assert list(recording.iter()) == [] and recording.metadata() == {"rigd": {"rigd_version": "0"}}
+    with pytest.raises(InputError, match="early.mcap: no salvageable message"):
+        recover(path, tmp_path / "out.mcap")
+    assert not (tmp_path / "out.mcap").exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_same_input_and_output_is_refused(tmp_path: Path) -> None:
+    path = _small_recording(tmp_path, 2)
+    with pytest.raises(InputError, match="overwrite its own input"):
+        recover(path, path)
+    assert os.path.getsize(path) > 0
+    assert np.array_equal(next(open_recording(path).iter(["/camera/image"]))[3].image,
+                          frames(1)[0].image)

@@ -94,6 +94,27 @@ def test_held_frames_are_never_overwritten_and_exhausted_pool_counts_underruns(
         cam.close()
 
 
+def test_pool_grows_only_as_far_as_frames_are_held(tmp_path: Path) -> None:
+    emu = EmulatedCamera()
+    cam = _open(emu, tmp_path, buffers=8)
+    try:
+        for _ in range(4):  # read and released one at a time: the preallocated few suffice
+            emu.trigger()
+            cam.read_frame(1.0)
+        reader = cam._session.reader if cam._session else None
+        assert reader is not None and reader._pool.allocated == 4
+        held = []
+        for _ in range(2):
+            for _ in range(4):
+                emu.trigger()
+            held += [cam.read_frame(1.0) for _ in range(4)]
+        assert reader._pool.allocated == 8 and "underruns" not in cam.counters()
+        assert [f.seq for f in held] == list(range(5, 13))
+        assert all(np.array_equal(f.image, emu.source(f.seq - 1, H, W)) for f in held)
+    finally:
+        cam.close()
+
+
 def test_multi_transfer_payload_with_final_transfers(tmp_path: Path) -> None:
     emu = EmulatedCamera()
     cam = _open(emu, tmp_path, max_transfer_bytes=1000)
@@ -134,7 +155,7 @@ def test_device_time_is_mapped_to_host_time_with_its_drift(tmp_path: Path) -> No
     cam = _open(emu, tmp_path, latch_interval_s=0.02)
     emu.start_trigger(100.0)
     try:
-        # keep the timing only: holding 150 frames would exhaust the 16 buffers
+        # keep the timing only: holding 150 frames would exhaust the 64 buffers
         frames = [(f.seq, f.t_device_ns, f.t_host_ns)
                   for f in (cam.read_frame(2.0) for _ in range(150))]
     finally:

@@ -80,7 +80,8 @@ class U3VCamera(Camera):
     backend / usb_backend: a pyusb backend object (tests inject an `EmulatorBackend`);
         the string "u3v" (the `[camera]` table's own key) is accepted and ignored.
     cache_dir: where GenICam files are cached (None: no cache).
-    buffers: frame buffers in the pool (frames held by consumers at once).
+    buffers: the most frame buffers in the pool, i.e. frames consumers may hold at once
+        (allocated as needed); a frame arriving when all are held is dropped (underrun).
     latch_interval_s: how often the device clock is sampled for the time map.
     reconnect_poll_s, gencp_timeout_ms, max_transfer_bytes: transport tuning.
 
@@ -111,7 +112,7 @@ class U3VCamera(Camera):
         backend: Any = None,
         usb_backend: Any = None,
         cache_dir: str | Path | None = DEFAULT_CACHE_DIR,
-        buffers: int = 16,
+        buffers: int = 64,
         latch_interval_s: float = 1.0,
         reconnect_poll_s: float = 0.25,
         gencp_timeout_ms: int = 500,

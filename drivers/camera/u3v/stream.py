@@ -149,13 +149,25 @@ def parse_chunks(payload: memoryview, end: int, limit: int = 16) -> dict[int, by
 
 
 class BufferPool:
-    """Preallocated frame buffers, reused once no numpy view of them is alive."""
+    """Frame buffers reused once no numpy view of them is alive, at most `count` of them.
+
+    A few are allocated up front, more only when consumers hold on to frames (so the
+    memory follows what the pipeline really keeps); past `count` the frame is dropped.
+    """
+
+    PREALLOCATED = 4
 
     def __init__(self, size: int, count: int) -> None:
         self.size = size
-        self._bufs = [array.array("B", bytes(size)) for _ in range(count)]
+        self.count = count
+        self._bufs = [array.array("B", bytes(size)) for _ in range(min(count,
+                                                                     self.PREALLOCATED))]
         self._next = 0
         self.scratch = array.array("B", bytes(size))
+
+    @property
+    def allocated(self) -> int:
+        return len(self._bufs)
 
     def acquire(self) -> array.array[int] | None:
         n = len(self._bufs)
@@ -165,6 +177,9 @@ class BufferPool:
             if sys.getrefcount(self._bufs[i]) <= 2:
                 self._next = (i + 1) % n
                 return self._bufs[i]
+        if n < self.count:
+            self._bufs.append(array.array("B", bytes(self.size)))
+            return self._bufs[-1]
         return None
 
 
@@ -172,7 +187,7 @@ class StreamReader:
     """Reads and validates frames from the stream endpoint; counts every anomaly."""
 
     def __init__(self, dev: Any, ep: int, layout: StreamLayout, width: int, height: int,
-                 count: Callable[..., None], *, buffers: int = 16,
+                 count: Callable[..., None], *, buffers: int = 64,
                  chunk_ids: tuple[int | None, int | None] = (None, None)) -> None:
         self._dev = dev
         self._ep = ep

@@ -15,13 +15,13 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
+from test_record_writer import doctor, frames  # sibling module (rootdir-less import)
 
 from rigd.cli import main as rigd_main
 from rigd.errors import InputError
 from rigd.record.reader import open_recording
 from rigd.record.recover import default_output, recover
 from rigd.record.writer import Recorder
-from test_record_writer import doctor, frames  # sibling module (rootdir-less import)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -133,7 +133,7 @@ def test_non_mcap_or_empty_file_is_an_input_error_naming_it(
         tmp_path: Path, content: bytes, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "bad.mcap"
     path.write_bytes(content)
-    with pytest.raises(InputError, match="bad.mcap"):
+    with pytest.raises(InputError, match=r"bad.mcap"):
         open_recording(path)
     assert rigd_main(["recover", str(path)]) == 2
     assert "bad.mcap" in capsys.readouterr().err
@@ -141,7 +141,7 @@ def test_non_mcap_or_empty_file_is_an_input_error_naming_it(
 
 
 def test_missing_file_is_an_input_error(tmp_path: Path) -> None:
-    with pytest.raises(InputError, match="nothing.mcap"):
+    with pytest.raises(InputError, match=r"nothing.mcap"):
         open_recording(tmp_path / "nothing.mcap")
 
 
@@ -179,7 +179,7 @@ def test_corrupt_chunk_is_skipped_and_counted(tmp_path: Path) -> None:
     data[chunk.chunk_start_offset + chunk.chunk_length // 2] ^= 0xFF
     bad = tmp_path / "bad-chunk.mcap"
     bad.write_bytes(bytes(data))
-    with pytest.raises(InputError, match="bad-chunk.mcap.*rigd recover"):
+    with pytest.raises(InputError, match=r"bad-chunk.mcap.*rigd recover"):
         list(open_recording(bad).iter())  # the indexed reader checks no CRC: decode fails
     report = recover(bad, tmp_path / "fixed.mcap")
     assert report.corrupt_records == 1 and report.src_finished
@@ -212,7 +212,7 @@ def test_unfinished_file_without_messages_cannot_be_recovered(tmp_path: Path) ->
     path.write_bytes(buf.getvalue())
     recording = open_recording(path)
     assert list(recording.iter()) == [] and recording.metadata() == {"rigd": {"rigd_version": "0"}}
-    with pytest.raises(InputError, match="early.mcap: no salvageable message"):
+    with pytest.raises(InputError, match=r"early.mcap: no salvageable message"):
         recover(path, tmp_path / "out.mcap")
     assert not (tmp_path / "out.mcap").exists()
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
@@ -220,7 +220,7 @@ def test_unfinished_file_without_messages_cannot_be_recovered(tmp_path: Path) ->
 
 def test_same_input_and_output_is_refused(tmp_path: Path) -> None:
     path = _small_recording(tmp_path, 2)
-    with pytest.raises(InputError, match="overwrite its own input"):
+    with pytest.raises(InputError, match=r"overwrite its own input"):
         recover(path, path)
     assert os.path.getsize(path) > 0
     assert np.array_equal(next(open_recording(path).iter(["/camera/image"]))[3].image,

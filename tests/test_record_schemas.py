@@ -7,7 +7,7 @@ import json
 import math
 from dataclasses import dataclass
 
-import jsonschema
+import jsonschema  # type: ignore[import-untyped]
 import numpy as np
 import pytest
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
@@ -99,11 +99,11 @@ def test_encoding_details() -> None:
 
 
 def test_unknown_topic_and_missing_field_are_rejected_clearly() -> None:
-    with pytest.raises(schemas.UnknownTopicError, match="'/nope'.*known topics: /camera"):
+    with pytest.raises(schemas.UnknownTopicError, match=r"'/nope'.*known topics: /camera"):
         schemas.encode("/nope", {"a": 1})
     with pytest.raises(schemas.EncodeError, match=r"/laser: dict lacks required field\(s\) valid"):
         schemas.encode("/laser", {"distance_m": 1.0})
-    with pytest.raises(schemas.EncodeError, match="expected a dataclass or a dict"):
+    with pytest.raises(schemas.EncodeError, match=r"expected a dataclass or a dict"):
         schemas.encode("/laser", [1.0, True])
 
 
@@ -120,10 +120,10 @@ def test_raw_image_fields_and_round_trip() -> None:
     assert back.image.dtype == np.uint8 and back.image.shape == (480, 640)
     assert np.array_equal(back.image, image)
     assert back.t_ns == 12_345_678_901 and back.seq == 5
-    with pytest.raises(ValueError, match="uint8"):
+    with pytest.raises(ValueError, match=r"uint8"):
         schemas.encode_image(image.astype(np.uint16), 0)
     truncated = RawImage()
     truncated.ParseFromString(data)
     truncated.data = truncated.data[:100]
-    with pytest.raises(ValueError, match="640x480"):
+    with pytest.raises(ValueError, match=r"640x480"):
         schemas.decode_image(truncated.SerializeToString())

@@ -18,12 +18,12 @@ from typing import Any
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from test_record_schemas import examples, slip_sample  # sibling module (rootdir-less import)
 
 from drivers.camera.base import Frame
 from rigd.record import schemas
 from rigd.record.reader import open_recording
 from rigd.record.writer import Recorder, RecorderError
-from test_record_schemas import examples, slip_sample  # sibling module (rootdir-less import)
 
 REPO = Path(__file__).resolve().parents[1]
 T0_NS = 5_000_000_000  # log times in tests: a fixed base so the expected order is known
@@ -162,12 +162,16 @@ class _StalledFile(io.RawIOBase):
         super().close()
 
 
+def _keep(files: list[_StalledFile], f: _StalledFile) -> _StalledFile:
+    files.append(f)
+    return f
+
+
 def test_full_queue_drops_and_counts_without_blocking(tmp_path: Path) -> None:
     armed, release = threading.Event(), threading.Event()
     files: list[_StalledFile] = []
     rec = Recorder(tmp_path, queue_depth=8, chunk_size=64 * 1024, fsync_interval_s=0.05,
-                   open_file=lambda p: files.append(_StalledFile(p, armed, release)) or files[-1]
-                   ).start()
+                   open_file=lambda p: _keep(files, _StalledFile(p, armed, release))).start()
     armed.set()  # the header went through; from now on the disk hangs
     results = [rec.log("/laser", {"distance_m": 0.0, "valid": True}, T0_NS)]
     assert files[0].stuck.wait(20.0)  # the writer's timed chunk end is now stuck in write()
@@ -193,8 +197,7 @@ def test_image_queue_bound(tmp_path: Path) -> None:
     armed, release = threading.Event(), threading.Event()
     files: list[_StalledFile] = []
     rec = Recorder(tmp_path, max_queued_images=3, fsync_interval_s=0.05,
-                   open_file=lambda p: files.append(_StalledFile(p, armed, release)) or files[-1]
-                   ).start()
+                   open_file=lambda p: _keep(files, _StalledFile(p, armed, release))).start()
     armed.set()
     assert rec.log("/laser", {"distance_m": 0.0, "valid": True}, T0_NS)
     assert files[0].stuck.wait(20.0)

@@ -33,7 +33,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any, Protocol
 
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
@@ -86,11 +86,23 @@ class _Item:
 _STOP = object()
 
 
+class BinarySink(Protocol):
+    """Where a Recorder's bytes go: an unbuffered binary file, or a stand-in for one."""
+
+    def write(self, data: bytes | bytearray | memoryview, /) -> int | None: ...
+
+    def flush(self) -> None: ...
+
+    def fileno(self) -> int: ...
+
+    def close(self) -> None: ...
+
+
 class _CountingFile:
     """The file under the MCAP writer: counts bytes (a cheap `tell`) and finishes
     short writes, so the writer never sees a partial write as success."""
 
-    def __init__(self, raw: IO[bytes]) -> None:
+    def __init__(self, raw: BinarySink) -> None:
         self._raw = raw
         self._pos = 0
 
@@ -124,7 +136,7 @@ class _CountingFile:
         self._raw.close()
 
 
-def _default_open(path: Path) -> IO[bytes]:
+def _default_open(path: Path) -> BinarySink:
     # Exclusive create: never clobber a file of an earlier run. Unbuffered: the MCAP
     # writer already hands over whole records and chunks.
     return open(path, "xb", buffering=0)
@@ -152,7 +164,7 @@ class Recorder:
         queue_depth: int = 1024,
         max_queued_images: int = 64,
         config: Mapping[str, Any] | None = None,
-        open_file: Callable[[Path], IO[bytes]] | None = None,
+        open_file: Callable[[Path], BinarySink] | None = None,
     ) -> None:
         if compression not in COMPRESSIONS:
             raise RecorderError(

@@ -137,3 +137,20 @@ def test_scenarios_are_known_and_overridable() -> None:
         get_scenario("nope")
     with pytest.raises(KeyError, match="unknown override"):
         get_scenario("constant", colour=3)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_random_scenarios_stay_in_the_envelope(seed: int) -> None:
+    from drivers.sim.config import SceneConfig
+
+    cfg = get_scenario("random", seed=seed)
+    assert cfg == get_scenario("random", seed=seed)  # deterministic by seed
+    assert SceneConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    sc = Scene(cfg)
+    d = sc.displacement_summary()
+    assert d["road_contact_px_per_frame_min"] >= 2.0
+    assert d["road_contact_px_per_frame_max"] <= 130.0
+    assert 0.35 * 480 < d["contact_y_px_min"] <= d["contact_y_px_max"] < 0.65 * 480
+    slips = [sc.truth(i).slip for i in range(0, sc.n_frames, 10)]
+    assert min(slips) >= -1.1 - 1e-9 and max(slips) <= 0.3 + 1e-9
+    assert get_scenario("random", seed=seed + 10) != cfg

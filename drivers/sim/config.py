@@ -61,6 +61,18 @@ class ImagingConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class TextureConfig:
+    """Looks of the procedural textures (positions come from the seed)."""
+
+    road_stones_per_m2: float = 22000.0
+    road_stone_grey_std: float = 38.0
+    road_binder_grey: float = 95.0
+    road_max_stone_mm: float = 14.0
+    tyre_lettering: float = 1.0  # contrast of the raised lettering (0: none)
+    tyre_dust: float = 1.0  # amount of dust and mud specks on the sidewall
+
+
+@dataclass(frozen=True, slots=True)
 class SceneConfig:
     name: str
     duration_s: float
@@ -71,6 +83,7 @@ class SceneConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     tyre: TyreConfig = field(default_factory=TyreConfig)
     imaging: ImagingConfig = field(default_factory=ImagingConfig)
+    texture: TextureConfig = field(default_factory=TextureConfig)
 
     @property
     def n_frames(self) -> int:
@@ -112,4 +125,5 @@ class SceneConfig:
             camera=CameraConfig(**cam),
             tyre=TyreConfig(**d["tyre"]),
             imaging=ImagingConfig(**d["imaging"]),
+            texture=TextureConfig(**d.get("texture", {})),
         )

@@ -6,7 +6,11 @@
     slow-drive    1 m/s, driving slip +0.1 .. +0.2
     fast-blur     13-14 m/s, 0.5 ms exposure (motion blur 4-13 px), JPEG quality 70, mild lens
     distorted     4 m/s, slip sine, strong barrel lens k1 = -0.3 (with checkerboards)
-    sine-slip     6 m/s, slip oscillating -0.15 +- 0.1 at 1.5 Hz, speed ramp 6 -> 5 m/s
+    sine-slip     6 m/s, slip oscillating -0.15 +- 0.1 at 1.5 Hz, speed ramp 6 -> 5 m/s,
+                  another camera placement (yawed back, rolled, lower and closer)
+    random        everything drawn from the seed within the rig's envelope: speed, slip
+                  profile, bounce, camera placement, lens, exposure, compression, textures
+                  (``get_scenario("random", seed=N)``), for robustness tests
 """
 
 from __future__ import annotations
@@ -16,7 +20,15 @@ import math
 from collections.abc import Callable
 from typing import Any
 
-from drivers.sim.config import CameraConfig, ImagingConfig, SceneConfig, TyreConfig
+import numpy as np
+
+from drivers.sim.config import (
+    CameraConfig,
+    ImagingConfig,
+    SceneConfig,
+    TextureConfig,
+    TyreConfig,
+)
 from drivers.sim.kinematics import Bounce, KinematicsConfig, Profile
 
 
@@ -116,6 +128,74 @@ def _sine_slip() -> SceneConfig:
     )
 
 
+def _random(seed: int) -> SceneConfig:
+    """A scene drawn from `seed`, kept inside the envelope of RIG.md: road displacement
+    at the contact point of about 2.5-110 px per frame, slip in [-1.1, +0.3]."""
+    rng = np.random.default_rng([seed, 99])
+    u = rng.uniform
+    cam = CameraConfig(
+        fx_px=float(u(300, 470)),
+        fy_px=0.0,  # set below (square pixels, within 0.5 %)
+        lateral_m=float(u(0.40, 0.80)),
+        height_m=float(u(0.12, 0.26)),
+        forward_m=float(u(-0.06, 0.06)),
+        yaw_deg=float(u(-10, 10)),
+        roll_deg=float(u(-2.5, 2.5)),
+        dist_coeffs=(float(u(-0.32, 0.0)), 0.0, float(u(-1e-3, 1e-3)), float(u(-1e-3, 1e-3)),
+                     0.0),
+    )
+    k1 = cam.dist_coeffs[0]
+    # Keep the lens invertible over the image (k2 ~ k1^2 as in real wide-angle lenses).
+    cam = dataclasses.replace(cam, fy_px=cam.fx_px * float(u(0.995, 1.005)),
+                              dist_coeffs=(k1, k1 * k1 * 1.1, *cam.dist_coeffs[2:]))
+    scale_px_m = cam.fx_px / math.hypot(cam.lateral_m, cam.height_m)
+    v_lo, v_hi = 2.5 * 100 / scale_px_m, 110 * 100 / scale_px_m
+    v_lo, v_hi = max(0.5, v_lo), min(15.0, v_hi)
+    speed = float(math.exp(u(math.log(v_lo), math.log(v_hi))))
+    dur = 2.0
+    kind = int(rng.integers(5))
+    if kind == 0:  # braking ramp
+        s_end = float(u(-0.5, -0.05))
+        slip = Profile(((0.0, 0.0), (0.3, 0.0), (dur, s_end)))
+    elif kind == 1:  # oscillating brake
+        slip = Profile(((0.0, float(u(-0.3, -0.05))),), sine_amplitude=float(u(0.02, 0.1)),
+                       sine_freq_hz=float(u(0.5, 3.0)))
+    elif kind == 2:  # lock-up and backwards turning
+        slip = Profile(((0.0, -0.05), (0.8, -1.0), (1.2, -1.0), (1.8, float(u(-1.1, -1.0)))))
+    elif kind == 3:  # driving
+        slip = Profile(((0.0, float(u(0.0, 0.1))), (dur, float(u(0.1, 0.3)))))
+    else:  # free rolling
+        slip = Profile.constant(float(u(-0.02, 0.02)))
+    kin = KinematicsConfig(
+        speed_m_s=Profile(((0.0, speed), (dur, speed * float(u(0.9, 1.05))))),
+        slip=slip,
+        height_nominal_m=float(u(0.28, 0.31)),
+        drift=Profile(((0.0, 0.0), (dur, float(u(-0.004, 0.008))))),
+        bounce=(Bounce(float(u(0.001, 0.006)), float(u(1.0, 5.0)), float(u(0, 6.3))),
+                Bounce(float(u(0.0, 0.002)), float(u(3.0, 5.0)), float(u(0, 6.3)))),
+    )
+    imaging = ImagingConfig(
+        exposure_s=float(rng.choice([0.0, u(0.0001, 0.0006)])),
+        noise_sigma_dn=float(u(1.0, 4.0)),
+        jpeg_quality=int(rng.choice([0, int(u(60, 95))])),
+        gain=float(u(0.8, 1.2)),
+        vignetting=float(u(0.0, 0.4)),
+        contact_shadow=float(u(0.0, 0.5)),
+    )
+    texture = TextureConfig(
+        road_stones_per_m2=float(u(8000, 30000)),
+        road_stone_grey_std=float(u(20, 50)),
+        road_binder_grey=float(u(70, 120)),
+        road_max_stone_mm=float(u(6, 20)),
+        tyre_lettering=float(u(0.3, 1.2)),
+        tyre_dust=float(u(0.2, 1.5)),
+    )
+    tyre = TyreConfig(outer_radius_m=kin.height_nominal_m + float(u(0.012, 0.022)),
+                      rim_radius_m=float(u(0.17, 0.215)))
+    return SceneConfig(name="random", duration_s=dur, kinematics=kin, seed=seed, camera=cam,
+                       imaging=imaging, texture=texture, tyre=tyre)
+
+
 _BUILDERS: dict[str, Callable[[], SceneConfig]] = {
     "constant": _constant,
     "braking-ramp": _braking_ramp,
@@ -124,6 +204,7 @@ _BUILDERS: dict[str, Callable[[], SceneConfig]] = {
     "fast-blur": _fast_blur,
     "distorted": _distorted,
     "sine-slip": _sine_slip,
+    "random": lambda: _random(1),
 }
 
 SCENARIOS: tuple[str, ...] = tuple(_BUILDERS)
@@ -136,21 +217,29 @@ def get_scenario(name: str, **overrides: Any) -> SceneConfig:
     seed, jitter_s), `width_px`/`height_px` (the focal length and centre scale with the
     width, keeping the field of view), any `ImagingConfig` or `CameraConfig` field by
     name, or whole `camera=`/`tyre=`/`imaging=`/`kinematics=` objects or dicts."""
-    try:
-        cfg = _BUILDERS[name]()
-    except KeyError:
-        raise KeyError(f"unknown scenario {name!r} (known: {', '.join(SCENARIOS)})") from None
+    if name == "random":
+        cfg = _random(int(overrides.get("seed", 1)))
+    else:
+        try:
+            cfg = _BUILDERS[name]()
+        except KeyError:
+            raise KeyError(
+                f"unknown scenario {name!r} (known: {', '.join(SCENARIOS)})"
+            ) from None
     top = {f.name for f in dataclasses.fields(SceneConfig)}
     cam_fields = {f.name for f in dataclasses.fields(CameraConfig)}
     img_fields = {f.name for f in dataclasses.fields(ImagingConfig)}
     tyre_fields = {f.name for f in dataclasses.fields(TyreConfig)}
+    tex_fields = {f.name for f in dataclasses.fields(TextureConfig)}
+    tex_over: dict[str, Any] = {}
     cam_over: dict[str, Any] = {}
     img_over: dict[str, Any] = {}
     tyre_over: dict[str, Any] = {}
     top_over: dict[str, Any] = {}
     for key, value in overrides.items():
-        if key in ("camera", "imaging", "tyre") and isinstance(value, dict):
-            {"camera": cam_over, "imaging": img_over, "tyre": tyre_over}[key].update(value)
+        if key in ("camera", "imaging", "tyre", "texture") and isinstance(value, dict):
+            {"camera": cam_over, "imaging": img_over, "tyre": tyre_over,
+             "texture": tex_over}[key].update(value)
         elif key in top:
             top_over[key] = value
         elif key in cam_fields:
@@ -159,6 +248,8 @@ def get_scenario(name: str, **overrides: Any) -> SceneConfig:
             img_over[key] = value
         elif key in tyre_fields:
             tyre_over[key] = value
+        elif key in tex_fields:
+            tex_over[key] = value
         else:
             raise KeyError(f"scenario {name!r}: unknown override {key!r}")
     cfg = dataclasses.replace(cfg, **top_over)
@@ -179,6 +270,8 @@ def get_scenario(name: str, **overrides: Any) -> SceneConfig:
         cfg = dataclasses.replace(cfg, imaging=dataclasses.replace(cfg.imaging, **img_over))
     if tyre_over:
         cfg = dataclasses.replace(cfg, tyre=dataclasses.replace(cfg.tyre, **tyre_over))
+    if tex_over:
+        cfg = dataclasses.replace(cfg, texture=dataclasses.replace(cfg.texture, **tex_over))
     if not (cfg.duration_s > 0 and math.isfinite(cfg.duration_s)):
         raise ValueError(f"scenario {name!r}: duration_s must be > 0, got {cfg.duration_s}")
     if not cfg.fps > 0:

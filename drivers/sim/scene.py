@@ -88,9 +88,17 @@ class Scene:
         self.pose = geo.camera_pose(
             tuple(self._centre), cam.resolved_pitch_deg(), cam.yaw_deg, cam.roll_deg
         )
-        self._road = road_texture(config.seed)
+        tex = config.texture
+        self._road = road_texture(
+            config.seed,
+            stones_per_m2=tex.road_stones_per_m2,
+            stone_grey_std=tex.road_stone_grey_std,
+            binder_grey=tex.road_binder_grey,
+            max_stone_mm=tex.road_max_stone_mm,
+        )
         self._tyre = tyre_texture(
-            config.seed, tyre.outer_radius_m, tyre.rim_radius_m, tyre.shoulder_m
+            config.seed, tyre.outer_radius_m, tyre.rim_radius_m, tyre.shoulder_m,
+            lettering_contrast=tex.tyre_lettering, dust_amount=tex.tyre_dust,
         )
         self._build_maps()
         self._build_noise()

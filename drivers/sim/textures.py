@@ -65,21 +65,23 @@ def _periodic_noise(rng: np.random.Generator, shape: tuple[int, int], beta: floa
 
 @functools.lru_cache(maxsize=4)
 def road_texture(seed: int, texel_m: float = 0.0005, size_m: tuple[float, float] = (1.6, 0.8),
-                 n_levels: int = 6) -> RoadTexture:
+                 n_levels: int = 6, stones_per_m2: float = 22000.0,
+                 stone_grey_std: float = 38.0, binder_grey: float = 95.0,
+                 max_stone_mm: float = 14.0) -> RoadTexture:
     rng = np.random.default_rng([seed, 1])
     w = round(size_m[0] / texel_m)
     h = round(size_m[1] / texel_m)
     # Binder: dark, with centimetre-scale mottling and fine grain.
-    base = 95.0 + 14.0 * _periodic_noise(rng, (h, w), 1.0, 1.0 / 400.0)
+    base = binder_grey + 14.0 * _periodic_noise(rng, (h, w), 1.0, 1.0 / 400.0)
     canvas = base.astype(np.float32)
     # Aggregate: densely packed stones of 1..14 mm (log-uniform sizes, about half the
     # surface), grey levels from dark to bright, as in a worn dense asphalt.
     area_m2 = size_m[0] * size_m[1]
-    n_stones = int(22000 * area_m2)
-    sizes_mm = np.exp(rng.uniform(math.log(1.0), math.log(14.0), n_stones))
+    n_stones = int(stones_per_m2 * area_m2)
+    sizes_mm = np.exp(rng.uniform(0.0, math.log(max(1.0, max_stone_mm)), n_stones))
     xs = rng.uniform(0, w, n_stones)
     ys = rng.uniform(0, h, n_stones)
-    greys = np.clip(rng.normal(118, 38, n_stones), 30, 230)
+    greys = np.clip(rng.normal(binder_grey + 23.0, stone_grey_std, n_stones), 30, 230)
     angles = rng.uniform(0, 180, n_stones)
     aspect = rng.uniform(0.45, 1.0, n_stones)
     for x, y, s, g, a, asp in zip(xs, ys, sizes_mm, greys, angles, aspect, strict=True):
@@ -113,7 +115,8 @@ def _wrap_blur(img: F32, sigma: float) -> F32:
 
 @functools.lru_cache(maxsize=4)
 def tyre_texture(seed: int, outer_radius_m: float, rim_radius_m: float,
-                 shoulder_m: float, texel_m: float = 0.0008) -> TyreTexture:
+                 shoulder_m: float, texel_m: float = 0.0008, lettering_contrast: float = 1.0,
+                 dust_amount: float = 1.0) -> TyreTexture:
     rng = np.random.default_rng([seed, 2])
     n = 2 * math.ceil(outer_radius_m * 1.02 / texel_m) + 1
     c = (n - 1) / 2.0
@@ -157,7 +160,8 @@ def tyre_texture(seed: int, outer_radius_m: float, rim_radius_m: float,
     blob = _periodic_noise(rng, (n, n), 1.6, 1.0 / 60.0)
     dust = np.clip((blob - 1.3) * 60.0, 0.0, 70.0)
     specks = cv2.GaussianBlur((rng.random((n, n)) < 0.0015).astype(np.float32), (0, 0), 1.2)
-    sidewall = rubber + grain + dust + 500.0 * specks + 55.0 * lettering
+    sidewall = (rubber + grain + dust_amount * (dust + 500.0 * specks)
+                + 55.0 * lettering_contrast * lettering)
 
     # Shoulder/tread band: tread blocks and grooves across the circumference.
     arc = phi * outer_radius_m

@@ -103,7 +103,7 @@ def test_clustering_separates_tyre_road_and_outliers() -> None:
     feats = np.vstack([road, tyre, outliers])
     road_seed = np.zeros(len(feats), bool)
     road_seed[:20] = True
-    tyre_seed = tyre[:5] + [5.0, -2.0, 0.1]  # "previous frame" points
+    tyre_seed = tyre[:5] + np.array([5.0, -2.0, 0.1])  # "previous frame" points
     c = cluster(feats, road_seed, tyre_seed, threshold=1.2)
     assert np.all(c.labels[:60] == Label.ROAD)
     assert np.mean(c.labels[60:110] == Label.TYRE) > 0.95

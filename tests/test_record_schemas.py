@@ -120,6 +120,8 @@ def test_raw_image_fields_and_round_trip() -> None:
     assert back.image.dtype == np.uint8 and back.image.shape == (480, 640)
     assert np.array_equal(back.image, image)
     assert back.t_ns == 12_345_678_901 and back.seq == 5
+    assert np.asarray(back, np.uint8) is back.image  # array-like for code that wants pixels
+    assert np.array_equal(np.asarray(back, np.float32), image.astype(np.float32))
     with pytest.raises(ValueError, match=r"uint8"):
         schemas.encode_image(image.astype(np.uint16), 0)
     truncated = RawImage()

@@ -7,6 +7,7 @@ import errno
 import io
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -126,6 +127,12 @@ def test_clean_close_passes_doctor_make_reader_and_rerun(tmp_path: Path) -> None
     verify = subprocess.run([rerun, "rrd", "verify", str(rrd)], capture_output=True, text=True,
                             timeout=120)
     assert verify.returncode == 0, verify.stderr
+    # rerun decoded the RawImages as images (not the raw fallback): one row per frame
+    printed = subprocess.run([rerun, "rrd", "print", str(rrd)], capture_output=True, text=True,
+                             timeout=120).stdout
+    rows = re.findall(r"with (\d+) rows .* - /camera/image - data columns: \[.*Image:buffer",
+                      printed)
+    assert sum(int(n) for n in rows) == 8, printed[-2000:]
 
 
 def test_image_decimation_keeps_every_frame_info(tmp_path: Path) -> None:

@@ -18,7 +18,7 @@ import enum
 import json
 import math
 import typing
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any
@@ -227,8 +227,12 @@ def topic(name: str) -> Topic:
 
 
 # -- JSON -----------------------------------------------------------------------------
-def to_jsonable(value: Any) -> Any:
-    """`value` as plain JSON types; non-finite floats become None (JSON has no NaN)."""
+def to_jsonable(value: Any, fallback: Callable[[Any], Any] | None = None) -> Any:
+    """`value` as plain JSON types; non-finite floats become None (JSON has no NaN).
+
+    A value of another type is `fallback(value)` if given (e.g. `str` for a configuration
+    dump holding paths), else `EncodeError`.
+    """
     if value is None or isinstance(value, (str, bool)):
         return value
     if isinstance(value, enum.Enum):
@@ -245,18 +249,19 @@ def to_jsonable(value: Any) -> Any:
         return to_jsonable(value.item())
     if isinstance(value, (bytes, bytearray, memoryview)):
         return bytes(value).hex()
-    if isinstance(value, Mapping):
-        return {str(k): to_jsonable(v) for k, v in value.items()}
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return _to_dict(value)
+    if isinstance(value, Mapping) or (dataclasses.is_dataclass(value)
+                                      and not isinstance(value, type)):
+        return _to_dict(value, fallback)
     if isinstance(value, (list, tuple)):
-        return [to_jsonable(v) for v in value]
+        return [to_jsonable(v, fallback) for v in value]
+    if fallback is not None:
+        return fallback(value)
     raise EncodeError(f"cannot encode {type(value).__name__} as JSON")
 
 
-def _to_dict(obj: Any) -> dict[str, Any]:
+def _to_dict(obj: Any, fallback: Callable[[Any], Any] | None = None) -> dict[str, Any]:
     # Not dataclasses.asdict: it deep-copies every value, and enums must stay enums
-    # until _jsonable sees them (for the `_name` companions).
+    # until to_jsonable sees them (for the `_name` companions).
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         items: Mapping[str, Any] = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
     elif isinstance(obj, Mapping):
@@ -265,7 +270,7 @@ def _to_dict(obj: Any) -> dict[str, Any]:
         raise EncodeError(f"expected a dataclass or a dict, got {type(obj).__name__}")
     out: dict[str, Any] = {}
     for key, value in items.items():
-        out[str(key)] = to_jsonable(value)
+        out[str(key)] = to_jsonable(value, fallback)
         if isinstance(value, enum.IntEnum) and f"{key}_name" not in items:
             out[f"{key}_name"] = value.name
     return out
@@ -315,6 +320,12 @@ class RecordedImage:
     seq: int
     frame_id: str
     encoding: str
+
+    def __array__(self, dtype: Any = None, copy: bool | None = None) -> npt.NDArray[Any]:
+        """`np.asarray(recorded)` is the pixels, so code that wants an array gets one."""
+        if dtype is None or np.dtype(dtype) == self.image.dtype:
+            return self.image.copy() if copy else self.image
+        return self.image.astype(dtype)
 
 
 def image_encoding(image: npt.NDArray[Any]) -> str:

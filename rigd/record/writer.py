@@ -136,6 +136,16 @@ class _CountingFile:
         self._raw.close()
 
 
+def _plain_config(config: Any) -> dict[str, Any]:
+    """The configuration (a dict or a dataclass) as JSON data; odd leaves (paths) as str."""
+    if config is None:
+        return {}
+    plain = schemas.to_jsonable(config, fallback=str)
+    if not isinstance(plain, dict):
+        raise RecorderError(f"recording config must be a mapping or a dataclass, got {plain!r}")
+    return plain
+
+
 def _default_open(path: Path) -> BinarySink:
     # Exclusive create: never clobber a file of an earlier run. Unbuffered: the MCAP
     # writer already hands over whole records and chunks.
@@ -163,7 +173,7 @@ class Recorder:
         fsync_interval_s: float = 1.0,
         queue_depth: int = 1024,
         max_queued_images: int = 64,
-        config: Mapping[str, Any] | None = None,
+        config: Any = None,
         open_file: Callable[[Path], BinarySink] | None = None,
     ) -> None:
         if compression not in COMPRESSIONS:
@@ -186,7 +196,7 @@ class Recorder:
         self.compression = compression
         self.fsync_interval_s = fsync_interval_s
         self.max_queued_images = max_queued_images
-        self.config: Mapping[str, Any] = dict(config or {})
+        self.config: dict[str, Any] = _plain_config(config)
         self._open_file = open_file or _default_open
 
         self._queue: queue.Queue[_Item | object] = queue.Queue(maxsize=queue_depth)
@@ -507,7 +517,7 @@ class Recorder:
         self._writer = writer
         now_ns = time.monotonic_ns()
         self._write(_Item("/events", {"kind": "config", "text": f"rigd {__version__}",
-                                      "data": dict(self.config)}, now_ns, now_ns, 0))
+                                      "data": self.config}, now_ns, now_ns, 0))
 
     def _metadata(self, path: Path) -> dict[str, str]:
         return {
@@ -517,5 +527,5 @@ class Recorder:
             "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "clock": "log_time: host CLOCK_MONOTONIC ns; publish_time: device time ns",
             "image_every_n": str(self.image_every_n),
-            "config": json.dumps(schemas.to_jsonable(self.config), sort_keys=True),
+            "config": json.dumps(self.config, sort_keys=True),
         }

@@ -176,6 +176,8 @@ class Recorder:
         config: Any = None,
         open_file: Callable[[Path], BinarySink] | None = None,
     ) -> None:
+        if not hasattr(Writer, "flush"):  # added in mcap 1.6; without it no crash bound
+            raise RecorderError("recording needs mcap >= 1.6 (Writer.flush ends a chunk)")
         if compression not in COMPRESSIONS:
             raise RecorderError(
                 f"recording compression {compression!r}: use one of {sorted(COMPRESSIONS)} "

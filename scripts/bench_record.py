@@ -10,6 +10,9 @@ by --dir (default: the system temp directory):
 2. paced at 100 Hz for --seconds: the daemon's case; prints process CPU (CPU time / wall
    time), drops, the caller's `log_image` time median/p99, and fsyncs.
 
+3. read back: the unpaced file through `open_recording(...).iter()` (images decoded to
+   arrays), once indexed (finished file) and once by the salvage scan (as after a crash).
+
 Figures are printed, not asserted (the machine is shared and noisy).
 
     python scripts/bench_record.py --frames 600 --seconds 5
@@ -26,6 +29,7 @@ import numpy as np
 
 from drivers.camera.base import Frame
 from rigd.measure.types import Reason, SlipSample
+from rigd.record.reader import open_recording
 from rigd.record.writer import Recorder
 
 
@@ -38,6 +42,16 @@ def _images(n: int) -> list[np.ndarray]:
     rng = np.random.default_rng(0)
     # random pixels: the worst case for lz4 (incompressible), like sensor noise
     return [rng.integers(0, 256, (480, 640), dtype=np.uint8) for _ in range(n)]
+
+
+def read_back(path: Path, compression: str) -> None:
+    for salvage in (False, True):
+        recording = open_recording(path, salvage=salvage)
+        t0 = time.perf_counter()
+        n = sum(1 for _ in recording.iter(["/camera/image"]))
+        wall = time.perf_counter() - t0
+        kind = "salvage scan" if salvage else "indexed"
+        print(f"read    {compression:4s}: {n / wall:7.1f} frames/s ({kind}, images decoded)")
 
 
 def unpaced(directory: Path, compression: str, n_frames: int) -> None:
@@ -64,6 +78,7 @@ def unpaced(directory: Path, compression: str, n_frames: int) -> None:
           f"CPU {cpu / n_frames * 1e3:5.2f} ms/frame ({100 * cpu / wall:4.0f}% of a core), "
           f"{mb:.0f} MB in {stats.files} file(s), dropped {stats.dropped - retries}, "
           f"errors {stats.errors}")
+    read_back(rec.paths[0], compression)
 
 
 def paced(directory: Path, compression: str, seconds: float) -> None:

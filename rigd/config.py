@@ -177,8 +177,13 @@ class _Loader:
         hints = typing.get_type_hints(cls)
         section = prefix.rstrip(".") or "(top level)"
         if cls is MeasureSection:
-            # `[measure]` itself is the override table
-            return MeasureSection(overrides=self.table(data, prefix.rstrip(".")))
+            # `[measure]` itself is the override table, checked against MeasureConfig now
+            # so a typo fails at start-up with the file and key, like every other key
+            from rigd.measure.config import MeasureConfig
+
+            overrides = self.table(data, prefix.rstrip("."))
+            MeasureConfig.from_mapping(dict(overrides), self.file, prefix.rstrip("."))
+            return MeasureSection(overrides=overrides)
         for key in data:
             if key not in fields:
                 known = ", ".join(sorted(fields))

@@ -92,6 +92,8 @@ def test_values_are_read_and_ints_accepted_for_floats() -> None:
         ("[sensors.wft]\nsource = 'serial'\nurl = 'x'\n", "sensors.wft.source", "on CAN"),
         ("[sensors.imu]\n", "sensors.imu", "unknown key"),
         ("[view]\nmode = 'save'\n", "view.file", "needs a file"),
+        ("[measure]\ntrackr = 'lk'\n", "measure.trackr", "unknown key"),
+        ("[measure]\nmax_keypoints = 'many'\n", "measure.max_keypoints", "expected int"),
         ("[pipeline\n", "(syntax)", ""),
     ],
 )

@@ -171,3 +171,12 @@ def test_cli_calibrate_bad_inputs_exit_2(tmp_path: Path,
     assert rigd_main(["calibrate", str(empty), *args]) == 2
     assert "empty" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_unknown_rms_round_trips_as_nan(tmp_path: Path) -> None:
+    cal = Calibration(np.array([[380.0, 0, 320], [0, 380, 240], [0, 0, 1]]), np.zeros(5),
+                      (640, 480))
+    p = tmp_path / "cal.json"
+    cal.save(p)
+    assert json.loads(p.read_text())["rms_px"] is None  # valid JSON, no NaN literal
+    assert np.isnan(Calibration.load(p).rms_px)

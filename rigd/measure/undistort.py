@@ -40,7 +40,7 @@ class Calibration:
     camera_matrix: F64
     dist_coeffs: F64
     image_size: tuple[int, int]
-    rms_px: float
+    rms_px: float = math.nan  # NaN: not known (a calibration made elsewhere)
     n_images: int = 0
     #: images given to the calibration in which the board was not found (not saved)
     rejected: tuple[str, ...] = ()
@@ -51,7 +51,7 @@ class Calibration:
             "camera_matrix": self.camera_matrix.tolist(),
             "dist_coeffs": self.dist_coeffs.ravel().tolist(),
             "image_size": list(self.image_size),
-            "rms_px": self.rms_px,
+            "rms_px": self.rms_px if math.isfinite(self.rms_px) else None,
             "n_images": self.n_images,
         }
 
@@ -103,9 +103,12 @@ class Calibration:
         size = numbers("image_size", (2,))
         if not all(v >= 1 and v == int(v) for v in size):
             raise InputError(f"{source}: key 'image_size': need two positive integers")
-        rms = numbers("rms_px", ())
-        if float(rms) < 0:
-            raise InputError(f"{source}: key 'rms_px': negative")
+        if key("rms_px") is None:
+            rms = np.array(math.nan)
+        else:
+            rms = numbers("rms_px", ())
+            if float(rms) < 0:
+                raise InputError(f"{source}: key 'rms_px': negative")
         n_images = int(data.get("n_images", 0)) if isinstance(data.get("n_images", 0), int) else 0
         return Calibration(k, d, (int(size[0]), int(size[1])), float(rms), n_images)
 

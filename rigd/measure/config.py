@@ -12,7 +12,8 @@ from typing import Any
 from rigd.errors import ConfigError
 
 TRACKERS = ("lk", "sift")
-CONTACT_METHODS = ("midpoint", "boundary", "changepoint")
+CONTACT_METHODS = ("midpoint", "boundary", "changepoint", "dense")
+VELOCITY_METHODS = ("line", "homography")
 
 
 @dataclass(frozen=True, slots=True)
@@ -24,6 +25,7 @@ class MeasureConfig:
     lk_window_px: int = 21
     lk_levels: int = 4
     lk_max_fb_error_px: float = 0.7  # forward-backward consistency: rejects drift
+    lk_comp_levels: int = 2  # pyramid levels after motion compensation (small residuals)
     # -- windows (steps 2, 4, 6) --------------------------------------------------------
     initial_contact_y_px: float | None = None  # None: the middle of the image
     window_half_height_px: int = 70  # tyre above / road below the contact point
@@ -52,12 +54,22 @@ class MeasureConfig:
     # "midpoint" (the paper: halfway between the clusters' centres), "boundary" (the row
     # separating tyre from road points) or "changepoint" (where the velocity profile
     # changes from the tyre's line to the road's: see contact.changepoint_row)
-    contact_method: str = "changepoint"
+    # or "dense" (every pixel near the tyre's lower edge compared with the road's and the
+    # tyre's motion models: see contact.dense_contact; the default)
+    contact_method: str = "dense"
+    dense_block_px: int = 16  # column blocks of the dense edge search
+    dense_chord_tol_px: float = 3.0  # blocks this close to the lowest edge form the chord
     # -- steps 7, 8: velocities ----------------------------------------------------------------
     line_ransac_rel: float = 0.02  # inlier band of the velocity lines, relative to |v|
     line_ransac_min_px_s: float = 8.0  # ... but never narrower than this
     line_ransac_iterations: int = 60
     gradient_t_min: float = 4.0  # tyre gradient is used when its t-statistic exceeds this
+    # "line": the paper's parallax line (road) and mean / gradient line (tyre) against the
+    # row; "homography": each surface's fitted plane motion evaluated at the contact point
+    # (x and y), central difference (see motion.py). The lines are fitted either way.
+    velocity_method: str = "homography"
+    motion_ransac_px: float = 0.6  # inlier threshold of the surfaces' homographies (k=1)
+    compensate_motion: bool = True  # LK on frame t+k warped back by the predicted motion
     # -- step 9: slip, variable frequency sampling ------------------------------------------------
     min_displacement_px: float = 6.0  # pair frames further apart when the road moves less
     max_interval_frames: int = 8
@@ -74,6 +86,8 @@ class MeasureConfig:
             raise ValueError(f"tracker must be one of {TRACKERS}, not {self.tracker!r}")
         if self.contact_method not in CONTACT_METHODS:
             raise ValueError(f"contact_method must be one of {CONTACT_METHODS}")
+        if self.velocity_method not in VELOCITY_METHODS:
+            raise ValueError(f"velocity_method must be one of {VELOCITY_METHODS}")
         if not 0.0 < self.contact_gain <= 1.0:
             raise ValueError("contact_gain (eq. 7's c) must be in (0, 1]")
 

@@ -9,6 +9,10 @@ places the windows of the next frame. Its history is the rolling-radius signal.
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
+import cv2
 import numpy as np
 import numpy.typing as npt
 
@@ -60,6 +64,10 @@ class ContactPoint:
             estimate = boundary_row(y_tyre, y_road)
         else:
             estimate = midpoint_row(y_tyre, y_road)
+        return self.apply(estimate)
+
+    def apply(self, estimate: float | None) -> float:
+        """Eq. 7 with a new estimate made elsewhere (e.g. `dense_contact`)."""
         if estimate is None:
             return self.y_px
         # A single wild estimate (a bad frame) may move R_y by at most max_step_px.
@@ -135,3 +143,83 @@ def changepoint_row(y: FloatArray, v: FloatArray, min_side: int = 5) -> float | 
         new_keep[np.flatnonzero(keep)] = np.abs(res) < 3 * mad
         keep = new_keep
     return best_row
+
+
+@dataclass(frozen=True, slots=True)
+class DenseContact:
+    """The contact row found from every pixel near the tyre's lower edge."""
+
+    y_px: float  # row of the contact chord (frame t)
+    x_px: float  # its centre column
+    spread_px: float  # robust spread (1.4826 MAD) of the chord blocks' rows
+    n_blocks: int  # blocks on the chord
+    block_x_px: FloatArray  # every block's centre column ...
+    block_y_px: FloatArray  # ... and its boundary row (NaN: no clear boundary)
+
+
+def _warp(img1: npt.NDArray[np.uint8], h: FloatArray, x0: int, y0: int, w: int,
+          hgt: int) -> npt.NDArray[np.float32]:
+    """img1 sampled at H p for every pixel p of the region (x0, y0, w, hgt) of frame t."""
+    t = np.array([[1.0, 0.0, x0], [0.0, 1.0, y0], [0.0, 0.0, 1.0]])
+    out = cv2.warpPerspective(img1, h @ t, (w, hgt),
+                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_REPLICATE)
+    return np.asarray(out, np.float32)
+
+
+def dense_contact(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
+                  h_road: FloatArray, h_tyre: FloatArray, *, rows: tuple[float, float],
+                  cols: tuple[float, float], block_px: int = 16, min_side_px: int = 4,
+                  chord_tol_px: float = 3.0) -> DenseContact | None:
+    """Where the tyre's motion stops explaining the image and the road's starts.
+
+    Every pixel p of frame t in the band is compared with frame t+k at the road's
+    prediction H_road p and at the tyre's H_tyre p; per column block, the row that best
+    splits "tyre explains better" (above) from "road explains better" (below) is the
+    tyre's lower edge in that block. Beside the contact patch the edge curves up (the
+    road seen there lies behind the contact line), so the contact chord is the flat bottom
+    of that silhouette: the blocks within `chord_tol_px` of the lowest edge.
+
+    Unlike the clusters' rows this does not depend on where keypoints happen to be, nor
+    on the points within a tracking window of the edge (which straddle both surfaces):
+    at any slip the two models differ on each side (at zero slip by the surfaces'
+    different velocity gradients), so the sign of the residual difference flips at the
+    edge.
+    """
+    h_img, w_img = img0.shape[:2]
+    y0 = max(0, math.floor(rows[0]))
+    y1 = min(h_img, math.ceil(rows[1]))
+    nb = int((min(w_img, cols[1]) - max(0.0, cols[0])) // block_px)
+    if y1 - y0 < 2 * min_side_px + 2 or nb < 1:
+        return None
+    x0 = int(max(0.0, cols[0]))
+    w = nb * block_px
+    hgt = y1 - y0
+    a = img0[y0:y1, x0:x0 + w].astype(np.float32)
+    er = a - _warp(img1, h_road, x0, y0, w, hgt)
+    et = a - _warp(img1, h_tyre, x0, y0, w, hgt)
+    diff = er * er - et * et  # > 0 where the tyre's motion explains the pixel better
+    per_block = diff.reshape(hgt, nb, block_px).sum(axis=2)  # (rows, blocks)
+    above = np.concatenate([np.zeros((1, nb)), np.cumsum(per_block, axis=0)], axis=0)
+    total = above[-1]
+    score = 2.0 * above - total  # sum above the cut minus sum below it, per cut row
+    score[:min_side_px] = -np.inf
+    score[-min_side_px:] = -np.inf
+    cut = np.argmax(score, axis=0)  # first row below the edge
+    idx = np.arange(nb)
+    sum_above = above[cut, idx]
+    sum_below = total - sum_above
+    clear = (sum_above > 0) & (sum_below < 0)
+    block_y = np.where(clear, y0 + cut - 0.5, np.nan)
+    block_x = (x0 + (idx + 0.5) * block_px).astype(np.float64)
+    if clear.sum() < 2:
+        return None
+    by = block_y[clear]
+    # Lowest edge, robust to one stray block: the second largest row.
+    peak = float(np.sort(by)[-2]) if by.size >= 3 else float(by.max())
+    chord = clear & (block_y >= peak - chord_tol_px) & (block_y <= peak + chord_tol_px)
+    yc = block_y[chord]
+    y = float(np.median(yc))
+    spread = float(1.4826 * np.median(np.abs(yc - y))) if yc.size > 1 else math.inf
+    return DenseContact(y, float(np.mean(block_x[chord])), spread, int(chord.sum()),
+                        block_x, block_y)

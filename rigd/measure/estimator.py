@@ -19,14 +19,16 @@ import numpy.typing as npt
 
 from rigd.measure.clustering import Label, cluster
 from rigd.measure.config import MeasureConfig
-from rigd.measure.contact import ContactPoint
+from rigd.measure.contact import ContactPoint, DenseContact, dense_contact
 from rigd.measure.homography import fit_road_plane
 from rigd.measure.linefit import LineFit
 from rigd.measure.matches import Matches
+from rigd.measure.motion import SurfaceMotion, fit_motion
 from rigd.measure.outliers import vertical_inliers
 from rigd.measure.slip import interval_frames, slip_ratio, slip_sigma
-from rigd.measure.tracker import FrameFeatures, make_tracker
+from rigd.measure.tracker import CompensatedLk, FrameFeatures, make_tracker
 from rigd.measure.types import Reason, SlipSample
+from rigd.measure.undistort import Calibration, Undistorter
 from rigd.measure.velocity import road_velocity, tyre_velocity
 
 FloatArray = npt.NDArray[np.float64]
@@ -55,6 +57,8 @@ class PairDebug:
     contact_y_px: float
     road_line: LineFit | None
     tyre_line: LineFit | None
+    contact_x_px: float = math.nan
+    dense: DenseContact | None = None  # the tyre's lower edge per column block
 
 
 @dataclass(slots=True)
@@ -94,6 +98,11 @@ class SlipEstimator:
         self._tyre_seed: FloatArray = np.zeros((0, 3))  # features (vx, y, err) of seeds
         self._used_seed_px: FloatArray = np.zeros((0, 2))  # seeds may not seed again
         self._v_road_px_s: float | None = None  # last measured, even if not valid
+        # previous pair's surface motions (road, tyre) and its interval in frames: they
+        # predict the next pair's motion (motion-compensated tracking)
+        self._motion_pred: tuple[SurfaceMotion, SurfaceMotion, int] | None = None
+        self.contact_x_px: float | None = None  # eq. 7-filtered column of the contact
+        self._undistorter: Undistorter | None = None
         self.last_debug: PairDebug | None = None
         self.times = StepTimes()
         self.extract_ms_total = 0.0
@@ -104,10 +113,19 @@ class SlipEstimator:
         t0 = time.perf_counter()
         if image.ndim == 3:
             image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-        pts_raw, f = self.tracker.detect(image)
+        if self.calibration is not None:
+            # The whole image is undistorted (maps computed once): the surfaces' motions
+            # are homographies only in undistorted coordinates, and the motion-compensated
+            # tracking and the dense contact search warp images with them.
+            if self._undistorter is None:
+                h, w = image.shape[:2]
+                self._undistorter = Undistorter(Calibration(
+                    np.asarray(self.calibration.camera_matrix, np.float64),
+                    np.asarray(self.calibration.dist_coeffs, np.float64).ravel(), (w, h), 0.0))
+            image = self._undistorter.undistort(image)
+        pts, f = self.tracker.detect(image)
         assert f is not None
-        points = self._undistort(pts_raw)
-        out = FrameFeatures(image, pts_raw, points, f.descriptors)
+        out = FrameFeatures(image, pts, pts.astype(np.float64), f.descriptors)
         self.extract_ms_total += (time.perf_counter() - t0) * 1e3
         self.extracted += 1
         return out
@@ -177,8 +195,11 @@ class SlipEstimator:
         guess = self._predict_displacement(f0, f1, p[select], dt, r, road)
         max_dy = c.max_dy_px * k + c.max_dy_ratio * (
             float(np.max(np.abs(guess[:, 0]))) if guess is not None and guess.size else w_img / 4)
-        track = self.tracker.match(f0, f1, select, guess, max_dy)
-        m = Matches(f0.points[track.index0], self._undistort(track.p1_raw))
+        if self._motion_pred is not None and c.compensate_motion and c.tracker == "lk":
+            m = self._track_compensated(f0, f1, select, r, k)
+        else:
+            track = self.tracker.match(f0, f1, select, guess, max_dy)
+            m = Matches(f0.points[track.index0], track.p1_raw.astype(np.float64))
         t = times.add("track", t)
         if len(m) < c.min_matches:
             return self._sample(frame, t_ns, dt, Reason.TOO_FEW_MATCHES, n_outlier=len(m))
@@ -214,20 +235,50 @@ class SlipEstimator:
         road_mask = clusters.mask(Label.ROAD)
         t = times.add("cluster", t)
 
-        # Step 6: contact point (eq. 7) from the points inside the symmetric window.
-        # Road seen beside the tyre (above the contact row) would bias it: only the road
-        # points in the columns the tyre points occupy count.
-        in_win = (y_mid >= win[0]) & (y_mid < win[1])
-        if tyre_mask.sum() >= 3:
-            tx = m.p0[tyre_mask, 0]
-            lo, hi = np.percentile(tx, [10, 90])
-            in_win &= (m.p0[:, 0] >= lo) & (m.p0[:, 0] <= hi)
-        profile_pts = in_win & (tyre_mask | road_mask)
-        contact.update(y_mid[tyre_mask & in_win], y_mid[road_mask & in_win],
-                       profile=(y_mid[profile_pts], vx[profile_pts]))
-        r_new = contact.y_px
+        # Surface motions (homographies of the road plane and the sidewall plane) from
+        # the clusters; they feed the dense contact search, the velocities and the next
+        # pair's motion-compensated tracking.
+        thr = c.motion_ransac_px * math.sqrt(k)
+        road_motion = fit_motion(m.p0[road_mask], m.p1[road_mask], threshold_px=thr,
+                                 min_points=c.min_road)
+        tyre_motion = fit_motion(m.p0[tyre_mask], m.p1[tyre_mask], threshold_px=thr,
+                                 min_points=c.min_tyre)
+        dense: DenseContact | None = None
 
-        # Steps 7, 8: velocities at the contact point.
+        # Step 6: contact point (eq. 7).
+        if c.contact_method == "dense":
+            if road_motion is not None and tyre_motion is not None:
+                rows_band = (r - 0.5 * hh, r + 0.5 * hh)
+                dense = dense_contact(f0.image, f1.image, road_motion.H, tyre_motion.H,
+                                      rows=rows_band, cols=(x_lo, x_hi),
+                                      block_px=c.dense_block_px,
+                                      chord_tol_px=c.dense_chord_tol_px)
+                if dense is not None:
+                    # Matches whose tracking window straddles the tyre's edge mix both
+                    # surfaces' motions: refit both models without them.
+                    road_motion, tyre_motion = self._refit_off_edge(
+                        m, road_mask, tyre_mask, dense, road_motion, tyre_motion, thr)
+            contact.apply(None if dense is None else dense.y_px)
+            if dense is not None:
+                x_prev = self.contact_x_px if self.contact_x_px is not None else dense.x_px
+                self.contact_x_px = x_prev + c.contact_gain * (dense.x_px - x_prev)
+        else:
+            # Road seen beside the tyre (above the contact row) would bias it: only the
+            # road points in the columns the tyre points occupy count.
+            in_win = (y_mid >= win[0]) & (y_mid < win[1])
+            if tyre_mask.sum() >= 3:
+                tx = m.p0[tyre_mask, 0]
+                lo, hi = np.percentile(tx, [10, 90])
+                in_win &= (m.p0[:, 0] >= lo) & (m.p0[:, 0] <= hi)
+                self.contact_x_px = float(np.median(tx))
+            profile_pts = in_win & (tyre_mask | road_mask)
+            contact.update(y_mid[tyre_mask & in_win], y_mid[road_mask & in_win],
+                           profile=(y_mid[profile_pts], vx[profile_pts]))
+        r_new = contact.y_px
+        t = times.add("contact", t)
+
+        # Steps 7, 8: velocities at the contact point (the paper's lines always: they also
+        # predict the next pair's displacements and give the fit residuals).
         floor = c.line_ransac_min_px_s
         road_v = road_velocity(y_mid[road_mask], vx[road_mask], r_new, rel_tol=c.line_ransac_rel,
                                floor_px_s=floor, iterations=c.line_ransac_iterations,
@@ -243,21 +294,35 @@ class SlipEstimator:
             self._v_road_px_s = road_v.v_px_s
         if tyre_v is not None:
             self._tyre_line = tyre_v.line
+        if road_motion is not None and tyre_motion is not None:
+            self._motion_pred = (road_motion, tyre_motion, k)
+        else:
+            self._motion_pred = None
+        x_c = self.contact_x_px if self.contact_x_px is not None else 0.5 * (x_lo + x_hi)
         self.last_debug = PairDebug(past.frame, frame, m, clusters.labels, win, road, r_new,
-                                    self._road_line, self._tyre_line)
+                                    self._road_line, self._tyre_line, x_c, dense)
         n_tyre, n_road = int(tyre_mask.sum()), int(road_mask.sum())
         n_out = len(m) - n_tyre - n_road + n_vertical
         counts = {"n_tyre": n_tyre, "n_road": n_road, "n_outlier": n_out}
-        if road_v is None:
+        if road_v is None or (c.velocity_method == "homography" and road_motion is None):
             reason = Reason.TOO_FEW_ROAD if n_road < c.min_road else Reason.ROAD_FIT_FAILED
             return self._sample(frame, t_ns, dt, reason, **counts)
-        if tyre_v is None:
+        if tyre_v is None or (c.velocity_method == "homography" and tyre_motion is None):
             return self._sample(frame, t_ns, dt, Reason.TOO_FEW_TYRE, **counts,
                                 v_road=road_v.v_px_s, road_rms=road_v.rms_px_s)
+        v_road, se_road = road_v.v_px_s, road_v.se_px_s
+        v_tyre, se_tyre = tyre_v.v_px_s, tyre_v.se_px_s
+        if c.velocity_method == "homography":
+            assert road_motion is not None and tyre_motion is not None
+            at = (x_c, r_new)
+            v_road = road_motion.displacement_at(at)[0] / dt
+            se_road = road_motion.displacement_se_px(at) / dt
+            v_tyre = tyre_motion.displacement_at(at)[0] / dt
+            se_tyre = tyre_motion.displacement_se_px(at) / dt
 
         # Steps 9, 10: slip and its quality.
-        slip = slip_ratio(tyre_v.v_px_s, road_v.v_px_s)
-        sigma = slip_sigma(tyre_v.v_px_s, tyre_v.se_px_s, road_v.v_px_s, road_v.se_px_s)
+        slip = slip_ratio(v_tyre, v_road)
+        sigma = slip_sigma(v_tyre, se_tyre, v_road, se_road)
         reason = Reason.OK
         if abs(road_v.v_px_s) * dt < 0.5 * c.min_displacement_px:
             reason = Reason.LOW_SPEED
@@ -270,12 +335,60 @@ class SlipEstimator:
         elif abs(contact.last_innovation_px) > c.contact_max_innovation_px:
             reason = Reason.INCONSISTENT  # the contact point is not where the data says
         times.add("slip", t)
-        return self._sample(frame, t_ns, dt, reason, slip=slip, v_tyre=tyre_v.v_px_s,
-                            v_road=road_v.v_px_s, road_rms=road_v.rms_px_s,
+        return self._sample(frame, t_ns, dt, reason, slip=slip, v_tyre=v_tyre,
+                            v_road=v_road, road_rms=road_v.rms_px_s,
                             tyre_rms=tyre_v.rms_px_s, gradient=tyre_v.gradient_px_s_per_px,
                             **counts)
 
     # -- helpers ---------------------------------------------------------------------------------
+    def _track_compensated(self, f0: FrameFeatures, f1: FrameFeatures,
+                           select: npt.NDArray[np.intp], contact_y: float, k: int) -> Matches:
+        """LK on frame t+k warped back by the predicted motion of each point's surface
+        (tyre above the contact row, road below), scaled to this pair's interval."""
+        assert self._motion_pred is not None
+        road_m, tyre_m, k_prev = self._motion_pred
+        c = self.config
+        p = f0.points[select]
+        above = p[:, 1] < contact_y
+        p0_parts: list[FloatArray] = []
+        p1_parts: list[FloatArray] = []
+        for motion, part in ((tyre_m, above), (road_m, ~above)):
+            if not part.any():
+                continue
+            h = motion.H / motion.H[2, 2]
+            h_pred = np.eye(3) + (k / k_prev) * (h - np.eye(3))
+            pts = f0.points_raw[select[part]]
+            ok, p1 = CompensatedLk.track(f0.image, f1.image, pts, h_pred,
+                                         window_px=c.lk_window_px, levels=c.lk_comp_levels,
+                                         max_fb_px=c.lk_max_fb_error_px)
+            p0_parts.append(f0.points[select[part]][ok])
+            p1_parts.append(p1[ok].astype(np.float64))
+        if not p0_parts:
+            return Matches.empty()
+        return Matches(np.concatenate(p0_parts), np.concatenate(p1_parts))
+
+    def _refit_off_edge(self, m: Matches, road: npt.NDArray[np.bool_],
+                        tyre: npt.NDArray[np.bool_], dense: DenseContact,
+                        road_motion: SurfaceMotion, tyre_motion: SurfaceMotion,
+                        thr: float) -> tuple[SurfaceMotion, SurfaceMotion]:
+        """Both surfaces' motions refitted without the matches within half a tracking
+        window of the tyre's edge (from the dense search; columns without a clear edge
+        keep their matches)."""
+        c = self.config
+        ok = np.isfinite(dense.block_y_px)
+        if ok.sum() < 2:
+            return road_motion, tyre_motion
+        edge = np.interp(m.p0[:, 0], dense.block_x_px[ok], dense.block_y_px[ok])
+        margin = 0.5 * c.lk_window_px
+        dist = m.p0[:, 1] - edge  # > 0 below the edge
+        road_keep = road & (dist > margin)
+        tyre_keep = tyre & (dist < -margin)
+        rm = fit_motion(m.p0[road_keep], m.p1[road_keep], threshold_px=thr,
+                        min_points=c.min_road)
+        tm = fit_motion(m.p0[tyre_keep], m.p1[tyre_keep], threshold_px=thr,
+                        min_points=c.min_tyre)
+        return rm or road_motion, tm or tyre_motion
+
     def _predict_displacement(self, f0: FrameFeatures, f1: FrameFeatures, p: FloatArray,
                               dt: float, contact_y: float,
                               road_rows: tuple[float, float]) -> FloatArray | None:

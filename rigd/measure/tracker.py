@@ -145,5 +145,55 @@ class LkTracker(Tracker):
         return TrackResult(select0[ok], q[ok].astype(np.float32))
 
 
+class CompensatedLk:
+    """Lucas-Kanade after compensating a predicted surface motion (used by `LkTracker`).
+
+    LK models a window's motion as a translation. The tyre turns by ~8 degrees per frame at
+    4 m/s and the road's speed changes by ~0.2 px per row per frame (parallax), so a
+    21 px window deforms by more than a pixel: LK then drifts towards whichever part of the
+    window has the most texture. Warping frame t+k back by the surface's predicted motion
+    H (the previous pair's homography) leaves a small, nearly rigid residual motion that LK
+    measures accurately; the match is H applied to the point plus that residual.
+    """
+
+    @staticmethod
+    def track(img0: Image, img1: Image, p0: npt.NDArray[np.float32], h_pred: FloatArray,
+              *, window_px: int, levels: int, max_fb_px: float
+              ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float32]]:
+        """(ok mask, positions in img1) of the raw points p0 (N, 2) of img0."""
+        n = p0.shape[0]
+        if n == 0:
+            return np.zeros(0, bool), np.zeros((0, 2), np.float32)
+        h, w = img0.shape[:2]
+        m = window_px + 8
+        x0 = int(max(0, np.floor(p0[:, 0].min()) - m))
+        y0 = int(max(0, np.floor(p0[:, 1].min()) - m))
+        x1 = int(min(w, np.ceil(p0[:, 0].max()) + m))
+        y1 = int(min(h, np.ceil(p0[:, 1].max()) + m))
+        t = np.array([[1.0, 0.0, x0], [0.0, 1.0, y0], [0.0, 0.0, 1.0]])
+        warped = cv2.warpPerspective(img1, h_pred @ t, (x1 - x0, y1 - y0),
+                                     flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                     borderMode=cv2.BORDER_REPLICATE)
+        crop = np.ascontiguousarray(img0[y0:y1, x0:x1])
+        q0 = (p0 - np.array([x0, y0], np.float32)).reshape(-1, 1, 2).astype(np.float32)
+        win = (window_px, window_px)
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01)
+        q1, st1, _ = cv2.calcOpticalFlowPyrLK(crop, warped, q0, q0.copy(), winSize=win,
+                                              maxLevel=levels, criteria=criteria,
+                                              flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(warped, crop, q1, q0.copy(), winSize=win,
+                                                maxLevel=levels, criteria=criteria,
+                                                flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        fb = np.linalg.norm((back - q0).reshape(-1, 2), axis=1)
+        ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < max_fb_px)
+        # Back to frame t+k: the residual position in the warped crop, through H.
+        r = q1.reshape(-1, 2).astype(np.float64) + np.array([x0, y0], np.float64)
+        q = r @ h_pred[:, :2].T + h_pred[:, 2]
+        den = np.where(np.abs(q[:, 2]) < 1e-12, 1e-12, q[:, 2])
+        p1 = (q[:, :2] / den[:, None]).astype(np.float32)
+        ok &= (p1[:, 0] >= 0) & (p1[:, 0] < w) & (p1[:, 1] >= 0) & (p1[:, 1] < h)
+        return ok, p1
+
+
 def make_tracker(config: MeasureConfig) -> Tracker:
     return {"sift": SiftTracker, "lk": LkTracker}[config.tracker](config)

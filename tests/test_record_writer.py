@@ -345,7 +345,15 @@ def test_bad_options_are_rejected(tmp_path: Path) -> None:
     rec = Recorder(tmp_path / "ok").start()
     with pytest.raises(schemas.UnknownTopicError, match="/bogus"):
         rec.log("/bogus", {}, 0)
+    # MCAP times are uint64 ns: a negative or float time is refused and counted
+    assert rec.log("/laser", {"distance_m": 1.0, "valid": True}, -1) is False
+    assert rec.log("/laser", {"distance_m": 1.0, "valid": True}, 1.5) is False  # type: ignore[arg-type]
+    assert rec.log("/laser", {"distance_m": 1.0, "valid": True}, 10, 2**64) is False
+    assert rec.log("/laser", {"distance_m": 1.0, "valid": True}, 10, 20)
     assert rec.close()
+    assert rec.stats().errors == 3 and rec.stats().dropped == 3 and rec.alarm is None
+    got = [(lt, pt) for _, lt, pt, _ in open_recording(rec.paths[0]).iter(["/laser"])]
+    assert got == [(10, 20)]
 
 
 def test_unencodable_message_is_counted_not_fatal(tmp_path: Path) -> None:

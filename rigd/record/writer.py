@@ -26,6 +26,7 @@ import contextlib
 import errno
 import json
 import logging
+import operator
 import os
 import queue
 import threading
@@ -282,6 +283,19 @@ class Recorder:
         """
         if topic not in schemas.ALL_TOPICS:
             raise schemas.UnknownTopicError(topic)
+        if publish_time_ns is None:
+            publish_time_ns = log_time_ns
+        try:
+            times_ok = 0 <= operator.index(log_time_ns) < 2**64 and \
+                0 <= operator.index(publish_time_ns) < 2**64
+        except TypeError:
+            times_ok = False
+        if not times_ok:  # MCAP times are uint64 ns: a float or negative time is a bug
+            self._count_error()
+            self._count_drop(topic)
+            log.warning("not recorded on %s: bad time %r / %r", topic, log_time_ns,
+                        publish_time_ns)
+            return False
         is_image = topic == IMAGE_TOPIC
         with self._lock:
             seq = self._sequence.get(topic, 0)
@@ -295,9 +309,7 @@ class Recorder:
                 return False
             if is_image:
                 self._queued_images += 1
-        item = _Item(topic, obj, log_time_ns,
-                     log_time_ns if publish_time_ns is None else publish_time_ns,
-                     seq & _UINT32)
+        item = _Item(topic, obj, int(log_time_ns), int(publish_time_ns), seq & _UINT32)
         try:
             self._queue.put_nowait(item)
         except queue.Full:
@@ -401,9 +413,12 @@ class Recorder:
             fn(*args)
         except OSError as err:
             self._fail(err)
+        except Exception as err:  # a bug must raise the alarm, not kill the thread silently
+            log.exception("recorder writer step failed")
+            self._fail(err)
 
-    def _fail(self, err: OSError) -> None:
-        self._errors += 1
+    def _fail(self, err: Exception) -> None:
+        self._count_error()
         where = self._path if self._path is not None else self.directory
         self._alarm = f"recording stopped: {where}: {err}"
         log.error("%s", self._alarm)
@@ -414,6 +429,10 @@ class Recorder:
                 self._file.close()
         self._writer = None
         self._file = None
+
+    def _count_error(self) -> None:
+        with self._lock:  # both the callers and the writer thread count errors
+            self._errors += 1
 
     def _count_drop(self, topic: str) -> None:
         with self._lock:
@@ -430,7 +449,7 @@ class Recorder:
                 data = schemas.encode(item.topic, item.obj)
         except (ValueError, TypeError) as err:
             # A producer bug must not stop the recording: count it, keep the reason.
-            self._errors += 1
+            self._count_error()
             self._count_drop(item.topic)
             log.warning("not recorded on %s: %s", item.topic, err)
             return

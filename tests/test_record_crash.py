@@ -52,7 +52,7 @@ while True:
 
 @pytest.fixture(scope="module")
 def crashed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
-    """A recording whose writer was SIGKILLed after ~2.5 s at 100 Hz; and the kill time."""
+    """A recording whose writer was SIGKILLed after ~2.8 s at 100 Hz; and the kill time."""
     directory = tmp_path_factory.mktemp("crash")
     with subprocess.Popen([sys.executable, "-c", _CHILD, str(directory)], cwd=REPO,
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as child:
@@ -60,7 +60,9 @@ def crashed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
             assert child.stdout is not None
             ready = child.stdout.readline().strip()
             assert ready == "READY", child.communicate(timeout=30)[1]
-            time.sleep(2.5)
+            # ~0.8 s after the writer's second timed chunk end (it runs every 1.0 s from
+            # start-up, just before READY): close to the worst case of the 1 s crash window
+            time.sleep(2.8)
             kill_ns = time.monotonic_ns()  # CLOCK_MONOTONIC is system-wide: the child's base
             child.send_signal(signal.SIGKILL)
             _, err = child.communicate(timeout=30)

@@ -147,15 +147,17 @@ def test_missing_file_is_an_input_error(tmp_path: Path) -> None:
         open_recording(tmp_path / "nothing.mcap")
 
 
-def _small_recording(tmp_path: Path, n: int = 12) -> Path:
-    with Recorder(tmp_path, chunk_size=600_000) as rec:  # about two frames per chunk
+def _small_recording(tmp_path: Path, n: int = 12, compression: str = "none") -> Path:
+    # about two frames per chunk
+    with Recorder(tmp_path, chunk_size=600_000, compression=compression) as rec:
         for frame in frames(n):
             rec.log_image(frame)
     return rec.paths[0]
 
 
-def test_truncated_at_any_point_keeps_complete_chunks(tmp_path: Path) -> None:
-    path = _small_recording(tmp_path)
+@pytest.mark.parametrize("compression", ["none", "lz4"])
+def test_truncated_at_any_point_keeps_complete_chunks(tmp_path: Path, compression: str) -> None:
+    path = _small_recording(tmp_path, compression=compression)
     data = path.read_bytes()
     full = [o.seq for t, _, _, o in open_recording(path).iter(["/camera/image"])]
     assert full == list(range(100, 112))

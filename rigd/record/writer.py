@@ -14,7 +14,13 @@ own: header, a ``rigd`` metadata record (version, configuration), a ``/events`` 
 message, the messages, and on rotation or `close` the summary and indexes.
 
 A write error (disk full, device gone) stops the recording: `alarm` says why, the error
-is counted, and from then on `log` returns False at once. Nothing is raised to callers.
+is counted, and from then on `log` returns False at once. Nothing is raised to callers at
+run time; only a topic without a schema (a programming error) raises, in `log` itself.
+
+Bounds: `queue_depth` messages, of which at most `max_queued_images` images (~300 kB
+each), so a stalled disk costs bounded memory. The MCAP ``sequence`` of a JSON message
+counts every `log` call on its topic, dropped or not, so drops show as gaps in the file;
+an image's sequence is the camera's frame counter.
 
 Times: ``log_time_ns`` is the host's monotonic time the data was received or produced,
 ``publish_time_ns`` the device's own time where it has one (RIG.md, "Time").

@@ -243,8 +243,8 @@ def load(path: Path) -> ReportData:
 
 # -- analysis -----------------------------------------------------------------------------
 def interp_at(t_src: F64, y_src: F64, t_query: F64, max_gap_s: float = _MAX_GAP_S) -> F64:
-    """`y_src` linearly interpolated at `t_query`; NaN outside the data or where the
-    nearest finite source sample is farther than `max_gap_s`."""
+    """`y_src` linearly interpolated at `t_query`; NaN where the two finite samples around
+    a query are more than `max_gap_s` apart (a gap), or more than half of it outside."""
     ok = np.isfinite(y_src) & np.isfinite(t_src)
     ts, ys = t_src[ok], y_src[ok]
     out = np.full(t_query.shape, np.nan)
@@ -253,11 +253,12 @@ def interp_at(t_src: F64, y_src: F64, t_query: F64, max_gap_s: float = _MAX_GAP_
     order = np.argsort(ts, kind="stable")
     ts, ys = ts[order], ys[order]
     out = np.interp(t_query, ts, ys)
-    i = np.clip(np.searchsorted(ts, t_query), 1, max(ts.size - 1, 1))
-    near = np.minimum(np.abs(t_query - ts[i - 1]), np.abs(ts[np.minimum(i, ts.size - 1)]
-                                                         - t_query))
-    bad = (t_query < ts[0] - max_gap_s) | (t_query > ts[-1] + max_gap_s) | (near > max_gap_s)
-    out[bad] = np.nan
+    if ts.size > 1:
+        i = np.clip(np.searchsorted(ts, t_query), 1, ts.size - 1)
+        span = ts[i] - ts[i - 1]  # the two samples a query lies between
+        inside = (t_query >= ts[0]) & (t_query <= ts[-1])
+        out[inside & (span > max_gap_s)] = np.nan
+    out[(t_query < ts[0] - max_gap_s / 2) | (t_query > ts[-1] + max_gap_s / 2)] = np.nan
     return np.asarray(out, np.float64)
 
 
@@ -296,14 +297,18 @@ def phase_lag(t_a_s: F64, a: F64, t_b_s: F64, b: F64, *, max_lag_s: float = MAX_
         c = np.fft.irfft(np.conj(np.fft.rfft(x, size)) * np.fft.rfft(y, size), size)
         return np.asarray(np.concatenate([c[size - (n - 1):], c[:n]]), np.float64)
 
-    num = xcorr(za, zb)
-    cnt = np.rint(xcorr(ma.astype(np.float64), mb.astype(np.float64)))
-    ea = xcorr(za * za, mb.astype(np.float64))  # sum of a^2 where b is valid at t + L
-    eb = xcorr(ma.astype(np.float64), zb * zb)
+    # Pearson's r at every lag over exactly the pairs valid at that lag: the sums of a, b,
+    # a^2, b^2 and a*b over those pairs, each one correlation of masked signals.
+    fma, fmb = ma.astype(np.float64), mb.astype(np.float64)
+    cnt = np.rint(xcorr(fma, fmb))
+    sa, sb = xcorr(za, fmb), xcorr(fma, zb)
+    saa, sbb = xcorr(za * za, fmb), xcorr(fma, zb * zb)
+    sab = xcorr(za, zb)
     lags = np.arange(-(n - 1), n) * grid_s
     sel = (np.abs(lags) <= max_lag_s + 1e-12) & (cnt >= max(20, both.sum() // 4))
     with np.errstate(invalid="ignore", divide="ignore"):
-        r = np.where(sel, num / np.sqrt(np.maximum(ea * eb, 1e-300)), -np.inf)
+        den = np.sqrt(np.maximum((cnt * saa - sa * sa) * (cnt * sbb - sb * sb), 1e-300))
+        r = np.where(sel, (cnt * sab - sa * sb) / den, -np.inf)
     k = int(np.argmax(r))
     if not math.isfinite(r[k]):
         return None
@@ -315,8 +320,12 @@ def phase_lag(t_a_s: F64, a: F64, t_b_s: F64, b: F64, *, max_lag_s: float = MAX_
         if den < 0:
             lag += float(0.5 * (y0 - y2) / den) * grid_s
     peak = float(r[k])
+    in_range = r[np.isfinite(r)]
     note = ""
-    if edge:
+    if peak - float(in_range.min()) < 0.02:
+        # e.g. a pure ramp: every shift correlates equally well (it looks like an offset)
+        note = "flat correlation: the signals have no feature to align"
+    elif edge:
         note = f"peak at the end of the +-{1e3 * max_lag_s:.0f} ms search range"
     elif peak < min_r:
         note = f"weak correlation (r = {peak:.2f})"

@@ -1,0 +1,236 @@
+"""`rigd report`: figures and page from simulated recordings; the lag, fits and windows
+against known answers; missing topics and bad files."""
+
+from __future__ import annotations
+
+import importlib.util
+import re
+import shutil
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+import pytest
+
+from rigd.cli import main
+from rigd.errors import InputError
+from rigd.record.writer import Recorder
+from rigd.report import FIGURES, fit_linear, fit_scale, make_report, phase_lag, quiet_window
+
+REPO = Path(__file__).resolve().parents[1]
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+DELAY_S = 0.030
+
+
+def _sim_recording() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("sim_recording",
+                                                  REPO / "scripts" / "sim_recording.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["sim_recording"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def sim() -> ModuleType:
+    return _sim_recording()
+
+
+@pytest.fixture(scope="module")
+def truth_rec(sim: ModuleType, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Sine slip, camera = truth at the pair middle + 0.5 points noise, reference 30 ms late."""
+    out = tmp_path_factory.mktemp("truth")
+    path: Path = sim.build(out, "sine-slip", 3.0, reference_delay_s=DELAY_S, camera="truth",
+                           images="middle")
+    return path
+
+
+@pytest.fixture(scope="module")
+def estimator_rec(sim: ModuleType, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Braking ramp, every frame rendered and measured by SlipEstimator."""
+    out = tmp_path_factory.mktemp("est")
+    path: Path = sim.build(out, "braking-ramp", 0.8, reference_delay_s=DELAY_S,
+                           camera="estimator", images="all")
+    return path
+
+
+def _check_outputs(out: Path) -> str:
+    page = (out / "index.html").read_text()
+    for name in FIGURES:
+        data = (out / name).read_bytes()
+        assert data.startswith(PNG_MAGIC), name
+        assert f'src="{name}"' in page
+    return page
+
+
+# -- analysis against known answers ---------------------------------------------------------
+@pytest.mark.parametrize("lag_s", [0.0173, -0.0420, 0.0])
+def test_phase_lag_of_shifted_sines_to_a_fraction_of_a_millisecond(lag_s: float) -> None:
+    rng = np.random.default_rng(1)
+    t_a = np.arange(0, 4, 0.01) + rng.uniform(-1e-3, 1e-3, 400)  # camera: jittered 100 Hz
+    t_b = np.arange(0, 4, 0.005)  # reference: 200 Hz
+
+    def f(t: np.ndarray) -> np.ndarray:
+        return -0.15 + 0.1 * np.sin(2 * np.pi * 1.3 * t) + 0.03 * np.sin(2 * np.pi * 3.1 * t)
+
+    a = f(t_a) + 0.003 * rng.standard_normal(t_a.size)
+    b = f(t_b - lag_s)
+    b[100:140] = np.nan  # a gap in the reference
+    got = phase_lag(t_a, a, t_b, b)
+    assert got is not None and got.reliable
+    assert abs(got.lag_s - lag_s) < 0.001
+    assert got.peak_r > 0.95
+
+
+def test_phase_lag_of_a_pure_ramp_is_flagged_unreliable() -> None:
+    t = np.arange(0, 3, 0.01)
+    got = phase_lag(t, -0.1 * t, t, -0.1 * (t - 0.03))
+    assert got is not None and not got.reliable
+
+
+def test_phase_lag_needs_overlapping_signals() -> None:
+    t = np.arange(0, 1, 0.01)
+    assert phase_lag(t, np.sin(t), t + 5.0, np.sin(t)) is None
+    assert phase_lag(t[:5], t[:5], t, t) is None
+
+
+def test_quiet_window_finds_the_quiet_stretch() -> None:
+    rng = np.random.default_rng(2)
+    t = np.arange(0, 10, 0.01)
+    diff = rng.normal(0, 0.05, t.size)
+    quiet = (t >= 6.0) & (t < 9.0)
+    diff[quiet] = rng.normal(0.02, 0.002, int(quiet.sum()))
+    win = quiet_window(t, diff, 3.0)
+    assert win is not None
+    assert abs(win[0] - 6.0) < 0.05 and abs(win[1] - 9.0) < 0.05
+
+
+def test_fits_recover_scale_and_offset() -> None:
+    x = np.linspace(200, 260, 50)
+    fit = fit_linear(x, 0.31 - 4e-4 * (x - 230))
+    assert fit is not None
+    assert fit.scale == pytest.approx(-4e-4) and fit.offset == pytest.approx(0.31 + 0.092)
+    k = fit_scale(np.array([1000.0, 2000.0, np.nan, 3000.0]), np.array([1.5, 3.0, 9.0, 4.5]))
+    assert k is not None and k.scale == pytest.approx(1.5e-3) and k.offset == 0.0
+    assert fit_linear(np.ones(10), np.arange(10.0)) is None  # no spread: no fit
+
+
+# -- whole reports --------------------------------------------------------------------------
+def test_report_of_known_lag(truth_rec: Path, tmp_path: Path,
+                             capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "report"
+    assert main(["report", str(truth_rec), "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    m = re.search(r"phase lag: ([+-][0-9.]+) ms", printed)
+    assert m is not None, printed
+    assert abs(float(m.group(1)) * 1e-3 - DELAY_S) < 0.005
+    page = _check_outputs(out)
+    assert "phase lag" in page and m.group(1) in page
+    assert "missing:" not in page  # every topic is there
+
+
+def test_report_fits_match_the_simulated_geometry(truth_rec: Path, tmp_path: Path) -> None:
+    result = make_report(truth_rec, tmp_path / "r")
+    assert result.lag is not None and result.lag.reliable
+    by_name = {f.file: f for f in result.figures}
+    # the camera's scaled road speed follows GPS (truth px/s against truth m/s)
+    cap = by_name["radius_speed.png"].caption
+    assert "radius fit" in cap and "speed scale" in cap
+    # Figure 3 from images around the middle, re-measured
+    assert "re-run" in by_name["frame.png"].caption
+    assert by_name["frame.png"].missing == ()
+
+
+def test_report_of_an_estimated_run(estimator_rec: Path, tmp_path: Path) -> None:
+    result = make_report(estimator_rec, tmp_path / "r")
+    _check_outputs(tmp_path / "r")
+    by_name = {f.file: f for f in result.figures}
+    assert by_name["frame.png"].missing == ()
+    assert "camera samples" in result.summary
+
+
+def test_missing_topics_are_named_not_fatal(sim: ModuleType, tmp_path: Path) -> None:
+    # only camera slip: no reference, WFT, laser, GPS, images or diagnostics
+    rec = Recorder(tmp_path / "rec", prefix="slip-only").start()
+    from rigd.measure.types import Reason, SlipSample
+
+    for i in range(1, 50):
+        t_ns = 10**12 + i * 10_000_000
+        rec.log("/slip", SlipSample(i, t_ns, 0.01, -0.05, 950.0, 1000.0, 240.0, 30, 60, 3,
+                                    1.0, 1.0, 0.0, True, Reason.OK), t_ns, t_ns)
+    assert rec.close()
+    out = tmp_path / "out"
+    result = make_report(rec.paths[0], out)
+    page = _check_outputs(out)
+    missing = {f.file: " ".join(f.missing) for f in result.figures}
+    assert "/slip/reference" in missing["slip.png"]
+    assert "/wft" in missing["force_slip.png"]
+    assert "GPS" in missing["radius_speed.png"]
+    assert "/camera/image" in missing["frame.png"]
+    assert "/diagnostics" in missing["health.png"]
+    assert result.lag is None
+    assert "missing:" in page and "not estimated" in page
+
+
+def test_an_empty_recording_still_gives_a_page(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path / "rec", prefix="empty").start()
+    assert rec.close()
+    result = make_report(rec.paths[0], tmp_path / "out")
+    _check_outputs(tmp_path / "out")
+    assert all(f.missing for f in result.figures)
+
+
+def test_figure3_from_recorded_features(tmp_path: Path) -> None:
+    from drivers.camera.base import Frame
+    from drivers.sim.scenarios import get_scenario
+    from drivers.sim.scene import Scene
+
+    scene = Scene(get_scenario("constant", duration_s=0.05))
+    image = scene.render(2)
+    rec = Recorder(tmp_path / "rec", prefix="feat").start()
+    rec.log_image(Frame(7, 10**12, 10**12, image))
+    rng = np.random.default_rng(3)
+    x, y = rng.uniform(100, 500, 60), rng.uniform(200, 400, 60)
+    rec.log("/features", {"frame": 7, "t_ns": 10**12, "x_px": x, "y_px": y,
+                          "dx_px": np.full(60, 12.0), "dy_px": np.zeros(60),
+                          "cls": np.repeat(np.array([0, 1, 2], np.int8), 20)}, 10**12)
+    assert rec.close()
+    result = make_report(rec.paths[0], tmp_path / "out")
+    frame = {f.file: f for f in result.figures}["frame.png"]
+    assert frame.missing == ()
+    assert "frame 7 from /features" in frame.caption
+
+
+@pytest.mark.parametrize("content", [b"", b"not an mcap file at all\x00\xff" * 40,
+                                     b"\x89MCAP0\r\n" + b"\x13" * 300])
+def test_corrupt_file_exits_2_naming_it(tmp_path: Path, content: bytes,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(content)
+    assert main(["report", str(bad), "-o", str(tmp_path / "out")]) == 2
+    assert str(bad) in capsys.readouterr().err
+
+
+def test_missing_file_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["report", str(tmp_path / "none.mcap"), "-o", str(tmp_path / "o")]) == 2
+    assert "none.mcap" in capsys.readouterr().err
+    with pytest.raises(InputError):
+        make_report(tmp_path / "none.mcap", tmp_path / "o")
+
+
+def test_truncated_recording_is_reported_from_what_survives(truth_rec: Path,
+                                                            tmp_path: Path) -> None:
+    cut = tmp_path / "cut.mcap"
+    data = truth_rec.read_bytes()
+    cut.write_bytes(data[: len(data) * 9 // 10])  # as after a crash: no summary, no footer
+    shutil.rmtree(tmp_path / "out", ignore_errors=True)
+    result = make_report(cut, tmp_path / "out")
+    _check_outputs(tmp_path / "out")
+    from rigd.record.reader import open_recording
+
+    survived = open_recording(cut).message_counts()
+    assert survived.get("/slip", 0) > 0  # the first chunk is complete
+    assert result.summary["topics"] == ", ".join(f"{t} ({n})" for t, n in survived.items())
+    assert f"{survived['/slip'] - 1} (" in result.summary["camera samples"]  # less STARTING

@@ -68,9 +68,11 @@ class TwinDevice:
     done: deque[tuple[int, int, int, int, int]] = field(default_factory=deque)
     streaming: bool = False
     sequence: int = 0
+    sequence_stuck: bool = False  # a driver that never fills in `sequence`
     dropped: int = 0  # frames the "hardware" had no free buffer for
     owner: int | None = None  # the fd that allocated buffers
     fail_next: dict[int, int] = field(default_factory=dict)  # request -> errno, once
+    fail_open: int | None = None  # errno of the next open(), once
     calls: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -105,7 +107,8 @@ class TwinDevice:
         buf[: len(payload)] = payload
         t = time.monotonic_ns() if t_ns is None else t_ns
         used = len(payload) if bytesused is None else bytesused
-        self.done.append((index, used, flags | self.timestamp_flags, seq, t))
+        self.done.append((index, used, flags | self.timestamp_flags,
+                          0 if self.sequence_stuck else seq, t))
         return seq
 
     def grey_payload(self, image: np.ndarray) -> bytes:
@@ -145,6 +148,9 @@ class KernelTwin:
         dev = self.devices.get(path)
         if dev is None or not dev.present:
             raise OSError(errno.ENOENT, "No such file or directory", path)
+        if dev.fail_open is not None:
+            code, dev.fail_open = dev.fail_open, None
+            raise OSError(code, os.strerror(code), path)
         fd = self._next_fd
         self._next_fd += 1
         self.fds[fd] = path
@@ -495,13 +501,20 @@ def test_buffer_info_from_the_kernel_struct() -> None:
 
 def test_sequence_unwrap_restart_and_reset() -> None:
     u = v.SequenceUnwrapper()
-    assert [u(s) for s in (2**32 - 2, 2**32 - 1, 0, 1)] == [2**32 - 2, 2**32 - 1, 2**32,
-                                                            2**32 + 1]
+    assert [u(s) for s in (2**32 - 2, 2**32 - 1, 0, 1)] == [
+        (2**32 - 2, True), (2**32 - 1, True), (2**32, True), (2**32 + 1, True)]
     u.restart()  # STREAMOFF/ON: the kernel counts from 0 again; we carry on
-    assert [u(0), u(1)] == [2**32 + 2, 2**32 + 3]
-    assert u(0) == 2**32 + 2  # a small step back is not a wrap
+    assert [u(0), u(1), u(3)] == [(2**32 + 2, True), (2**32 + 3, True), (2**32 + 5, True)]
     u.reset()
-    assert u(5) == 5
+    assert u(5) == (5, True)
+
+
+def test_sequence_that_does_not_advance_still_gives_unique_numbers() -> None:
+    u = v.SequenceUnwrapper()
+    assert [u(0) for _ in range(4)] == [(0, True), (1, False), (2, False), (3, False)]
+    u.reset()
+    # a step back (not a wrap) continues after the last number given out
+    assert [u(10), u(11), u(4), u(5)] == [(10, True), (11, True), (12, False), (13, True)]
 
 
 # == errors ================================================================================
@@ -574,6 +587,53 @@ def test_regular_file_is_not_a_v4l2_device(tmp_path: Path) -> None:
     path.write_bytes(bytes(4096))
     with pytest.raises(CameraError, match="not a V4L2 device"):
         v.V4L2Camera(device=str(path)).open()
+
+
+def test_real_ioctl_fills_a_ctypes_structure_in_place() -> None:
+    """`LinuxDeviceIO.ioctl` with a ctypes structure, on a pty (TIOCSWINSZ/TIOCGWINSZ):
+    the mechanism every V4L2 call relies on, with a kernel that answers."""
+    import pty
+    import termios
+
+    class Winsize(ctypes.Structure):
+        _fields_ = [("rows", ctypes.c_ushort), ("cols", ctypes.c_ushort),
+                    ("xpixel", ctypes.c_ushort), ("ypixel", ctypes.c_ushort)]
+
+    master, slave = pty.openpty()
+    try:
+        io = v.LinuxDeviceIO()
+        io.ioctl(slave, termios.TIOCSWINSZ, Winsize(rows=37, cols=101))
+        got = Winsize()
+        io.ioctl(master, termios.TIOCGWINSZ, got)
+        assert (got.rows, got.cols) == (37, 101)
+        count = ctypes.c_int(-1)
+        os.write(master, b"abc\n")
+        assert io.poll(slave, 5.0) & select.POLLIN  # the line discipline delivers it
+        io.ioctl(slave, termios.FIONREAD, count)
+        assert count.value == 4
+        with pytest.raises(OSError) as err:  # what the V4L2 calls get from a non-V4L2 fd
+            io.ioctl(slave, v.VIDIOC_QUERYCAP, v.V4L2Capability())
+        assert err.value.errno == errno.ENOTTY
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_real_mmap_at_an_offset(tmp_path: Path) -> None:
+    page = mmap.PAGESIZE
+    path = tmp_path / "buffers"
+    path.write_bytes(bytes(page) + b"\x07" * page)
+    io = v.LinuxDeviceIO()
+    fd = io.open(str(path))
+    try:
+        m = io.mmap(fd, page, page)
+        with memoryview(m) as view:
+            image, complete = v.decode_image(view, v.PixFormat(64, 64, GREY, 64, page),
+                                             page)
+        m.close()
+    finally:
+        io.close(fd)
+    assert complete and image.shape == (64, 64) and (image == 7).all()
 
 
 def test_real_poll_reports_a_readable_fd(tmp_path: Path) -> None:
@@ -744,6 +804,11 @@ def test_unplug_then_replug_reopens_the_same_path() -> None:
         assert cam.state is CameraState.DISCONNECTED and kernel.fds == {}
         with pytest.raises(CameraDisconnected, match="/dev/video7: still gone"):
             cam.read_frame(0.02)
+        dev.present = True  # the node is back, but udev has not set its permissions yet
+        dev.fail_open = errno.EACCES
+        dev.streaming, dev.maps, dev.owner = False, [], None
+        with pytest.raises(CameraDisconnected, match=r"still gone .*'video' group"):
+            cam.read_frame(0.0)
         dev.present = True  # replugged: a fresh device, counting from 0 again
         dev.streaming, dev.maps, dev.owner = False, [], None
         dev.fps = 30
@@ -757,7 +822,33 @@ def test_unplug_then_replug_reopens_the_same_path() -> None:
         assert frame.seq == 0 and np.array_equal(frame.image, ramp(k=9))
         c = cam.counters()
     assert c["reconnects"] == 1 and c["disconnects"] == 1 and c["seq_gaps"] == 0
-    assert c["errors"] == 2  # the two failed reads
+    assert c["errors"] == 3  # the three failed reads
+
+
+def test_driver_without_sequence_numbers() -> None:
+    cam, dev, _ = twin_camera(TwinDevice(sequence_stuck=True))
+    with cam:
+        for k in range(3):
+            dev.produce(dev.grey_payload(ramp(k=k)))
+        assert [cam.read_frame(1.0).seq for _ in range(3)] == [0, 1, 2]
+        assert cam.counters()["sequence_not_advancing"] == 2
+
+
+def test_driver_without_g_parm_cannot_take_fps() -> None:
+    dev = TwinDevice()
+    dev.fail_next[v.VIDIOC_G_PARM] = errno.ENOTTY
+    cam, _, _ = twin_camera(dev, fps=100.0)
+    with pytest.raises(CameraError, match="cannot set the frame rate"):
+        cam.open()
+
+
+def test_open_twice_leaks_nothing() -> None:
+    cam, dev, kernel = twin_camera()
+    cam.open()
+    cam.open()
+    assert len(kernel.fds) == 1 and len(dev.queued) == 4
+    cam.close()
+    assert kernel.fds == {}
 
 
 def test_eio_restarts_the_stream_and_keeps_numbers_unique() -> None:

@@ -406,8 +406,13 @@ def frame_status(info: BufferInfo, complete: bool) -> FrameStatus:
 
 
 class SequenceUnwrapper:
-    """The kernel's 32-bit `sequence` as an ever-growing count (it wraps after 497 days at
-    100 Hz: rare, but a wrap must not look like a restart)."""
+    """The kernel's 32-bit `sequence` as an ever-growing count.
+
+    It wraps after 497 days at 100 Hz: rare, but a wrap must not look like a restart. A
+    driver that does not advance it (some leave it 0) or steps back would give repeated
+    numbers; those frames get the next number instead, and the call says so (drops are
+    then invisible for that driver).
+    """
 
     __slots__ = ("_last_out", "_last_raw", "_offset")
 
@@ -428,12 +433,18 @@ class SequenceUnwrapper:
             self._offset = self._last_out + 1
         self._last_raw = None
 
-    def __call__(self, sequence: int) -> int:
-        if self._last_raw is not None and self._last_raw - sequence > (1 << 31):
-            self._offset += 1 << 32
+    def __call__(self, sequence: int) -> tuple[int, bool]:
+        """(the frame's number, whether the kernel's sequence advanced as it should)."""
+        advanced = True
+        if self._last_raw is not None and self._last_out is not None:
+            if self._last_raw - sequence > (1 << 31):
+                self._offset += 1 << 32
+            elif sequence <= self._last_raw:
+                advanced = False
+                self._offset = self._last_out + 1 - sequence
         self._last_raw = sequence
         self._last_out = self._offset + sequence
-        return self._last_out
+        return self._last_out, advanced
 
 
 def frame_from_buffer(info: BufferInfo, data: bytes | bytearray | memoryview, fmt: PixFormat,
@@ -590,6 +601,8 @@ class V4L2Camera(Camera):
 
     # -- Camera hooks -----------------------------------------------------------------
     def _open(self) -> None:
+        if self._session is not None:  # opened twice: start afresh, leak nothing
+            self._close()
         self._connect()
         self._opened = True
 
@@ -646,11 +659,13 @@ class V4L2Camera(Camera):
         if not 0 <= info.index < len(session.maps):
             raise CameraProtocolError(f"{self.device}: DQBUF returned buffer {info.index} "
                                       f"of {len(session.maps)}")
+        seq, advanced = self._unwrap(info.sequence)
         with memoryview(session.maps[info.index]) as view:
-            frame = frame_from_buffer(info, view, session.fmt, self._unwrap(info.sequence),
-                                      t_host_ns)
+            frame = frame_from_buffer(info, view, session.fmt, seq, t_host_ns)
         # the copy is made: give the buffer back before anything else can fail
         self._requeue(session, info.index)
+        if not advanced:
+            self.count("sequence_not_advancing")
         if frame.t_device_ns is None:
             self.count("no_monotonic_timestamp")
         if info.flags & V4L2_BUF_FLAG_ERROR:
@@ -669,7 +684,7 @@ class V4L2Camera(Camera):
         except OSError as err:
             self.count("qbuf_errors")
             if err.errno in _GONE_ERRNOS:
-                self._release_lost(session, "VIDIOC_QBUF")
+                self._release_lost(session, "VIDIOC_QBUF", gone=True)
                 return
             with contextlib.suppress(CameraError):
                 self._restart_stream(session, f"VIDIOC_QBUF: {err}")
@@ -763,7 +778,12 @@ class V4L2Camera(Camera):
 
     def _set_fps(self, session: _Session, fps: float) -> float | None:
         parm = V4L2StreamParm(type=V4L2_BUF_TYPE_VIDEO_CAPTURE)
-        self._call(session, VIDIOC_G_PARM, parm, "VIDIOC_G_PARM")
+        try:
+            self._io.ioctl(session.fd, VIDIOC_G_PARM, parm)
+        except OSError as err:
+            if err.errno not in (errno.ENOTTY, errno.EINVAL):
+                raise os_error_to_camera_error(err, self.device, "VIDIOC_G_PARM") from err
+            parm.parm.capture.capability = 0  # no G_PARM at all: no frame-rate control
         if not parm.parm.capture.capability & V4L2_CAP_TIMEPERFRAME:
             raise CameraError(f"{self.device}: the driver cannot set the frame rate "
                               f"(fps={fps}); leave fps unset")
@@ -826,7 +846,7 @@ class V4L2Camera(Camera):
         except CameraDisconnected:
             self._lost(session, "restarting the stream")
         except CameraError:
-            self._release_lost(session, "restarting the stream")
+            self._release_lost(session, "restarting the stream", gone=False)
             raise
         self._unwrap.restart()
 
@@ -851,29 +871,35 @@ class V4L2Camera(Camera):
     def _fail(self, err: OSError, what: str) -> NoReturn:
         mapped = os_error_to_camera_error(err, self.device, what)
         if isinstance(mapped, CameraDisconnected) and self._session is not None:
-            self._release_lost(self._session, what)
+            self._release_lost(self._session, what, gone=True)
         raise mapped from err
 
-    def _release_lost(self, session: _Session, what: str) -> None:
-        """Forget a session whose device is gone (or unusable); the next read reopens."""
+    def _release_lost(self, session: _Session, what: str, gone: bool) -> None:
+        """Forget a session whose device is gone (or whose stream cannot be restarted);
+        the next read reopens the device."""
         if self._session is session:
             self._session = None
-        self._teardown(session, device_alive=False)
-        self.state = CameraState.DISCONNECTED
-        self.count("disconnects")
-        _log.warning("%s: device lost (%s); will reopen it", self.device, what)
+        self._teardown(session, device_alive=not gone)
+        self.state = CameraState.DISCONNECTED if gone else CameraState.ERROR
+        self.count("disconnects" if gone else "stream_failures")
+        _log.warning("%s: %s (%s); will reopen it", self.device,
+                     "device gone" if gone else "stream failed", what)
 
     def _lost(self, session: _Session, what: str) -> NoReturn:
-        self._release_lost(session, what)
+        self._release_lost(session, what, gone=True)
         raise CameraDisconnected(f"{self.device}: device gone ({what})")
 
     def _reconnect(self, deadline: float) -> None:
-        """Reopen the same path until `deadline`, with the same configuration."""
+        """Reopen the same path until `deadline`, with the same configuration.
+
+        Any failure while the device comes back (node not there yet, permissions not yet
+        set by udev, gone again) means "not back yet"; the last one is in the message.
+        """
         last: CameraError | None = None
         while True:
             try:
                 self._connect()
-            except (CameraNotFound, CameraDisconnected) as err:
+            except CameraError as err:
                 last = err
             if self._session is not None:
                 self.note_reconnect()
@@ -882,7 +908,8 @@ class V4L2Camera(Camera):
             left = deadline - time.monotonic()
             if left <= 0:
                 self.state = CameraState.DISCONNECTED
-                why = f": {last}" if isinstance(last, CameraDisconnected) else ""
+                why = f" ({last})" if last is not None and not isinstance(
+                    last, CameraNotFound) else ""
                 raise CameraDisconnected(f"{self.device}: still gone (reopening it){why}")
             time.sleep(min(self.reconnect_poll_s, left))
 

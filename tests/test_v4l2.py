@@ -879,3 +879,9 @@ def test_qbuf_failing_keeps_the_frame_in_hand() -> None:
         assert len(dev.queued) == 4
         dev.produce(dev.grey_payload(ramp(k=2)))
         assert cam.read_frame(1.0).seq == 1
+
+
+def test_misspelt_option_is_a_type_error_the_daemon_reports() -> None:
+    # rigd's build_camera turns this TypeError into a ConfigError naming camera.options
+    with pytest.raises(TypeError, match="devcie"):
+        open_camera("v4l2", devcie="/dev/video0")

@@ -6,7 +6,9 @@ run against the software model of the kernel in `tests/test_v4l2.py`, which was 
 from the V4L2 specification by the same hand as this driver. What is checked against the
 real system: the struct layouts and ioctl numbers (against linux/videodev2.h compiled by
 gcc, when present), opening a missing path (CameraNotFound) and a non-V4L2 file such as
-/dev/null (VIDIOC_QUERYCAP fails with ENOTTY). Try it on a real camera before relying on it.
+/dev/null (VIDIOC_QUERYCAP fails with ENOTTY), and the system-call seam `LinuxDeviceIO`
+(ioctl filling a ctypes structure, mmap at an offset, poll) on a pty, a file and a pipe.
+Try it on a real camera before relying on it.
 
 How it works: open the node non-blocking, VIDIOC_QUERYCAP (must be a single-planar video
 capture device with streaming I/O), S_FMT to GREY (8-bit grey, "Mono8"), falling back to
@@ -388,15 +390,19 @@ def decode_image(data: bytes | bytearray | memoryview, fmt: PixFormat,
     row padding (bytesperline) is skipped. Bytes beyond `bytesused` are zero."""
     total = fmt.bytesperline * fmt.height_px
     valid = max(0, min(bytesused, len(data), total))
-    plane = np.zeros(total, dtype=np.uint8)
-    if valid:
-        plane[:valid] = np.frombuffer(data, dtype=np.uint8, count=valid)
+    if valid == total:
+        plane = np.frombuffer(data, dtype=np.uint8, count=total)  # a view: copied below
+    else:
+        plane = np.zeros(total, dtype=np.uint8)
+        if valid:
+            plane[:valid] = np.frombuffer(data, dtype=np.uint8, count=valid)
     rows = plane.reshape(fmt.height_px, fmt.bytesperline)
     if fmt.fourcc == V4L2_PIX_FMT_YUYV:
         image = rows[:, 0:2 * fmt.width_px:2]
     else:
         image = rows[:, :fmt.width_px]
-    return np.ascontiguousarray(image), valid >= fmt.image_bytes
+    # one copy out of the (mapped) buffer, which the driver refills once queued again
+    return np.array(image, dtype=np.uint8, order="C", copy=True), valid >= fmt.image_bytes
 
 
 def frame_status(info: BufferInfo, complete: bool) -> FrameStatus:

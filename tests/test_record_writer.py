@@ -182,9 +182,11 @@ def test_full_queue_drops_and_counts_without_blocking(tmp_path: Path) -> None:
     armed.set()  # the header went through; from now on the disk hangs
     results = [rec.log("/laser", {"distance_m": 0.0, "valid": True}, T0_NS)]
     assert files[0].stuck.wait(20.0)  # the writer's timed chunk end is now stuck in write()
-    results += [rec.log("/laser", {"distance_m": 0.1 * i, "valid": True}, T0_NS + i)
-                for i in range(1, 500)]
-    assert results.count(True) == 1 + 8  # the one before the hang, then a full queue
+    free = 8 - rec.stats().queue_depth  # (the first message may still be queued)
+    later = [rec.log("/laser", {"distance_m": 0.1 * i, "valid": True}, T0_NS + i)
+             for i in range(1, 500)]
+    assert later.count(True) == free and all(later[:free])  # then the queue is full
+    results += later
     stats = rec.stats()
     assert stats.dropped == results.count(False)
     assert stats.dropped_by_topic == {"/laser": results.count(False)}

@@ -424,11 +424,12 @@ class Recorder:
             self._fail(err)
 
     def _fail(self, err: Exception) -> None:
+        # Stop before the alarm shows: whoever sees the alarm sees log() refuse.
+        self._stopped.set()
         self._count_error()
         where = self._path if self._path is not None else self.directory
         self._alarm = f"recording stopped: {where}: {err}"
         log.error("%s", self._alarm)
-        self._stopped.set()
         if self._file is not None:
             self._bytes_closed_files += self._file.tell()
             with contextlib.suppress(OSError):

@@ -112,7 +112,8 @@ def test_example_calibration_in_configs_loads() -> None:
         (lambda d: d.__setitem__("dist_coeffs", ["a", "b", "c", "d", "e"]), "dist_coeffs"),
         (lambda d: d.__setitem__("dist_coeffs", [0.1, 0.2, 0.3]), "dist_coeffs"),
         (lambda d: d.__setitem__("image_size", [640.5, 480]), "image_size"),
-        (lambda d: d.pop("rms_px"), "rms_px"),
+        (lambda d: d.__setitem__("rms_px", -1.0), "rms_px"),
+        (lambda d: d.__setitem__("rms_px", "low"), "rms_px"),
     ],
 )
 def test_broken_calibration_names_file_and_key(tmp_path: Path, edit: object, key: str) -> None:
@@ -171,6 +172,15 @@ def test_cli_calibrate_bad_inputs_exit_2(tmp_path: Path,
     assert rigd_main(["calibrate", str(empty), *args]) == 2
     assert "empty" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_scene_json_of_a_simulation_loads_as_calibration(tmp_path: Path) -> None:
+    from drivers.sim.writer import write_scene
+
+    write_scene(get_scenario("distorted", duration_s=0.01), tmp_path, progress=False)
+    cal = Calibration.load(tmp_path / "scene.json")
+    assert cal.dist_coeffs[0] == pytest.approx(-0.30)
+    assert cal.image_size == (640, 480) and np.isnan(cal.rms_px)
 
 
 def test_unknown_rms_round_trips_as_nan(tmp_path: Path) -> None:

@@ -60,7 +60,10 @@ class Calibration:
 
     @staticmethod
     def load(path: Path | str) -> Calibration:
-        """Read a calibration file; any problem is an `InputError` naming file and key."""
+        """Read a calibration file; any problem is an `InputError` naming file and key.
+
+        A simulated scene's scene.json (`rigd simulate`) loads too: it has the exact
+        camera matrix, distortion and image size (and no RMS: NaN)."""
         p = Path(path)
         try:
             data = json.loads(p.read_text())
@@ -103,7 +106,7 @@ class Calibration:
         size = numbers("image_size", (2,))
         if not all(v >= 1 and v == int(v) for v in size):
             raise InputError(f"{source}: key 'image_size': need two positive integers")
-        if key("rms_px") is None:
+        if data.get("rms_px") is None:  # unknown (e.g. a simulator's scene.json: exact lens)
             rms = np.array(math.nan)
         else:
             rms = numbers("rms_px", ())

@@ -91,6 +91,9 @@ def test_encoding_details() -> None:
     assert slip["reason"] == 7 and slip["reason_name"] == "LOW_SPEED"
     assert math.isnan(slip["slip"])  # null on the wire, NaN again after decode
     assert b"NaN" not in schemas.encode("/slip", slip_sample(slip=math.nan))
+    laser = schemas.topic("/laser")
+    assert laser.decode(laser.encode({"distance_m": 0.5, "valid": True})) == \
+        {"distance_m": 0.5, "valid": True}
     info = schemas.decode("/camera/frame_info", schemas.encode(
         "/camera/frame_info", examples()["/camera/frame_info"]))
     assert info["status"] == 1 and info["status_name"] == "INCOMPLETE"

@@ -106,6 +106,13 @@ class Topic:
     def schema_bytes(self) -> bytes:
         return json.dumps(self.schema, sort_keys=True).encode()
 
+    def encode(self, obj: Any) -> bytes:
+        """The JSON message bytes of `obj` (a dataclass or a dict) on this topic."""
+        return encode(self.name, obj)
+
+    def decode(self, data: bytes) -> dict[str, Any]:
+        return decode(self.name, data)
+
     @property
     def nan_fields(self) -> frozenset[str]:
         return frozenset(name for name, kind in self.fields.items() if kind == _NUM)

@@ -69,6 +69,7 @@ class TwinDevice:
     streaming: bool = False
     sequence: int = 0
     sequence_stuck: bool = False  # a driver that never fills in `sequence`
+    streamon_ignored: bool = False  # a broken driver: STREAMON succeeds, nothing streams
     dropped: int = 0  # frames the "hardware" had no free buffer for
     owner: int | None = None  # the fd that allocated buffers
     fail_next: dict[int, int] = field(default_factory=dict)  # request -> errno, once
@@ -280,7 +281,7 @@ class KernelTwin:
 
     def _vidioc_streamon(self, dev: TwinDevice, fd: int, arg: ctypes.c_int) -> None:
         assert arg.value == v.V4L2_BUF_TYPE_VIDEO_CAPTURE
-        dev.streaming, dev.sequence = True, 0
+        dev.streaming, dev.sequence = not dev.streamon_ignored, 0
 
     def _vidioc_streamoff(self, dev: TwinDevice, fd: int, arg: ctypes.c_int) -> None:
         dev.streaming = False
@@ -866,6 +867,36 @@ def test_eio_restarts_the_stream_and_keeps_numbers_unique() -> None:
         assert frame.seq == 1 and np.array_equal(frame.image, ramp(k=5))
         c = cam.counters()
     assert c["stream_restarts"] == 1 and c["reconnects"] == 0 and c["errors"] == 1
+
+
+def test_stream_stopped_under_us_is_restarted_once() -> None:
+    cam, dev, kernel = twin_camera()
+    with cam:
+        dev.produce(dev.grey_payload(ramp(k=1)))
+        assert cam.read_frame(1.0).seq == 0
+        dev.streaming = False  # the driver stopped the queue: POLLERR, DQBUF says EINVAL
+        with pytest.raises(CameraTimeout):
+            cam.read_frame(0.01)  # restarted, then no frame within the timeout
+        assert dev.streaming and len(dev.queued) == 4
+        assert cam.counters()["stream_restarts"] == 1
+        dev.produce(dev.grey_payload(ramp(k=2)))
+        frame = cam.read_frame(1.0)
+        assert frame.seq == 1 and np.array_equal(frame.image, ramp(k=2))
+        # a driver whose STREAMON does not take: one restart per read, then an error
+        dev.streaming, dev.streamon_ignored = False, True
+        with pytest.raises(CameraProtocolError, match="not running even after a restart"):
+            cam.read_frame(1.0)
+        assert cam.counters()["stream_restarts"] == 2
+        # a STREAMON that fails: the session is dropped, the next read reopens the device
+        dev.streaming, dev.streamon_ignored = False, False
+        dev.fail_next[v.VIDIOC_STREAMON] = errno.EPIPE
+        with pytest.raises(CameraProtocolError, match="VIDIOC_STREAMON failed"):
+            cam.read_frame(1.0)
+        assert cam.state is CameraState.ERROR and cam.counters()["stream_failures"] == 1
+        assert kernel.fds == {} and not dev.maps  # released: fd closed, buffers freed
+        with pytest.raises(CameraTimeout):
+            cam.read_frame(0.01)
+        assert cam.counters()["reconnects"] == 1 and dev.streaming
 
 
 def test_qbuf_failing_keeps_the_frame_in_hand() -> None:

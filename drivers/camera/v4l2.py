@@ -24,7 +24,7 @@ V4L2_BUF_FLAG_TIMESTAMP_MONOTONIC: then it is CLOCK_MONOTONIC, the clock of
 `time.monotonic_ns()`, taken by the driver at end of frame (most) or start of exposure
 (V4L2_BUF_FLAG_TSTAMP_SRC_SOE). Other timestamp kinds give None (counted). A buffer with
 V4L2_BUF_FLAG_ERROR is CORRUPT; fewer bytes than the image needs is INCOMPLETE (the
-missing rows are zero).
+missing pixels are zero).
 
 Unplug: the kernel answers ENODEV; the read raises `CameraDisconnected` after releasing the
 buffers and the fd, and later reads reopen the same path (counted as reconnects). A USB
@@ -40,6 +40,7 @@ import ctypes
 import errno
 import fcntl
 import logging
+import math
 import mmap
 import os
 import select
@@ -545,7 +546,8 @@ class LinuxDeviceIO:
         poller = select.poll()
         # no POLLPRI: we subscribe to no V4L2 events, and a stray one would spin us
         poller.register(fd, select.POLLIN)
-        events = poller.poll(max(0, round(timeout_s * 1000)))  # EINTR is retried by Python
+        # rounded up: never give up before the deadline; EINTR is retried by Python
+        events = poller.poll(max(0, math.ceil(timeout_s * 1000)))
         return events[0][1] if events else 0
 
 
@@ -626,6 +628,7 @@ class V4L2Camera(Camera):
             self._reconnect(deadline)
         session = self._session
         assert session is not None and session.fmt is not None and session.maps is not None
+        restarted = False
         while True:
             left = deadline - time.monotonic()
             try:
@@ -639,24 +642,36 @@ class V4L2Camera(Camera):
             buf = V4L2Buffer(type=V4L2_BUF_TYPE_VIDEO_CAPTURE, memory=V4L2_MEMORY_MMAP)
             try:
                 self._io.ioctl(session.fd, VIDIOC_DQBUF, buf)
-            except BlockingIOError:
-                if revents & select.POLLERR:
-                    # nothing queued or not streaming (the driver stopped us): restart
-                    self._restart_stream(session, "poll reported POLLERR with no buffer")
+            except OSError as err:
+                stalled = err.errno == errno.EINVAL or (
+                    isinstance(err, BlockingIOError) and bool(revents & select.POLLERR))
+                if not isinstance(err, BlockingIOError) and not stalled:
+                    self._dqbuf_failed(session, err)
+                if stalled:
+                    # EINVAL: the queue is not streaming; POLLERR without a buffer: nothing
+                    # to wait for. Restart once per read, so a stuck driver is not hammered.
+                    if restarted:
+                        raise CameraProtocolError(
+                            f"{self.device}: VIDIOC_DQBUF: stream not running even after a "
+                            f"restart ({errno.errorcode.get(err.errno or 0, err.errno)})"
+                        ) from err
+                    self._restart_stream(session, f"VIDIOC_DQBUF: {err.strerror}")
+                    restarted = True
                 if time.monotonic() >= deadline:
                     raise CameraTimeout(f"{self.device}: no frame within {timeout_s:.3f} s "
                                         "(is the camera triggered / streaming?)") from None
                 continue  # woken without a buffer ready: wait again
-            except OSError as err:
-                if err.errno == errno.EIO:
-                    # the spec allows the driver to have dequeued a buffer anyway, which
-                    # would shrink our ring for good: STREAMOFF takes every buffer back
-                    self._restart_stream(session, f"VIDIOC_DQBUF: EIO ({err.strerror})")
-                    raise CameraProtocolError(f"{self.device}: VIDIOC_DQBUF: I/O error "
-                                              "(signal lost?); stream restarted") from err
-                self._fail(err, "VIDIOC_DQBUF")
             t_host = host_now_ns()
             return self._take(session, buf, t_host)
+
+    def _dqbuf_failed(self, session: _Session, err: OSError) -> NoReturn:
+        if err.errno == errno.EIO:
+            # the spec allows the driver to have dequeued a buffer anyway, which would
+            # shrink our ring for good: STREAMOFF takes every buffer back
+            self._restart_stream(session, f"VIDIOC_DQBUF: EIO ({err.strerror})")
+            raise CameraProtocolError(f"{self.device}: VIDIOC_DQBUF: I/O error "
+                                      "(signal lost?); stream restarted") from err
+        self._fail(err, "VIDIOC_DQBUF")
 
     # -- frames -----------------------------------------------------------------------
     def _take(self, session: _Session, buf: V4L2Buffer, t_host_ns: int) -> Frame:

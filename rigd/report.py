@@ -449,7 +449,7 @@ def fig_slip(d: ReportData, out: Path, lag: PhaseLag | None) -> FigureResult:
     win = quiet_window(t_diff, diff, width) if width > 0 else None
     lag_text = ""
     if lag is not None:
-        lag_text = f"; traditional lags camera by {1e3 * lag.lag_s:+.1f} ms"
+        lag_text = f"\ntraditional lags camera by {1e3 * lag.lag_s:+.1f} ms"
         if not lag.reliable:
             lag_text += f" (unreliable: {lag.note})"
     ax1.set_title(title + lag_text, fontsize=10)
@@ -609,16 +609,16 @@ def fig_force_slip(d: ReportData, out: Path) -> FigureResult:
         _missing(ax, "; ".join(missing))
     else:
         drawn = False
-        for sig, style, colour, name in ((ref, "-", "0.35", "traditional (eq. 1)"),
-                                         (cam, ".", "tab:red", "camera (DIC)")):
+        for sig, colour, name in ((ref, "0.35", "traditional (eq. 1)"),
+                                  (cam, "tab:red", "camera (DIC)")):
             if sig is None:
                 missing.append(f"no valid {name} slip")
                 continue
             fx = interp_at(d.wft.t_s, d.wft.col("fx_n"), sig[0])
             ok = np.isfinite(fx)
             if ok.any():
-                ax.plot(100 * sig[1][ok], fx[ok], style if style == "." else ".", ms=2.5,
-                        color=colour, label=name, alpha=0.8)
+                ax.plot(100 * sig[1][ok], fx[ok], ".", ms=2.5, color=colour, label=name,
+                        alpha=0.8)
                 drawn = True
         if drawn:
             ax.set_xlabel("slip ratio [%]")

@@ -125,6 +125,16 @@ class Scene:
         self._tyre_x: F32 = _as_block((x_sw[disc] / tex.texel_m).astype(np.float32))
         self._tyre_z: F32 = _as_block((z_sw[disc] / tex.texel_m).astype(np.float32))
         self._tyre_zsw_m: F64 = z_sw[disc]
+        # Pre-filter the wheel texture to the pixel footprint on the sidewall (texels per
+        # pixel), so the turning texture does not alias and shimmer.
+        xs = x_sw.reshape(h, w)
+        inside = disc.reshape(h, w)
+        step = np.abs(np.diff(xs, axis=1))[inside[:, 1:] & inside[:, :-1]]
+        foot = float(np.median(step)) / tex.texel_m if step.size else 1.0
+        self._tyre_image: U8 = tex.image
+        if foot > 1.2:
+            sigma = 0.45 * math.sqrt(foot * foot - 1.0)
+            self._tyre_image = cv2.GaussianBlur(tex.image, (0, 0), sigma)
 
         # Road: the point a ray meets the road scales linearly with the camera height.
         down = dz < -1e-6
@@ -286,7 +296,7 @@ class Scene:
         z0 = self._tyre_x * s + self._tyre_z * c
         mx = x0 + cc
         my = cc - z0
-        vals = cv2.remap(tex.image, mx, my, cv2.INTER_LINEAR,
+        vals = cv2.remap(self._tyre_image, mx, my, cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REPLICATE).ravel()[: self._disc_idx.size]
         visible = self._tyre_zsw_m >= -height
         idx = self._disc_idx[visible]

@@ -177,7 +177,8 @@ def test_cli_calibrate_bad_inputs_exit_2(tmp_path: Path,
 def test_scene_json_of_a_simulation_loads_as_calibration(tmp_path: Path) -> None:
     from drivers.sim.writer import write_scene
 
-    write_scene(get_scenario("distorted", duration_s=0.01), tmp_path, progress=False)
+    write_scene(get_scenario("distorted", duration_s=0.01), tmp_path, checkerboards=0,
+                progress=False)
     cal = Calibration.load(tmp_path / "scene.json")
     assert cal.dist_coeffs[0] == pytest.approx(-0.30)
     assert cal.image_size == (640, 480) and np.isnan(cal.rms_px)

@@ -54,3 +54,16 @@ def test_simulate_bad_arguments_exit_2(tmp_path: Path, args: list[str]) -> None:
     except SystemExit as err:  # argparse rejects choices/types itself, with status 2
         rc = int(err.code or 0)
     assert rc == 2
+
+
+def test_distorted_scenario_writes_its_checkerboards_by_default(tmp_path: Path) -> None:
+    out = tmp_path / "d"
+    assert rigd_main(["simulate", "-o", str(out), "--scenario", "distorted",
+                      "--duration", "0.02"]) == 0
+    boards = sorted((out / "checkerboards").glob("*.png"))
+    assert len(boards) == 15
+    assert rigd_main(["calibrate", str(out / "checkerboards"), "--board", "9x6", "--square",
+                      "0.03", "-o", str(out / "cal.json")]) == 0
+    meta = json.loads((out / "scene.json").read_text())
+    fx = json.loads((out / "cal.json").read_text())["camera_matrix"][0][0]
+    assert fx == pytest.approx(meta["camera_matrix"][0][0], rel=0.01)

@@ -80,6 +80,7 @@ class SceneConfig:
     fps: float = 100.0
     seed: int = 1
     jitter_s: float = 0.0  # std of the trigger time around k/fps (truth has the real time)
+    checkerboards: int = 0  # calibration images `write_scene` adds by default
     camera: CameraConfig = field(default_factory=CameraConfig)
     tyre: TyreConfig = field(default_factory=TyreConfig)
     imaging: ImagingConfig = field(default_factory=ImagingConfig)
@@ -122,6 +123,7 @@ class SceneConfig:
             fps=float(d["fps"]),
             seed=int(d["seed"]),
             jitter_s=float(d["jitter_s"]),
+            checkerboards=int(d.get("checkerboards", 0)),
             camera=CameraConfig(**cam),
             tyre=TyreConfig(**d["tyre"]),
             imaging=ImagingConfig(**d["imaging"]),

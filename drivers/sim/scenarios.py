@@ -5,7 +5,7 @@
     lockup        4 m/s, braking to s = -1 (locked) then -1.1 (wheel turning backwards)
     slow-drive    1 m/s, driving slip +0.1 .. +0.2
     fast-blur     13-14 m/s, 0.5 ms exposure (motion blur 4-13 px), JPEG quality 70, mild lens
-    distorted     4 m/s, slip sine, strong barrel lens k1 = -0.3 (with checkerboards)
+    distorted     4 m/s, slip sine, strong barrel lens k1 = -0.3 (writes 15 checkerboards)
     sine-slip     6 m/s, slip oscillating -0.15 +- 0.1 at 1.5 Hz, speed ramp 6 -> 5 m/s,
                   another camera placement (yawed back, rolled, lower and closer)
     random        everything drawn from the seed within the rig's envelope: speed, slip
@@ -112,6 +112,7 @@ def _distorted() -> SceneConfig:
             bounce=_bounce(0.2),
         ),
         camera=CameraConfig(dist_coeffs=(-0.30, 0.10, 0.0005, -0.0003, -0.012)),
+        checkerboards=15,
     )
 
 

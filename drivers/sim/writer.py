@@ -61,8 +61,11 @@ def scene_metadata(scene: Scene, codec: str, checkerboards: int) -> dict[str, An
 
 
 def write_scene(config: SceneConfig, out_dir: Path | str, codec: str = "ffv1",
-                checkerboards: int = 0, progress: bool = True) -> Path:
-    """Render the whole scene into `out_dir`; returns the video path (or frames folder)."""
+                checkerboards: int | None = None, progress: bool = True) -> Path:
+    """Render the whole scene into `out_dir`; returns the video path (or frames folder).
+    `checkerboards=None` takes the scenario's default (`config.checkerboards`)."""
+    if checkerboards is None:
+        checkerboards = config.checkerboards
     if codec not in (*CODECS, "png"):
         raise ValueError(f"unknown codec {codec!r} (known: ffv1, mjpg, png)")
     out = Path(out_dir)

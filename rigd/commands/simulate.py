@@ -32,8 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "of view is kept)")
     p.add_argument("--codec", default="ffv1", choices=("ffv1", "mjpg", "png"),
                    help="ffv1 = lossless video (default), mjpg = lossy, png = image folder")
-    p.add_argument("--checkerboards", type=int, default=0, metavar="N",
-                   help="also write N checkerboard images through the same lens")
+    p.add_argument("--checkerboards", type=int, metavar="N",
+                   help="also write N checkerboard images through the same lens "
+                   "(default: the scenario's, 15 for distorted, else 0)")
     p.add_argument("--seed", type=int, help="texture/noise seed (default 1)")
 
 
@@ -56,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
         overrides["seed"] = args.seed
     if args.size is not None:
         overrides["width_px"], overrides["height_px"] = args.size
-    if args.checkerboards < 0:
+    if args.checkerboards is not None and args.checkerboards < 0:
         print("rigd simulate: --checkerboards must be >= 0", file=sys.stderr)
         return 2
     try:
@@ -74,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
 
     meta = json.loads((args.output / "scene.json").read_text())
     disp = meta["displacement"]
+    n_boards = meta["checkerboards"]["count"]
     fallback = "" if meta["codec"] == args.codec else f" (codec {args.codec} unavailable)"
     print(
         f"{config.name}: {meta['n_frames']} frames {meta['image_size'][0]}x"
@@ -81,6 +83,6 @@ def run(args: argparse.Namespace) -> int:
         f"{disp['road_contact_px_per_frame_min']:.1f}-{disp['road_contact_px_per_frame_max']:.1f}"
         f" px/frame at the contact, up to {disp['road_bottom_px_per_frame_max']:.1f} at the "
         f"bottom; truth.csv, scene.json"
-        + (f", {args.checkerboards} checkerboards" if args.checkerboards else "")
+        + (f", {n_boards} checkerboards" if n_boards else "")
     )
     return 0

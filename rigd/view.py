@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -211,17 +212,22 @@ class LiveView:
             self.stream.log(path, rr.Scalars([value]))
 
     # -- frames ------------------------------------------------------------------------
+    def wants_image(self) -> bool:
+        """Count one frame offered; True for every `every_n`-th (the decimation)."""
+        keep = self._frames % self.every_n == 0
+        self._frames += 1
+        return keep
+
     def log_frame(self, t_ns: int, image: Image, debug: PairDebug | None = None,
-                  frame: int | None = None) -> bool:
-        """Every `every_n`-th call logs the image and, if `debug` is given, its overlay.
+                  frame: int | None = None, *, decimated: bool = False) -> bool:
+        """Every `every_n`-th call logs the image and, if `debug` is given, its overlay
+        (`decimated`: the caller already asked `wants_image`, log it).
 
         `debug` must belong to this frame (its ``frame1``); returns True if logged.
         """
         if self._closed:
             return False
-        keep = self._frames % self.every_n == 0
-        self._frames += 1
-        if not keep:
+        if not decimated and not self.wants_image():
             return False
         try:
             self._time(t_ns, frame)
@@ -260,8 +266,9 @@ class LiveView:
 
     # -- samples -----------------------------------------------------------------------
     def log_sample(self, sample: SlipSample, debug: PairDebug | None = None,
-                   image: Image | None = None) -> None:
-        """The sample's scalars; with `image`, also `log_frame` (decimated).
+                   image: Image | None = None, *, decimated: bool = False) -> None:
+        """The sample's scalars; with `image`, also `log_frame` (decimated, unless the
+        caller did it: `decimated`).
 
         `debug` is drawn only if it is the pair of this sample (``frame1 == sample.frame``):
         the estimator keeps its last pair when a later one fails.
@@ -280,7 +287,7 @@ class LiveView:
             self._failed("sample", err)
         if image is not None:
             pair = debug if debug is not None and debug.frame1 == sample.frame else None
-            self.log_frame(sample.t_ns, image, pair, sample.frame)
+            self.log_frame(sample.t_ns, image, pair, sample.frame, decimated=decimated)
 
     # -- reference sensors -------------------------------------------------------------
     def log_reference(self, ref: Any) -> None:
@@ -376,24 +383,80 @@ class TappedEstimator(SlipEstimator):
         return super().extract(image)
 
 
+@dataclass(frozen=True, slots=True)
+class _SampleItem:
+    sample: SlipSample
+    debug: PairDebug | None
+    image: Image | None  # only for the frames the decimation keeps
+
+
+@dataclass(frozen=True, slots=True)
+class _SensorItem:
+    topic: str
+    reading: Any
+
+
 class LiveViewPublisher:
     """The daemon's publisher (`rigd.runtime.pipeline.Publisher`) and sensor sink.
 
     `publish` runs on the ordered stage right after the estimator's `update` of the same
-    frame, so `estimator.last_debug` is that frame's pair when it has one.
+    frame, so `estimator.last_debug` is that frame's pair (PairDebug is immutable, so it
+    can be handed on). The caller's cost is the decimation decision and a `put` on a
+    bounded drop-oldest queue (`queue_depth`, drops counted in `dropped`); a thread of its
+    own does the rerun calls, so a slow viewer or disk never holds up CAN or the recorder.
     """
 
-    def __init__(self, view: LiveView, estimator: Any = None) -> None:
+    def __init__(self, view: LiveView, estimator: Any = None, *,
+                 queue_depth: int = 256) -> None:
+        from rigd.runtime.frame_queue import FrameQueue
+
         self.view = view
         self.estimator = estimator
+        self._queue: FrameQueue[_SampleItem | _SensorItem] = FrameQueue(queue_depth)
+        self._thread = threading.Thread(target=self._run, name="rigd-live-view", daemon=True)
+        self._thread.start()
+
+    @classmethod
+    def from_config(cls, view_cfg: Any, estimator: Any = None,
+                    app: str = "rigd") -> LiveViewPublisher | None:
+        """From ``[view]`` (`rigd.config.ViewConfig`); None when the mode is "off"."""
+        view = LiveView.from_config(view_cfg, app)
+        return None if view is None else cls(view, estimator)
+
+    @property
+    def dropped(self) -> int:
+        """Items shed because the view's thread fell behind."""
+        return self._queue.stats().dropped
 
     def publish(self, out: Any) -> None:
         frame = out.frame
-        debug = getattr(self.estimator, "last_debug", None)
-        self.view.log_sample(out.sample, debug, frame.image if frame is not None else None)
+        sample: SlipSample = out.sample
+        image = debug = None
+        if frame is not None and self.view.wants_image():
+            image = frame.image
+            last = getattr(self.estimator, "last_debug", None)
+            debug = last if last is not None and last.frame1 == sample.frame else None
+        self._queue.put(_SampleItem(sample, debug, image))
 
     def sensor(self, topic: str, reading: Any) -> None:
-        self.view.log_sensor(topic, reading)
+        """For the daemon's sensor sink and replay's forwarding (any thread)."""
+        self._queue.put(_SensorItem(topic, reading))
 
-    def close(self) -> None:
+    def _run(self) -> None:
+        from rigd.runtime.frame_queue import QueueClosed
+
+        while True:
+            try:
+                item = self._queue.get(timeout_s=0.5)
+            except QueueClosed:
+                return
+            if isinstance(item, _SampleItem):
+                self.view.log_sample(item.sample, item.debug, item.image, decimated=True)
+            elif isinstance(item, _SensorItem):
+                self.view.log_sensor(item.topic, item.reading)
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Drain what is queued, stop the thread, close the view. Safe to call twice."""
+        self._queue.close()
+        self._thread.join(timeout_s)
         self.view.close()

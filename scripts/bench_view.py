@@ -7,24 +7,28 @@ then times, into a .rrd file sink in a temporary directory:
   - `log_sample` without an image (what every 100 Hz sample costs),
   - a sensor message (`log_wft`),
   - `log_frame` of one 640x480 image with its overlay, raw and JPEG-compressed,
-  - `log_sample` with an image at the default decimation (every 5th frame), amortised.
+  - `log_sample` with an image at the default decimation (every 5th frame), amortised,
+  - `LiveViewPublisher.publish` (what the daemon's ordered stage pays: a queue put).
 Figures only, nothing asserted: the machine is shared.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
 
+from drivers.camera.base import Frame
 from drivers.sim.scenarios import get_scenario
 from drivers.sim.scene import Scene
 from rigd.measure.estimator import PairDebug, SlipEstimator
 from rigd.measure.types import SlipSample
-from rigd.view import DEFAULT_EVERY_N, LiveView
+from rigd.runtime.pipeline import EventKind, Output
+from rigd.view import DEFAULT_EVERY_N, LiveView, LiveViewPublisher
 
 
 def _median_us(fn: Callable[[int], object], calls: int) -> float:
@@ -88,6 +92,19 @@ def main() -> int:
             s, p, k = pick(i)
             view.log_sample(s, p, images[k])
 
+        pub = LiveViewPublisher(LiveView.from_option(str(Path(tmp) / "pub.rrd"), "rigd-bench"),
+                                queue_depth=256)
+
+        def publish(i: int) -> None:
+            s, _, k = pick(i)
+            pub.publish(Output(i, s, Frame(i, s.t_ns, s.t_ns, images[k]), EventKind.FRAME,
+                               None, True))
+
+        rows.append(("LiveViewPublisher.publish (caller's cost, queued)",
+                     _median_us(publish, args.calls)))
+        pub.close()
+        rows.append((f"  publisher thread: {pub.view.counters.images_logged} images, "
+                     f"{pub.dropped} items dropped (queue full)", math.nan))
         rows.append(("log_sample, scalars only", _median_us(sample, args.calls)))
         rows.append(("log_wft (3 scalars)", _median_us(wft, args.calls)))
         t0 = time.perf_counter_ns()
@@ -100,7 +117,7 @@ def main() -> int:
         view.close()
         rows.append(("close (flush to file)", (time.perf_counter_ns() - t0) / 1e3))
         for name, us in rows:
-            print(f"{name:<55s} {us:10.1f} µs")
+            print(f"{name:<60s} {us:10.1f} µs" if math.isfinite(us) else name)
         print(f"errors: {view.counters.errors}")
     return 0
 

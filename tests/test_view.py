@@ -159,8 +159,15 @@ def test_daemon_publisher_logs_outputs_and_sensors(
     pub.publish(Output(99, measured[0][1], None, EventKind.STALL, None, True))
     pub.close()
     pub.close()  # twice is fine
-    assert pub.view.counters.images_logged == len(measured)
+    pub.sensor("/wft", {"t_ns": 1, "fx_n": 1.0})  # after close: ignored, never raises
+    assert pub.dropped == 0
+    c = pub.view.counters
+    assert (c.images_logged, c.samples_logged, c.sensor_logged) == (len(measured),
+                                                                     len(measured) + 1,
+                                                                     len(measured))
     _verify(path)
+    drawn = sum(1 for _, _, p in measured if p is not None)
+    assert _rrd_rows(path, "/camera/keypoints") == drawn  # pairs taken at publish time
 
 
 def test_analyze_with_view_saves_a_verified_file(tmp_path: Path) -> None:

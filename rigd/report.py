@@ -667,21 +667,25 @@ def _pair_from_features(d: ReportData, measure: Any) -> tuple[PairDebug, int] | 
 
 def _images(d: ReportData, wanted: set[int] | None, around: int | None,
             n: int) -> list[tuple[int, int, Image]]:
-    """Recorded images (index in the file, t_ns, pixels): those with seq in `wanted`, or
-    `n` consecutive ones ending at index `around`."""
-    from rigd.record.reader import open_recording
+    """Recorded images (camera seq, t_ns, pixels): those with seq in `wanted`, or `n`
+    consecutive ones ending at index `around`. Only those are decoded (a long recording
+    has tens of thousands); one that does not decode is skipped."""
+    from rigd.record.reader import decode_message, open_recording
 
     out: list[tuple[int, int, Image]] = []
     rec = open_recording(d.path)
-    for i, (_t, log_ns, pub_ns, obj) in enumerate(rec.iter(topics=[_IMAGE_TOPIC])):
-        img = getattr(obj, "image", None)
-        if img is None:
-            continue
-        seq = int(getattr(obj, "seq", i))
-        t_ns = int(getattr(obj, "t_ns", 0) or pub_ns or log_ns)
-        if (wanted is not None and seq in wanted) or (
+    for i, msg in enumerate(rec.iter_raw(topics=[_IMAGE_TOPIC])):
+        if (wanted is not None and msg.sequence in wanted) or (
                 around is not None and around - n < i <= around):
-            out.append((seq, t_ns, img))
+            try:
+                obj = decode_message(msg)
+            except Exception as err:  # a damaged image: say so, draw from another
+                d.notes.append(f"image {msg.sequence} not decoded: {err}")
+                continue
+            img = getattr(obj, "image", None)
+            if img is not None:
+                t_ns = int(getattr(obj, "t_ns", 0) or msg.publish_time_ns or msg.log_time_ns)
+                out.append((int(msg.sequence), t_ns, img))
         if around is not None and i >= around:
             break
     return out

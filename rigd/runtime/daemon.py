@@ -350,7 +350,11 @@ class Daemon:
         self._threads.append(t)
 
     def _can_rx_loop(self) -> None:
+        last_drain = time.monotonic()
         while not self._stop.is_set():
+            if self.sensors is not None and time.monotonic() - last_drain > 0.5:
+                last_drain = time.monotonic()
+                self.sensors.drain_twin_bus()
             sender = self._sender
             if sender is None:
                 return

@@ -137,6 +137,16 @@ class SensorHub:
             raise ConfigError(self.cfg.source, f"sensors.{name}.url", str(err)) from err
         self._readers.append(reader)
 
+    def drain_twin_bus(self) -> None:
+        """Discard what the simulated WFT's bus received: python-can's virtual bus queues
+        every frame on the channel for each bus, unbounded, and the twin only sends."""
+        bus = self._twin_bus
+        if bus is None:
+            return
+        for _ in range(10_000):
+            if bus.recv(timeout=0) is None:
+                return
+
     def feed_can(self, msg: can.Message) -> None:
         """A frame from the daemon's CAN receive thread."""
         if self.can_decoder is None:

@@ -759,7 +759,7 @@ def fig_health(d: ReportData, out: Path) -> FigureResult:
     fi = d.frame_info
     if fi is not None and len(fi) >= 2:
         t = fi.t_s
-        bins = np.arange(float(t.min()), float(t.max()) + 0.5, 0.5)
+        bins = np.arange(float(t.min()), float(t.max()), 0.5)  # full bins only
         if bins.size >= 2:
             counts, edges = np.histogram(t, bins)
             ax1.step(edges[:-1], counts / 0.5, where="post", color="tab:blue",

@@ -73,9 +73,20 @@ def run(args: argparse.Namespace) -> int:
           f"recording {'off' if args.no_record else f'on ({rec_bytes / mib:.0f} MiB)'}")
     print(f"RSS MiB: start {summary.rss_start_bytes / mib:.1f}, "
           f"end {summary.rss_end_bytes / mib:.1f}", end="")
+    growth_mib = float("nan")
     if len(rss) >= 4:
         half = rss[len(rss) // 2:]
+        growth_mib = (half[-1] - half[0]) / mib
         print(f"; second half min {min(half) / mib:.1f} max {max(half) / mib:.1f}")
     else:
         print()
+    # the issue's targets, judged plainly (60 s runs are the reference)
+    p99 = summary.latency_ms.p99
+    checks = [
+        (f"sustained {summary.fps:.1f} fps >= 99", summary.fps >= 99.0),
+        (f"dropped frames {summary.drops} == 0", summary.drops == 0),
+        (f"latency p99 {p99:.1f} ms <= 20", p99 <= 20.0),
+        (f"memory growth in the second half {growth_mib:.1f} MiB < 5", growth_mib < 5.0),
+    ]
+    print("targets: " + "; ".join(f"{text} {'OK' if ok else 'MISSED'}" for text, ok in checks))
     return 0

@@ -246,3 +246,21 @@ def test_overflow_drops_oldest_counts_and_bounds_latency() -> None:
     # bounded latency: a frame waits for at most the queue, the in-flight items
     # (workers + 1), the one the dispatcher holds and the one being measured
     assert ahead and max(ahead) <= depth + (workers + 1) + 2
+
+
+class _BrokenInvalid(StandInEstimator):
+    def invalid(self, t_ns: int, frame: int, reason: Reason) -> SlipSample:
+        raise RuntimeError("bug in the estimator")
+
+
+def test_a_dying_pipeline_thread_ends_the_run_and_is_reported() -> None:
+    cam = ScriptCamera([0, 1, "stall", 2, 3])
+    sink = Collect([])
+    pipe = Pipeline(cam, _BrokenInvalid(), can=CanStandIn(), publishers=[sink],
+                    options=PipelineOptions(lossless=True))
+    cam.open()
+    pipe.start()
+    assert pipe.done.wait(30)
+    assert pipe.join(10)
+    assert pipe.error is not None and "rigd-ordered" in pipe.error
+    assert [o.sample.frame for o in sink.outputs] == [0, 1]

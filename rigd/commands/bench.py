@@ -69,6 +69,8 @@ def run(args: argparse.Namespace) -> int:
         rec_bytes = summary.recorder.get("bytes", 0)
     mib = 1024 * 1024
     print(format_summary(summary))
+    if summary.error:
+        return 1  # a pipeline thread died: systemd's Restart=on-failure must see it
     print(f"workers {cfg.pipeline.workers}, queue depth {cfg.pipeline.queue_depth}, "
           f"recording {'off' if args.no_record else f'on ({rec_bytes / mib:.0f} MiB)'}")
     print(f"RSS MiB: start {summary.rss_start_bytes / mib:.1f}, "

@@ -66,6 +66,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"rigd replay: {err}", file=sys.stderr)
         return 2
     print(format_summary(summary))
+    if summary.error:
+        return 1  # a pipeline thread died: systemd's Restart=on-failure must see it
     print(f"replayed {camera.frames_read} frames and {camera.messages_forwarded} sensor "
           f"messages from {path}")
     return 0

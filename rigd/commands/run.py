@@ -83,4 +83,6 @@ def run(args: argparse.Namespace) -> int:
         for sig, h in old.items():
             signal.signal(sig, h)  # type: ignore[arg-type]
     print(format_summary(summary))
+    if summary.error:
+        return 1  # a pipeline thread died: systemd's Restart=on-failure must see it
     return 0

@@ -77,6 +77,8 @@ class RunSummary:
     recorder: dict[str, Any] = field(default_factory=dict)
     rss_start_bytes: int = 0
     rss_end_bytes: int = 0
+    #: a pipeline thread died (a bug): the run ended early and must not look successful
+    error: str | None = None
 
     @property
     def fps(self) -> float:
@@ -338,6 +340,7 @@ class Daemon:
             recorder=recstats,
             rss_start_bytes=rss_start,
             rss_end_bytes=rss_bytes(),
+            error=self.pipeline.error if self.pipeline is not None else None,
         )
 
     # -- CAN receive ------------------------------------------------------------------
@@ -472,4 +475,6 @@ def format_summary(s: RunSummary) -> str:
                      f"{s.recorder.get('dropped', 0)} dropped)")
     if s.recorder.get("alarm"):
         lines.append(f"RECORDING ALARM: {s.recorder['alarm']}")
+    if s.error:
+        lines.append(f"PIPELINE FAILED: {s.error}")
     return "\n".join(lines)

@@ -225,6 +225,7 @@ class Pipeline:
         self._publish_errors = _RateLimitedLog("publisher failed")
         self._can_errors = _RateLimitedLog("CAN send failed")
         self.outputs = 0
+        self.error: str | None = None  # why a pipeline thread died (a bug), if one did
         self._started = False
         self._read_started = 0.0
         self._last_disconnect_event = -1e9
@@ -267,13 +268,15 @@ class Pipeline:
         def run() -> None:
             try:
                 target()
-            except BaseException:
+            except BaseException as err:
                 log.exception("pipeline thread %s died", threading.current_thread().name)
+                self.error = f"{threading.current_thread().name}: {err!r}"
                 self._stop.set()
                 self.queue.close()
                 self._reorder.close()
                 self.done.set()
-                raise
+                # not re-raised: logged with its traceback above, and `error` makes the
+                # daemon end with a failure status
 
         return run
 

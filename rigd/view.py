@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import logging
 import math
+import socket
 import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -157,7 +158,9 @@ class LiveView:
             raise InputError(f"live view: show every N-th image needs N >= 1, got {every_n}")
         stream = rr.RecordingStream(application_id=app)
         if not option or option == "serve":
-            url = stream.serve_grpc(grpc_port=grpc_port or DEFAULT_GRPC_PORT,
+            port = grpc_port or DEFAULT_GRPC_PORT
+            _check_port_free(port)
+            url = stream.serve_grpc(grpc_port=port,
                                     default_blueprint=blueprint(),
                                     server_memory_limit=DEFAULT_SERVER_MEMORY)
             log.info("live view: connect a viewer with `rerun %s`", url)
@@ -355,6 +358,17 @@ class LiveView:
             self.stream.disconnect()
         except Exception as err:
             self._failed("close", err)
+
+
+def _check_port_free(port: int) -> None:
+    """rerun only logs an error when the port is taken (and then serves nothing): check
+    first, so the caller gets an InputError naming the port."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind(("", port))  # what rerun binds: 0.0.0.0
+        except OSError as err:
+            raise InputError(f"live view: gRPC port {port} is not free: {err}") from err
 
 
 def _field(obj: Any, name: str) -> Any:

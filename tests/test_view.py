@@ -192,3 +192,16 @@ def test_tapped_estimator_measures_like_the_plain_one(
         got = est.update(est.extract(img), s.t_ns, s.frame)
         assert est.last_image is img
         assert got.reason == s.reason and (got.slip == s.slip or not got.valid)
+
+
+def test_serving_on_a_taken_port_is_an_input_error_naming_it() -> None:
+    # rerun itself only logs when it cannot listen; the view checks first (nothing served:
+    # the check binds and closes, no server starts)
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(InputError, match=f"port {port}"):
+            LiveView.from_option("", grpc_port=port)

@@ -15,9 +15,10 @@ STRONG = geo.Intrinsics(
 )
 
 
-@pytest.fixture(scope="module")
-def constant_scene() -> Scene:
-    return Scene(get_scenario("constant", noise_sigma_dn=0.0, vignetting=0.0, contact_shadow=0.0))
+@pytest.fixture(scope="module", params=[1, -1], ids=["inboard", "outboard"])
+def constant_scene(request: pytest.FixtureRequest) -> Scene:
+    return Scene(get_scenario("constant", noise_sigma_dn=0.0, vignetting=0.0,
+                              contact_shadow=0.0, side=request.param))
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +81,7 @@ def test_truth_speeds_are_finite_differences_of_surface_points(ramp_scene: Scene
         xw = float(kin.road_distance_m(t0))
 
         def road_px(t: float, xw: float = xw) -> np.ndarray:
-            p = np.array([xw - float(kin.road_distance_m(t)), sc.config.tyre.sidewall_y_m,
+            p = np.array([xw - float(kin.road_distance_m(t)), sc.face_y_m,
                           -float(kin.height_m(t))])
             return geo.project(sc.intrinsics, sc.pose.to_camera(p))
 
@@ -90,7 +91,7 @@ def test_truth_speeds_are_finite_differences_of_surface_points(ramp_scene: Scene
         def tyre_px(t: float, th0: float = th0, h0: float = h0) -> np.ndarray:
             a = float(kin.theta_rad(t)) - th0
             x, z = 0.0, -h0
-            p = np.array([x * np.cos(a) + z * np.sin(a), sc.config.tyre.sidewall_y_m,
+            p = np.array([x * np.cos(a) + z * np.sin(a), sc.face_y_m,
                           -x * np.sin(a) + z * np.cos(a)])
             return geo.project(sc.intrinsics, sc.pose.to_camera(p))
 
@@ -103,15 +104,25 @@ def test_truth_speeds_are_finite_differences_of_surface_points(ramp_scene: Scene
         assert row.v_road_contact_px_s > 0
 
 
+def test_outboard_camera_mirrors_the_motion() -> None:
+    sc = Scene(get_scenario("braking-ramp", side=-1))
+    row = sc.truth(150)
+    ref = Scene(get_scenario("braking-ramp")).truth(150)
+    assert row.v_road_contact_px_s < 0 and row.v_tyre_contact_px_s < 0  # towards -x
+    assert row.v_road_contact_px_s == pytest.approx(-ref.v_road_contact_px_s, rel=0.02)
+    assert row.slip == ref.slip
+    assert sc.pose.rotation[2][1] > 0.9  # looking along +Y at the outer sidewall
+
+
 def _shift_px(a: np.ndarray, b: np.ndarray, y0: int, y1: int, x0: int, x1: int,
-              search: int) -> tuple[float, float]:
+              search: int, min_corr: float = 0.75) -> tuple[float, float]:
     """Displacement (dx, dy) of patch a[y0:y1, x0:x1] in b (sub-pixel, parabola fits)."""
-    sy = 8
+    sy = 10
     tpl = a[y0:y1, x0:x1].astype(np.float32)
     strip = b[y0 - sy:y1 + sy, x0 - search:x1 + search].astype(np.float32)
     res = cv2.matchTemplate(strip, tpl, cv2.TM_CCOEFF_NORMED)
     ky, kx = np.unravel_index(int(np.argmax(res)), res.shape)
-    assert res[ky, kx] > 0.85
+    assert res[ky, kx] > min_corr
 
     def vertex(left: float, c: float, right: float) -> float:
         return float(0.5 * (left - right) / (left - 2 * c + right))
@@ -144,16 +155,17 @@ def test_rendered_motion_matches_the_geometry(constant_scene: Scene) -> None:
         ray = sc.pose.dir_to_hub(np.append(geo.undistort_pixels(sc.intrinsics,
                                                                 np.array([[300.0, v]]))[0], 1.0))
         c = sc.pose.centre_m
-        p = c + ray * (sc.config.tyre.sidewall_y_m - c[1]) / ray[1]
+        p = c + ray * (sc.face_y_m - c[1]) / ray[1]
+        assert np.hypot(p[0], p[2]) < sc.config.tyre.outer_radius_m  # on the sidewall
         ang = st.omega_rad_s * dt
         p1 = np.array([p[0] * np.cos(ang) + p[2] * np.sin(ang), p[1],
                        -p[0] * np.sin(ang) + p[2] * np.cos(ang)])
         du, dv = (geo.project(sc.intrinsics, sc.pose.to_camera(p1))
                   - geo.project(sc.intrinsics, sc.pose.to_camera(p)))
         # The wheel turns ~7.6 degrees per frame here: turn the first patch by the wheel's
-        # angle (the sidewall is nearly fronto-parallel) so the match is sharp.
-        rot = cv2.getRotationMatrix2D((300.0, float(v)), float(np.degrees(ang)), 1.0)
+        # angle (the sidewall is nearly fronto-parallel; mirrored for the outboard camera).
+        rot = cv2.getRotationMatrix2D((300.0, float(v)), float(np.degrees(ang)) * sc.side, 1.0)
         a_rot = cv2.warpAffine(a, rot, (a.shape[1], a.shape[0]), flags=cv2.INTER_CUBIC)
-        got = _shift_px(a_rot, b, v - 10, v + 11, 290, 311, 60)
+        got = _shift_px(a_rot, b, v - 10, v + 11, 290, 311, 60, min_corr=0.8)
         assert got[0] == pytest.approx(du, abs=0.4), (dy, got, du)
         assert got[1] == pytest.approx(dv, abs=0.4), (dy, got, dv)

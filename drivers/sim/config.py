@@ -33,6 +33,9 @@ class CameraConfig:
     pitch_deg: float | None = None
     yaw_deg: float = 4.0
     roll_deg: float = 0.5
+    #: +1: inboard, looking outboard at the inner sidewall (road moves towards +x);
+    #: -1: outboard, looking inboard at the outer sidewall (road moves towards -x)
+    side: int = 1
 
     def resolved_pitch_deg(self) -> float:
         if self.pitch_deg is not None:

@@ -11,7 +11,9 @@ Frames (all right-handed, metres):
 
 Looking along -Y with Z up, the image x axis points to -X (rearwards): when the vehicle
 drives forward the road moves towards +x in the image (left to right), and so does the
-tread at the contact patch while the wheel turns forwards.
+tread at the contact patch while the wheel turns forwards. An outboard camera
+(`CameraConfig.side = -1`, looking along +Y at the outer sidewall face ``Y =
+-sidewall_y_m``) sees everything mirrored: the road moves towards -x.
 
 Lens model: OpenCV's (k1, k2, p1, p2, k3). The renderer maps every *distorted* pixel to
 its undistorted ray once (`pixel_rays`); truth coordinates are given in the undistorted
@@ -82,12 +84,17 @@ class Pose:
 
 
 def camera_pose(
-    centre_m: tuple[float, float, float], pitch_deg: float, yaw_deg: float, roll_deg: float
+    centre_m: tuple[float, float, float], pitch_deg: float, yaw_deg: float, roll_deg: float,
+    side: int = 1,
 ) -> Pose:
-    """Camera looking along hub -Y, pitched down by `pitch_deg`, yawed about Z (positive
-    turns the view towards +X, forward), rolled about its optical axis."""
-    # Start: optical axis -Y, image down -Z, image right = down x forward = -X.
-    z_c = np.array([0.0, -1.0, 0.0])
+    """Camera looking along hub -Y (`side=1`, inboard camera; `side=-1`: along +Y, an
+    outboard camera looking at the outer sidewall), pitched down by `pitch_deg`, yawed
+    about the vertical (positive turns the inboard camera's view towards +X, forward),
+    rolled about its optical axis."""
+    if side not in (1, -1):
+        raise ValueError(f"camera side must be +1 or -1, got {side!r}")
+    # Start: optical axis -side*Y, image down -Z, image right = -side*X.
+    z_c = np.array([0.0, -float(side), 0.0])
     y_c = np.array([0.0, 0.0, -1.0])
     x_c = np.cross(y_c, z_c)
     base = np.stack([x_c, y_c, z_c])  # rows: camera axes in hub coordinates

@@ -9,7 +9,8 @@
     sine-slip     6 m/s, slip oscillating -0.15 +- 0.1 at 1.5 Hz, speed ramp 6 -> 5 m/s,
                   another camera placement (yawed back, rolled, lower and closer)
     random        everything drawn from the seed within the rig's envelope: speed, slip
-                  profile, bounce, camera placement, lens, exposure, compression, textures
+                  profile, bounce, camera placement and side (a third outboard, road
+                  moving to -x), lens, exposure, compression, textures
                   (``get_scenario("random", seed=N)``), for robustness tests
 """
 
@@ -144,6 +145,7 @@ def _random(seed: int) -> SceneConfig:
         roll_deg=float(u(-2.5, 2.5)),
         dist_coeffs=(float(u(-0.32, 0.0)), 0.0, float(u(-1e-3, 1e-3)), float(u(-1e-3, 1e-3)),
                      0.0),
+        side=int(rng.choice([1, 1, -1])),  # a third of them outboard: road moves to -x
     )
     k1 = cam.dist_coeffs[0]
     # Keep the lens invertible over the image (k2 ~ k1^2 as in real wide-angle lenses).

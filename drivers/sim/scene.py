@@ -82,11 +82,15 @@ class Scene:
             dist_coeffs=cam.dist_coeffs,
         )
         h0 = config.kinematics.height_nominal_m
+        self.side = cam.side
+        #: hub-frame Y of the visible sidewall face (inner face for the inboard camera)
+        self.face_y_m = cam.side * tyre.sidewall_y_m
         self._centre = np.array(
-            [cam.forward_m, tyre.sidewall_y_m + cam.lateral_m, -h0 + cam.height_m]
+            [cam.forward_m, self.face_y_m + cam.side * cam.lateral_m, -h0 + cam.height_m]
         )
         self.pose = geo.camera_pose(
-            tuple(self._centre), cam.resolved_pitch_deg(), cam.yaw_deg, cam.roll_deg
+            tuple(self._centre), cam.resolved_pitch_deg(), cam.yaw_deg, cam.roll_deg,
+            side=cam.side,
         )
         tex = config.texture
         self._road = road_texture(
@@ -115,8 +119,8 @@ class Scene:
         cx, cy, cz = self._centre
         dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            t_sw = (tyre.sidewall_y_m - cy) / dy
-        hits_plane = (dy < 0) & (t_sw > 0)
+            t_sw = (self.face_y_m - cy) / dy
+        hits_plane = (dy * self.side < 0) & (t_sw > 0)
         x_sw = np.where(hits_plane, cx + t_sw * dx, 1e3)
         z_sw = np.where(hits_plane, cz + t_sw * dz, 1e3)
         disc = hits_plane & (np.hypot(x_sw, z_sw) <= tyre.outer_radius_m)
@@ -166,7 +170,7 @@ class Scene:
         frac = (lod - k).astype(np.float32)
         texel = self._road.texel_m
         groups = []
-        y_origin = self.config.tyre.sidewall_y_m
+        y_origin = self.face_y_m
         self._road_y0_texels = y_origin / texel
         for lv in range(n_levels - 1):
             idx = np.flatnonzero(down & (k == lv))
@@ -191,7 +195,7 @@ class Scene:
         gain = self.config.imaging.gain * (1.0 - self.config.imaging.vignetting * rr**2)
         ry_full = (b_m * hc + cy).reshape(h, w)  # road Y of each pixel
         shadow = self.config.imaging.contact_shadow * np.clip(
-            1.0 - (ry_full - y_origin) / 0.06, 0.0, 1.0
+            1.0 - (ry_full - y_origin) * self.side / 0.06, 0.0, 1.0
         ) * down.reshape(h, w)
         self._gain_road: F32 = (gain * (1.0 - shadow)).astype(np.float32)
         self._gain_tyre: F32 = gain.astype(np.float32)
@@ -306,7 +310,7 @@ class Scene:
 
     # -- truth -------------------------------------------------------------------------
     def contact_point_hub(self, height_m: float) -> F64:
-        return np.array([0.0, self.config.tyre.sidewall_y_m, -height_m])
+        return np.array([0.0, self.face_y_m, -height_m])
 
     def truth(self, frame_index: int) -> TruthRow:
         return self.truth_at(self.time_s(frame_index), frame=frame_index)

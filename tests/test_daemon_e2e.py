@@ -138,8 +138,10 @@ def test_rigd_run_brake_controller_sees_every_sample_and_the_recording_has_them(
 ) -> None:
     cfg, channel = _write_config(tmp_path, {"scenario": "slow-drive", "fps": 25.0})
     brake = BrakeController(channel)
+    can_log = tmp_path / "can.asc"
     try:
-        status = cli.main(["run", "--config", str(cfg), "--duration", "3"])
+        status = cli.main(["run", "--config", str(cfg), "--duration", "3",
+                           "--can-log", str(can_log)])
     finally:
         brake.stop()
     assert status == 0
@@ -174,6 +176,14 @@ def test_rigd_run_brake_controller_sees_every_sample_and_the_recording_has_them(
     # the simulated sensors went through their real parsers into the recording
     assert counts.get("/gps", 0) > 0 and counts.get("/laser", 0) > 0
     assert counts.get("/wft", 0) > 0 and counts.get("/slip/reference", 0) > 0
+    # --can-log: every frame sent (slip, status) and received (the WFT twin's frames)
+    logged = list(can.LogReader(str(can_log)))
+    sent = [m for m in logged if not m.is_rx]
+    assert len([m for m in sent if m.arbitration_id == SLIP_ID]) == len(slip_frames)
+    assert len([m for m in sent if m.arbitration_id == STATUS_ID]) == len(st)
+    assert any(m.is_rx for m in logged)
+    # and the recording keeps them on /can too
+    assert counts.get("/can", 0) >= len(slip_frames) + len(st)
 
 
 def test_sigterm_mid_run_leaves_a_clean_finished_file(tmp_path: Path) -> None:

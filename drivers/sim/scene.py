@@ -19,6 +19,7 @@ Rendering is deterministic in (seed, frame index / time).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -61,6 +62,7 @@ class _RoadGroup:
     a: F32  # road X per metre of camera height (texels), at these pixels
     b: F32  # road Y per metre of camera height (texels)
     w: F32  # blend weight of level k+1
+    gain: F32 | None = None  # static shading at these pixels
 
 
 class Scene:
@@ -197,8 +199,11 @@ class Scene:
         shadow = self.config.imaging.contact_shadow * np.clip(
             1.0 - (ry_full - y_origin) * self.side / 0.06, 0.0, 1.0
         ) * down.reshape(h, w)
-        self._gain_road: F32 = (gain * (1.0 - shadow)).astype(np.float32)
-        self._gain_tyre: F32 = gain.astype(np.float32)
+        gain_road = (gain * (1.0 - shadow)).astype(np.float32).ravel()
+        self._road_groups = tuple(
+            dataclasses.replace(g, gain=gain_road[g.idx]) for g in self._road_groups
+        )
+        self._gain_tyre: F32 = gain.astype(np.float32).ravel()[self._disc_idx]
         # Background (above the horizon, beside the tyre): the rig's underside, static.
         bg = 30.0 + 12.0 * np.sin(uu / 37.0) * np.cos(vv / 23.0)
         self._background: F32 = bg.astype(np.float32)
@@ -281,7 +286,6 @@ class Scene:
         texel = road.texel_m
         x_off = math.fmod((dist + self._road_x0_m) / texel, tw)
         y_off = math.fmod((self._road_y0_m) / texel - self._road_y0_texels, th)
-        gain_road = self._gain_road.ravel()
         for g in self._road_groups:
             n = g.idx.size
             mx = g.a * hc + x_off
@@ -290,7 +294,8 @@ class Scene:
                            borderMode=cv2.BORDER_WRAP).ravel()[:n].astype(np.float32)
             hi = cv2.remap(road.levels[g.level + 1], mx, my, cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_WRAP).ravel()[:n].astype(np.float32)
-            img[g.idx] = (lo + g.w * (hi - lo)) * gain_road[g.idx]
+            assert g.gain is not None
+            img[g.idx] = (lo + g.w * (hi - lo)) * g.gain
 
         # Tyre: rotate the wheel-fixed texture by theta; visible above the road only.
         c, s = math.cos(theta), math.sin(theta)
@@ -304,7 +309,7 @@ class Scene:
                          borderMode=cv2.BORDER_REPLICATE).ravel()[: self._disc_idx.size]
         visible = self._tyre_zsw_m >= -height
         idx = self._disc_idx[visible]
-        img[idx] = vals[visible].astype(np.float32) * self._gain_tyre.ravel()[idx]
+        img[idx] = vals[visible] * self._gain_tyre[visible]
         out: F32 = img.reshape(h, w)
         return out
 

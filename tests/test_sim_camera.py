@@ -129,3 +129,5 @@ def test_config_table_kwargs_and_bad_options() -> None:
         SimCamera(stall_s=[2.0, 1.0])
     with pytest.raises(CameraError, match="fps"):
         SimCamera(fps=0)
+    with pytest.raises(CameraError, match=r"unknown option.*drop_rate"):
+        open_camera("sim", drop_rate=0.1)

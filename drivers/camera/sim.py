@@ -73,8 +73,16 @@ class SimCamera(Camera):
         buffer_frames: int = 4,
         transfer_latency_s: float = 0.002,
         realtime: bool = True,
+        **unknown: Any,
     ) -> None:
         super().__init__()
+        if unknown:
+            raise CameraError(
+                f"sim camera: unknown option(s) {', '.join(sorted(unknown))} (known: "
+                "scenario, fps, width, height, seed, duration_s, overrides, drop_probability, "
+                "drop_seqs, late_probability, late_seqs, late_delay_s, stall_s, disconnect_s, "
+                "jitter_s, buffer_frames, transfer_latency_s, realtime)"
+            )
         if not fps > 0:
             raise CameraError(f"sim camera: fps must be > 0, got {fps}")
         if not 0.0 <= drop_probability < 1.0 or not 0.0 <= late_probability <= 1.0:

@@ -137,6 +137,10 @@ def test_scenarios_are_known_and_overridable() -> None:
         get_scenario("nope")
     with pytest.raises(KeyError, match="unknown override"):
         get_scenario("constant", colour=3)
+    with pytest.raises(ValueError, match=r"camera\.height_m"):
+        get_scenario("constant", height_m=-0.1)  # camera below the road
+    with pytest.raises(ValueError, match=r"imaging\.exposure_s"):
+        get_scenario("constant", exposure_s=0.5)  # longer than a frame
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])

@@ -93,6 +93,36 @@ class SceneConfig:
     def n_frames(self) -> int:
         return max(1, math.floor(self.duration_s * self.fps + 1e-9))
 
+    def validate(self) -> None:
+        """Raise ValueError naming the first parameter that makes no physical sense."""
+        c, t, im, k = self.camera, self.tyre, self.imaging, self.kinematics
+        checks: list[tuple[bool, str, object]] = [
+            (self.duration_s > 0 and math.isfinite(self.duration_s), "duration_s",
+             self.duration_s),
+            (self.fps > 0, "fps", self.fps),
+            (self.jitter_s >= 0, "jitter_s", self.jitter_s),
+            (self.checkerboards >= 0, "checkerboards", self.checkerboards),
+            (16 <= c.width_px <= 8192 and 16 <= c.height_px <= 8192, "camera.width_px/height_px",
+             (c.width_px, c.height_px)),
+            (c.fx_px > 0 and c.fy_px > 0, "camera.fx_px/fy_px", (c.fx_px, c.fy_px)),
+            (len(c.dist_coeffs) == 5, "camera.dist_coeffs", c.dist_coeffs),
+            (c.lateral_m > 0, "camera.lateral_m", c.lateral_m),
+            (0 < c.height_m < k.height_nominal_m, "camera.height_m", c.height_m),
+            (c.side in (1, -1), "camera.side", c.side),
+            (0 < t.rim_radius_m < t.outer_radius_m - t.shoulder_m, "tyre.rim_radius_m",
+             t.rim_radius_m),
+            (0 < k.height_nominal_m < t.outer_radius_m, "kinematics.height_nominal_m",
+             k.height_nominal_m),
+            (0 <= im.exposure_s < 1.0 / self.fps, "imaging.exposure_s", im.exposure_s),
+            (im.noise_sigma_dn >= 0, "imaging.noise_sigma_dn", im.noise_sigma_dn),
+            (0 <= im.jpeg_quality <= 100, "imaging.jpeg_quality", im.jpeg_quality),
+            (im.blur_subframes >= 0 and im.max_blur_subframes >= 1, "imaging.blur_subframes",
+             im.blur_subframes),
+        ]
+        for ok, key, value in checks:
+            if not ok:
+                raise ValueError(f"scene {self.name!r}: {key} = {value!r} is not valid")
+
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 

@@ -275,8 +275,5 @@ def get_scenario(name: str, **overrides: Any) -> SceneConfig:
         cfg = dataclasses.replace(cfg, tyre=dataclasses.replace(cfg.tyre, **tyre_over))
     if tex_over:
         cfg = dataclasses.replace(cfg, texture=dataclasses.replace(cfg.texture, **tex_over))
-    if not (cfg.duration_s > 0 and math.isfinite(cfg.duration_s)):
-        raise ValueError(f"scenario {name!r}: duration_s must be > 0, got {cfg.duration_s}")
-    if not cfg.fps > 0:
-        raise ValueError(f"scenario {name!r}: fps must be > 0, got {cfg.fps}")
+    cfg.validate()
     return cfg

@@ -69,6 +69,7 @@ class Scene:
     """A rendered scene and its truth; `render(i)` is one frame at `time_s(i)`."""
 
     def __init__(self, config: SceneConfig) -> None:
+        config.validate()
         self.config = config
         cam, tyre = config.camera, config.tyre
         self.fps = float(config.fps)

@@ -79,19 +79,19 @@ def test_truth_speeds_are_finite_differences_of_surface_points(ramp_scene: Scene
         h0 = float(kin.height_m(t0))
         # Road: the material point at the contact at t0 stays at world X, road height.
         xw = float(kin.road_distance_m(t0))
+        y_c = float(sc.contact_point_hub(h0)[1])  # on the (bulged) sidewall face
 
-        def road_px(t: float, xw: float = xw) -> np.ndarray:
-            p = np.array([xw - float(kin.road_distance_m(t)), sc.face_y_m,
-                          -float(kin.height_m(t))])
+        def road_px(t: float, xw: float = xw, y_c: float = y_c) -> np.ndarray:
+            p = np.array([xw - float(kin.road_distance_m(t)), y_c, -float(kin.height_m(t))])
             return geo.project(sc.intrinsics, sc.pose.to_camera(p))
 
         # Tyre: the material point at the contact at t0 rotates rigidly with theta.
         th0 = float(kin.theta_rad(t0))
 
-        def tyre_px(t: float, th0: float = th0, h0: float = h0) -> np.ndarray:
+        def tyre_px(t: float, th0: float = th0, h0: float = h0, y_c: float = y_c) -> np.ndarray:
             a = float(kin.theta_rad(t)) - th0
             x, z = 0.0, -h0
-            p = np.array([x * np.cos(a) + z * np.sin(a), sc.face_y_m,
+            p = np.array([x * np.cos(a) + z * np.sin(a), y_c,
                           -x * np.sin(a) + z * np.cos(a)])
             return geo.project(sc.intrinsics, sc.pose.to_camera(p))
 
@@ -152,10 +152,7 @@ def test_rendered_motion_matches_the_geometry(constant_scene: Scene) -> None:
         assert got[1] == pytest.approx(dv, abs=0.25), (dy, got, dv)
     for dy in (-20, -60, -100):  # tyre rows above the contact
         v = cy + dy
-        ray = sc.pose.dir_to_hub(np.append(geo.undistort_pixels(sc.intrinsics,
-                                                                np.array([[300.0, v]]))[0], 1.0))
-        c = sc.pose.centre_m
-        p = c + ray * (sc.face_y_m - c[1]) / ray[1]
+        p = sc.sidewall_point_hub(300.0, float(v))
         assert np.hypot(p[0], p[2]) < sc.config.tyre.outer_radius_m  # on the sidewall
         ang = st.omega_rad_s * dt
         p1 = np.array([p[0] * np.cos(ang) + p[2] * np.sin(ang), p[1],

@@ -49,6 +49,9 @@ class TyreConfig:
     rim_radius_m: float = 0.205
     shoulder_m: float = 0.022  # outer band where the rounded shoulder/tread shows
     sidewall_y_m: float = 0.10  # the visible (inner) sidewall face plane, hub frame
+    #: the sidewall bulges towards the camera between rim and tread (a sine profile in the
+    #: radius, zero at the rim and at the outer radius), so tyre depth varies with radius
+    bulge_m: float = 0.010
 
 
 @dataclass(frozen=True, slots=True)

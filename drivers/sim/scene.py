@@ -119,13 +119,9 @@ class Scene:
         intr, tyre = self.intrinsics, self.config.tyre
         h, w = intr.height_px, intr.width_px
         d = self.pose.dir_to_hub(geo.pixel_rays(intr)).reshape(-1, 3)
-        cx, cy, cz = self._centre
+        cx, cy, _ = self._centre
         dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t_sw = (self.face_y_m - cy) / dy
-        hits_plane = (dy * self.side < 0) & (t_sw > 0)
-        x_sw = np.where(hits_plane, cx + t_sw * dx, 1e3)
-        z_sw = np.where(hits_plane, cz + t_sw * dz, 1e3)
+        hits_plane, x_sw, z_sw = self._hit_sidewall(d)
         disc = hits_plane & (np.hypot(x_sw, z_sw) <= tyre.outer_radius_m)
         self._disc_idx: I64 = np.flatnonzero(disc)
         tex = self._tyre
@@ -314,9 +310,44 @@ class Scene:
         out: F32 = img.reshape(h, w)
         return out
 
+    def face_y_at(self, r_m: F64 | float) -> F64:
+        """Hub-frame Y of the sidewall surface at radius r (plane + bulge)."""
+        t = self.config.tyre
+        f = np.clip((np.asarray(r_m, dtype=np.float64) - t.rim_radius_m)
+                    / (t.outer_radius_m - t.rim_radius_m), 0.0, 1.0)
+        out: F64 = self.face_y_m + self.side * t.bulge_m * np.sin(math.pi * f)
+        return out
+
+    def _hit_sidewall(self, d: F64) -> tuple[npt.NDArray[np.bool_], F64, F64]:
+        """Rays (N, 3) from the camera -> (hits, x, z) on the sidewall surface of revolution.
+        Fixed-point iteration on the plane hit: the bulge's slope is small, so it contracts
+        fast; 12 steps reach < 1 micrometre."""
+        cx, cy, cz = self._centre
+        dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]
+        hits = dy * self.side < 0
+        safe_dy = np.where(hits, dy, -self.side * 1.0)
+        y_face = np.full(dx.shape, self.face_y_m)
+        for _ in range(12):
+            t = (y_face - cy) / safe_dy
+            y_face = self.face_y_at(np.hypot(cx + t * dx, cz + t * dz))
+        t = (y_face - cy) / safe_dy
+        hits = hits & (t > 0)
+        x = np.where(hits, cx + t * dx, 1e3)
+        z = np.where(hits, cz + t * dz, 1e3)
+        return hits, x, z
+
+    def sidewall_point_hub(self, u_px: float, v_px: float) -> F64:
+        """Where the ray of distorted pixel (u, v) meets the sidewall surface."""
+        xy = geo.undistort_pixels(self.intrinsics, np.array([[u_px, v_px]], dtype=np.float64))
+        d = self.pose.dir_to_hub(np.array([[xy[0, 0], xy[0, 1], 1.0]]))
+        _, x, z = self._hit_sidewall(d)
+        r = float(np.hypot(x[0], z[0]))
+        return np.array([float(x[0]), float(self.face_y_at(r)), float(z[0])])
+
     # -- truth -------------------------------------------------------------------------
     def contact_point_hub(self, height_m: float) -> F64:
-        return np.array([0.0, self.face_y_m, -height_m])
+        """The contact point: below the hub, on the sidewall surface, at the road."""
+        return np.array([0.0, float(self.face_y_at(height_m)), -height_m])
 
     def truth(self, frame_index: int) -> TruthRow:
         return self.truth_at(self.time_s(frame_index), frame=frame_index)

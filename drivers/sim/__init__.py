@@ -19,18 +19,21 @@ Conventions (also written into scene.json):
 
 * hub frame: X forward, Y along the axle towards the camera, Z up, origin at the wheel
   centre; the road is ``Z = -R_e(t)`` (wheel-centre height = loaded/effective radius).
-* image x grows to the right; the road moves towards +x when driving forward, and so
-  does the tyre at the contact point while the wheel turns forwards.
+* image x grows to the right; the road moves towards +x when driving forward (-x for an
+  outboard camera, `side=-1`), and so does the tyre at the contact point while the
+  wheel turns forwards.
 * truth image quantities (`contact_x_px`, `contact_y_px`, `v_road_contact_px_s`,
   `v_tyre_contact_px_s`) are in the UNDISTORTED image with the same camera matrix
   (``cv2.initUndistortRectifyMap(K, dist, None, K, ...)``); speeds are horizontal,
   px/s, of the road material and of the tyre material at the contact point (where the
-  tyre meets the road below the hub, on the sidewall face plane).
+  tyre meets the road below the hub, on the visible sidewall face).
 * slip ``s = (omega R_e - V) / V`` (SAE sign), ``omega = V (1 + s) / R_e``; `t_s` is the
   trigger time = mid-exposure.
 
-Model limits: the sidewall is a plane disc rotating rigidly (so points at radius r move
-at omega*r, slower higher up), clipped flat by the road at the contact patch; no sidewall
-bulge, no tread deformation or sliding inside the patch; a static shadow and vignetting;
-motion blur by sub-frame averaging; noise from a bank of seeded fields.
+Model limits: the sidewall is a surface of revolution (a plane face plus a ~1 cm bulge
+towards the camera) rotating rigidly (so points at radius r move at omega*r, slower
+higher up), clipped flat by the road at the contact patch; no load-dependent bulge near
+the patch, no tread deformation or sliding inside the patch; a static shadow and
+vignetting; motion blur by sub-frame averaging; noise from a bank of seeded fields.
+`CameraConfig.side = -1` puts the camera outboard (mirrored view, road moving to -x).
 """

@@ -3,11 +3,12 @@
 Image quantities are in the UNDISTORTED image of the scene's camera matrix (what
 ``cv2.initUndistortRectifyMap(K, dist, None, K, ...)`` produces from the rendered,
 distorted frame). Image x grows to the right; a forward-driving vehicle moves the road
-towards +x, so `v_road_contact_px_s` > 0, and `v_tyre_contact_px_s` > 0 while the wheel
-turns forwards (< 0 when it turns backwards, slip < -1).
+towards +x (inboard camera, the default), so `v_road_contact_px_s` > 0, and
+`v_tyre_contact_px_s` > 0 while the wheel turns forwards (< 0 when it turns backwards,
+slip < -1). An outboard camera (`side = -1`) flips both signs.
 
 The contact point is where the tyre meets the road at the centre of the contact patch
-(straight below the hub) on the plane of the visible sidewall face.
+(straight below the hub) on the visible sidewall face.
 """
 
 from __future__ import annotations

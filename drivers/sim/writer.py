@@ -51,7 +51,9 @@ def scene_metadata(scene: Scene, codec: str, checkerboards: int) -> dict[str, An
         },
         "conventions": {
             "truth_image_coordinates": "undistorted image, same camera matrix (px)",
-            "road_motion": "+x (left to right) when the vehicle drives forward",
+            "road_motion": ("+x (left to right) when the vehicle drives forward"
+                            if scene.side == 1 else
+                            "-x (right to left) when the vehicle drives forward"),
             "slip": "(tread - vehicle) / vehicle, SAE sign; braking < 0",
             "frame_time": "t_s is the trigger time = centre of the exposure",
             "truth_columns": list(FIELDS),

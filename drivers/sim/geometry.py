@@ -5,8 +5,9 @@ Frames (all right-handed, metres):
 * hub frame: origin at the wheel centre, X forward (direction of travel), Y along the
   axle pointing from the tyre towards the camera (the camera is inboard, looking
   outboard at the inner sidewall), Z up. The tyre's visible sidewall face is the plane
-  ``Y = sidewall_y_m``; the road is the plane ``Z = -h(t)`` with ``h`` the wheel-centre
-  height (loaded radius). The camera is rigidly fixed to the hub frame.
+  ``Y = sidewall_y_m`` plus a bulge towards the camera (scene.py); the road is the
+  plane ``Z = -h(t)`` with ``h`` the wheel-centre height (loaded radius). The camera is
+  rigidly fixed to the hub frame.
 * camera frame (OpenCV): x right, y down, z along the optical axis.
 
 Looking along -Y with Z up, the image x axis points to -X (rearwards): when the vehicle

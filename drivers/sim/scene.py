@@ -2,9 +2,9 @@
 
 The camera is fixed to the hub, so every pixel's ray is computed once. Per frame:
 
-* tyre pixels (ray meets the sidewall face plane inside the tyre disc, above the road)
-  look up the wheel texture rotated by -theta(t): a rigid rotation, so a material point
-  at radius r moves at omega*r, slower higher up;
+* tyre pixels (ray meets the sidewall, a face plane plus a bulge of revolution, inside
+  the tyre disc and above the road) look up the wheel texture rotated by -theta(t): a
+  rigid rotation, so a material point at radius r moves at omega*r, slower higher up;
 * road pixels look up the road tile at the ray's road point, which only scales with the
   camera's height above the road (bounce, load-transfer drift) and shifts by the distance
   travelled; the level of detail follows each pixel's footprint so the grazing view

@@ -6,7 +6,7 @@ import itertools
 
 import pytest
 
-from drivers.camera import CameraState, open_camera
+from drivers.camera import CameraState, FrameStatus, open_camera
 from drivers.camera.errors import CameraDisconnected, CameraError, CameraTimeout
 from drivers.camera.sim import SimCamera
 
@@ -53,6 +53,16 @@ def test_late_frames_are_delivered_late_but_in_order() -> None:
     assert lat[5] >= 25_000_000 > lat[4]
     assert [f.seq for f in frames] == list(range(8))
     assert cam.counters()["late_injected"] == 1
+
+
+def test_incomplete_frames_are_flagged_and_counted() -> None:
+    cam = SimCamera(scenario="constant", incomplete_seqs=[2, 5], realtime=False)
+    with cam:
+        frames = [cam.read_frame(0.5) for _ in range(7)]
+    bad = [f.seq for f in frames if f.status is FrameStatus.INCOMPLETE]
+    assert bad == [2, 5]
+    assert not frames[2].image[-1].any() and frames[3].image[-1].any()
+    assert cam.counters()["incomplete"] == 2
 
 
 def test_stall_raises_timeout_then_recovers() -> None:

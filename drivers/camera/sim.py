@@ -16,6 +16,8 @@ Faults (all deterministic by `seed`), times in seconds since `open()`:
 * `disconnect_s=(t0, t1)`: the device is gone: `read_frame` raises `CameraDisconnected`
   during the outage; afterwards frames continue (triggers kept counting, so the
   sequence jumps) and `reconnects` is incremented.
+* `incomplete_probability`, `incomplete_seqs`: frames with lost packets: the image is
+  cut off (zeros from a random row down) and the frame status is INCOMPLETE.
 * `jitter_s`: trigger-time jitter (std); the truth has the real times.
 
 `realtime=False` runs on a virtual clock (no sleeping) for fast tests and batch runs;
@@ -34,7 +36,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from drivers.camera.base import Camera, CameraState, Frame, host_now_ns
+from drivers.camera.base import Camera, CameraState, Frame, FrameStatus, host_now_ns
 from drivers.camera.errors import CameraDisconnected, CameraError, CameraTimeout
 from drivers.sim.scenarios import get_scenario
 from drivers.sim.scene import Scene
@@ -67,6 +69,8 @@ class SimCamera(Camera):
         late_probability: float = 0.0,
         late_seqs: Sequence[int] = (),
         late_delay_s: float = 0.02,
+        incomplete_probability: float = 0.0,
+        incomplete_seqs: Sequence[int] = (),
         stall_s: Sequence[float] | None = None,
         disconnect_s: Sequence[float] | None = None,
         jitter_s: float = 0.0,
@@ -80,12 +84,14 @@ class SimCamera(Camera):
             raise CameraError(
                 f"sim camera: unknown option(s) {', '.join(sorted(unknown))} (known: "
                 "scenario, fps, width, height, seed, duration_s, overrides, drop_probability, "
-                "drop_seqs, late_probability, late_seqs, late_delay_s, stall_s, disconnect_s, "
+                "drop_seqs, late_probability, late_seqs, late_delay_s, incomplete_probability, "
+                "incomplete_seqs, stall_s, disconnect_s, "
                 "jitter_s, buffer_frames, transfer_latency_s, realtime)"
             )
         if not fps > 0:
             raise CameraError(f"sim camera: fps must be > 0, got {fps}")
-        if not 0.0 <= drop_probability < 1.0 or not 0.0 <= late_probability <= 1.0:
+        if not (0.0 <= drop_probability < 1.0 and 0.0 <= late_probability <= 1.0
+                and 0.0 <= incomplete_probability <= 1.0):
             raise CameraError("sim camera: probabilities must be in [0, 1)")
         if buffer_frames < 1:
             raise CameraError(f"sim camera: buffer_frames must be >= 1, got {buffer_frames}")
@@ -106,6 +112,8 @@ class SimCamera(Camera):
         self.late_probability = float(late_probability)
         self.late_seqs = frozenset(int(s) for s in late_seqs)
         self.late_delay_s = float(late_delay_s)
+        self.incomplete_probability = float(incomplete_probability)
+        self.incomplete_seqs = frozenset(int(s) for s in incomplete_seqs)
         self.stall = _window("stall_s", stall_s)
         self.disconnect = _window("disconnect_s", disconnect_s)
         self.buffer_frames = int(buffer_frames)
@@ -184,6 +192,13 @@ class SimCamera(Camera):
                         < self.late_probability)
         return self.late_delay_s if late else 0.0
 
+    def _incomplete_row(self, seq: int, rows: int) -> int | None:
+        hit = seq in self.incomplete_seqs
+        rng = np.random.default_rng([self.seed, 13, seq])
+        if not hit and self.incomplete_probability > 0:
+            hit = bool(rng.random() < self.incomplete_probability)
+        return int(rng.integers(rows // 4, rows)) if hit else None
+
     def _in_window(self, window: tuple[float, float] | None, t_s: float) -> bool:
         return window is not None and window[0] <= t_s < window[1]
 
@@ -240,6 +255,12 @@ class SimCamera(Camera):
                 continue  # the device vanished while the frame was in transfer
             image = self._rendered[1]
             self._rendered = None
+            status = FrameStatus.OK
+            cut = self._incomplete_row(seq, image.shape[0])
+            if cut is not None:
+                image = image.copy()
+                image[cut:] = 0  # the missing packets: the rest of the frame never came
+                status = FrameStatus.INCOMPLETE
             self._next_seq = seq + 1
             if self._late_s(seq) > 0:
                 self.count("late_injected")
@@ -249,4 +270,5 @@ class SimCamera(Camera):
                 t_device_ns=self._t0_ns + round(t_trig * 1e9),
                 t_host_ns=t_host,
                 image=image,
+                status=status,
             )

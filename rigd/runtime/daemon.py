@@ -47,6 +47,31 @@ log = logging.getLogger(__name__)
 status_log = logging.getLogger("rigd.status")
 
 
+_M_ARENA_MAX = -8  # glibc mallopt parameter (malloc.h)
+
+
+def limit_malloc_arenas(n: int = 2) -> bool:
+    """Cap glibc's malloc arenas (as MALLOC_ARENA_MAX=n would) before threads start.
+
+    Every thread that allocates (camera, pool workers, ordered stage, writer, sensors)
+    otherwise gets an arena of its own, and 300 kB frames freed by another thread than
+    the one that allocated them fragment them: RSS crept up by ~1 MiB/s in a 60 s bench
+    with no Python-level growth (tracemalloc flat); with two arenas it stays flat.
+    Returns False where it cannot be done (not glibc).
+    """
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if not name:
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        return bool(libc.mallopt(_M_ARENA_MAX, n))
+    except (OSError, AttributeError):
+        return False
+
+
 def rss_bytes() -> int:
     """Resident memory of this process (Linux /proc), 0 where unknown."""
     try:
@@ -261,6 +286,7 @@ class Daemon:
     # -- running ----------------------------------------------------------------------
     def run(self, duration_s: float | None = None) -> RunSummary:
         """Run until `duration_s` passes, a stop is requested, or the source ends."""
+        limit_malloc_arenas()
         rss_start = rss_bytes()
         t0 = time.monotonic()
         elapsed = 0.0

@@ -48,11 +48,13 @@ def run(args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(cfg, recording=dataclasses.replace(cfg.recording,
                                                                      enabled=False))
     rss: list[int] = []
+    cpu_s: dict[str, float] = {}
     stop = threading.Event()
 
     def sample_rss() -> None:
         while not stop.wait(1.0):
             rss.append(rss_bytes())
+            cpu_s.update(_thread_cpu_s())
 
     with tempfile.TemporaryDirectory(prefix="rigd-bench-") as tmp:
         daemon = Daemon(cfg, record_dir=tmp, readout=None)
@@ -82,6 +84,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"; second half min {min(half) / mib:.1f} max {max(half) / mib:.1f}")
     else:
         print()
+    if cpu_s:
+        # where the CPU went (two cores shared with everything else on this machine)
+        busiest = sorted(cpu_s.items(), key=lambda kv: -kv[1])[:8]
+        print("CPU per thread, % of one core: " + ", ".join(
+            f"{name} {100 * sec / summary.duration_s:.0f}" for name, sec in busiest))
     # the issue's targets, judged plainly (60 s runs are the reference)
     p99 = summary.latency_ms.p99
     checks = [
@@ -92,3 +99,30 @@ def run(args: argparse.Namespace) -> int:
     ]
     print("targets: " + "; ".join(f"{text} {'OK' if ok else 'MISSED'}" for text, ok in checks))
     return 0
+
+
+def _thread_cpu_s() -> dict[str, float]:
+    """CPU seconds (user + system) so far of each live Python thread, by thread name.
+
+    Linux only (/proc/self/task/TID/stat); pool threads of one name prefix are summed.
+    """
+    import os
+    import re
+    import threading
+
+    tick = os.sysconf("SC_CLK_TCK")
+    out: dict[str, float] = {}
+    for t in threading.enumerate():
+        tid = t.native_id
+        if tid is None:
+            continue
+        try:
+            with open(f"/proc/self/task/{tid}/stat", encoding="ascii") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        # fields after the command: state is [0], utime [11], stime [12]
+        sec = (int(fields[11]) + int(fields[12])) / tick
+        name = re.sub(r"_\d+$", "", t.name)  # rigd-extract_0, _1 -> rigd-extract
+        out[name] = out.get(name, 0.0) + sec
+    return out

@@ -73,8 +73,10 @@ class CalibrationConfig:
 
 @dataclass(frozen=True, slots=True)
 class PipelineConfig:
-    #: frames waiting for a worker; when full the oldest is dropped and counted
-    queue_depth: int = field(default=8, metadata=_range(1, 1024))
+    #: frames waiting for a worker; when full the oldest is dropped and counted. It only
+    #: absorbs bursts (4 frames = 40 ms at 100 Hz): when the measurement is slower than the
+    #: camera, every extra place is one more frame time of latency on CAN
+    queue_depth: int = field(default=4, metadata=_range(1, 1024))
     #: feature-extraction threads (OpenCV releases the GIL, so these run in parallel)
     workers: int = field(default=2, metadata=_range(1, 64))
 

@@ -408,3 +408,46 @@ def test_disk_full_stops_the_recording_with_an_alarm_and_can_goes_on(tmp_path: P
     frames = brake.decoded(SLIP_ID)
     assert len(frames) == summary.samples > 0
     assert set(brake.e2e(SLIP_ID, SLIP_DATA_ID)[1:]) == {E2eStatus.OK}
+
+
+def test_unknown_and_malformed_can_frames_are_counted_and_skipped(tmp_path: Path) -> None:
+    cfg_path, channel = _write_config(tmp_path, {"scenario": "slow-drive", "fps": 25.0},
+                                      sensors="sim")
+    from rigd.config import load_config
+
+    cfg = load_config(cfg_path)
+    forces_id = DB.get_message_by_name("WFT_Forces").frame_id
+    garbage = [
+        can.Message(arbitration_id=0x7AB, data=b"\x01\x02", is_extended_id=False),  # unknown
+        can.Message(arbitration_id=forces_id, data=b"\xff\xff", is_extended_id=False),  # short
+        can.Message(arbitration_id=forces_id, is_error_frame=True),
+        can.Message(arbitration_id=0x1ABCDEF, data=bytes(8), is_extended_id=True),
+    ]
+    daemon = Daemon(cfg)
+    stop = threading.Event()
+
+    def inject() -> None:
+        bus = can.Bus(interface="virtual", channel=channel)
+        try:
+            while not stop.wait(0.05):
+                for m in garbage:
+                    bus.send(m)
+        finally:
+            bus.shutdown()
+
+    brake = BrakeController(channel)
+    t = threading.Thread(target=inject)
+    t.start()
+    try:
+        summary = daemon.run(duration_s=2.5)
+    finally:
+        stop.set()
+        t.join()
+        brake.stop()
+    assert summary.error is None and daemon.can_rx_errors == 0
+    counters = daemon.sensors.counters()["can"]
+    assert counters["unknown_id"] > 0
+    assert counters["wft_bad_dlc"] > 0 and counters["wft_bad_frame"] > 0
+    # the real transducer frames still decoded, and slip kept flowing
+    assert daemon.sensors.readings["/wft"] > 0
+    assert len(brake.decoded(SLIP_ID)) == summary.samples > 0

@@ -190,6 +190,7 @@ class Daemon:
         self._recpub: Any = None
         self._bus: can.BusABC | None = None
         self.sensors: Any = None
+        self.can_rx_errors = 0
 
     # -- control ----------------------------------------------------------------------
     def request_stop(self) -> None:
@@ -400,12 +401,17 @@ class Daemon:
                 raise
             if msg is None:
                 continue
-            if self._can_log is not None:
-                self._can_log.write(msg, rx=True)
-            if self.sensors is not None:
-                self.sensors.feed_can(msg)
-            if self._recpub is not None:
-                self._recpub.can_frame(msg, "rx")
+            try:
+                if self._can_log is not None:
+                    self._can_log.write(msg, rx=True)
+                if self.sensors is not None:
+                    self.sensors.feed_can(msg)
+                if self._recpub is not None:
+                    self._recpub.can_frame(msg, "rx")
+            except Exception:  # one odd frame must not end CAN reception; counted
+                self.can_rx_errors += 1
+                if self.can_rx_errors == 1:
+                    log.exception("CAN frame %r not handled", msg)
 
     # -- health loop: status on CAN, sd_notify, readout, diagnostics --------------------
     def _health_loop(self) -> None:

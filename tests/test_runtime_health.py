@@ -9,6 +9,7 @@ import time
 import uuid
 from pathlib import Path
 
+import can
 import numpy as np
 import numpy.typing as npt
 import pytest
@@ -162,9 +163,10 @@ def test_daemon_ready_watchdog_only_while_frames_arrive(
         server.settimeout(0.1)
         while not done.is_set():
             try:
-                received.append((time.monotonic(), server.recv(4096)))
+                msg = server.recv(4096)
             except TimeoutError:
                 continue
+            received.append((time.monotonic(), msg))  # stamped on arrival
 
     listener = threading.Thread(target=listen)
     listener.start()
@@ -202,3 +204,77 @@ def test_daemon_ready_watchdog_only_while_frames_arrive(
     late = [ts for ts in pings if ts > marks["stall"] + 0.3 + 0.3]
     assert late == []
     assert summary.stalls > 0
+
+
+def test_watchdog_starves_while_can_sends_fail_and_resumes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from can.interfaces.virtual import VirtualBus
+
+    failing = threading.Event()
+    channel = f"health-{uuid.uuid4().hex}"
+
+    class FlakyBus(VirtualBus):
+        """A virtual bus that refuses to send while `failing` is set (bus-off)."""
+
+        def send(self, msg: can.Message, timeout: float | None = None) -> None:
+            if failing.is_set():
+                raise can.CanOperationError("bus-off (injected)")
+            super().send(msg, timeout)
+
+    path = tmp_path / "notify.sock"
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    server.bind(str(path))
+    monkeypatch.setenv("NOTIFY_SOCKET", str(path))
+    monkeypatch.setenv("WATCHDOG_USEC", "100000")
+    monkeypatch.delenv("WATCHDOG_PID", raising=False)
+    received: list[tuple[float, bytes]] = []
+    done = threading.Event()
+
+    def listen() -> None:
+        server.settimeout(0.1)
+        while not done.is_set():
+            try:
+                msg = server.recv(4096)
+            except TimeoutError:
+                continue
+            received.append((time.monotonic(), msg))  # stamped on arrival
+
+    listener = threading.Thread(target=listen)
+    listener.start()
+    cfg = parse_config(
+        f"[can]\nchannel = '{channel}'\n[recording]\nenabled = false\n"
+        "[health]\nmax_silence_s = 0.3\n",
+        "test.toml",
+    )
+    daemon = Daemon(cfg, camera=_StreamThenStall(), estimator=_Estimator(),
+                    bus_opener=lambda: FlakyBus(channel=channel))
+
+    marks: dict[str, float] = {}
+
+    def script() -> None:
+        time.sleep(1.2)
+        marks["fail"] = time.monotonic()
+        failing.set()
+        time.sleep(1.2)
+        failing.clear()
+        marks["ok"] = time.monotonic()
+        time.sleep(1.2)
+        daemon.request_stop()
+
+    t = threading.Thread(target=script)
+    t.start()
+    summary = daemon.run(duration_s=20)
+    t.join()
+    done.set()
+    listener.join()
+    server.close()
+
+    pings = [ts for ts, m in received if m == b"WATCHDOG=1"]
+    assert any(ts < marks["fail"] for ts in pings)
+    assert [ts for ts in pings if marks["fail"] + 0.6 < ts < marks["ok"]] == []
+    assert any(ts > marks["ok"] + 0.2 for ts in pings), "watchdog did not resume"
+    # the measurement went on throughout: every frame became a sample
+    assert summary.can_failed > 0
+    assert summary.samples == summary.frames
+    assert summary.error is None

@@ -164,6 +164,7 @@ class Daemon:
         notifier: SdNotifier | None = None,
         extra_publishers: list[Publisher] | None = None,
         recorder_open_file: Callable[[Path], IO[bytes]] | None = None,
+        bus_opener: Callable[[], can.BusABC] | None = None,
     ) -> None:
         self.config = config
         self._camera = camera
@@ -177,6 +178,9 @@ class Daemon:
         self._extra = list(extra_publishers or [])
         # where the recorder's bytes go (tests inject a disk that fills up)
         self._recorder_open_file = recorder_open_file
+        # how the CAN bus is opened (and reopened after failures); tests inject a bus
+        # that fails; default: python-can from [can]
+        self._bus_opener = bus_opener
         self.health = HealthMonitor(config.health.window)
         self._stop = threading.Event()
         self._ready_sent = False
@@ -242,6 +246,8 @@ class Daemon:
         publishers.extend(self._extra)
 
         def opener() -> can.BusABC:
+            if self._bus_opener is not None:
+                return self._bus_opener()
             return open_bus(cfg.can.interface, cfg.can.channel, cfg.can.bitrate)
 
         self._bus = opener()

@@ -54,7 +54,7 @@ def _config_text(channel: str, record_dir: Path, camera: dict[str, Any], *,
     sensor_tables = "".join(f"[sensors.{n}]\nsource = \"{sensors}\"\n"
                             for n in ("gps", "laser", "wft"))
     return (
-        "[camera]\nbackend = \"sim\"\nstall_timeout_s = 0.1\n"
+        "[camera]\nbackend = \"sim\"\nstall_timeout_s = 0.1\nreconnect_interval_s = 0.02\n"
         f"[camera.options]\n{options}\n"
         f"[can]\ninterface = \"virtual\"\nchannel = \"{channel}\"\n"
         f"[recording]\nenabled = {_toml(record)}\ndirectory = \"{record_dir}\"\n"
@@ -235,7 +235,7 @@ def test_camera_stall_and_disconnect_then_valid_again(tmp_path: Path) -> None:
     # sequence of reasons on CAN is the camera's story, not the machine's load
     cfg, channel = _fault_config(tmp_path, {})
     cam = SimCamera("slow-drive", fps=25.0, realtime=False,
-                    stall_s=(0.8, 1.2), disconnect_s=(2.0, 2.4), duration_s=4.0)
+                    stall_s=(0.5, 0.8), disconnect_s=(1.3, 1.6), duration_s=4.0)
     brake = BrakeController(channel)
     daemon = Daemon(cfg, camera=cam, lossless=True)
     seen: list[Output] = []
@@ -244,7 +244,7 @@ def test_camera_stall_and_disconnect_then_valid_again(tmp_path: Path) -> None:
         def publish(self, out: Output) -> None:
             seen.append(out)
             if out.kind is EventKind.FRAME and out.frame is not None \
-                    and cam.trigger_time_s(out.frame.seq) > 3.0:
+                    and cam.trigger_time_s(out.frame.seq) > 2.1:
                 daemon.request_stop()
 
     daemon._extra.append(Watch())

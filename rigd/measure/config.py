@@ -69,15 +69,22 @@ class MeasureConfig:
     # (x and y), central difference (see motion.py). The lines are fitted either way.
     velocity_method: str = "homography"
     motion_ransac_px: float = 0.6  # inlier threshold of the surfaces' homographies (k=1)
+    # rows just above the edge whose residual motion against the tyre's homography is
+    # measured densely and extrapolated to the contact (0: off); see motion.edge_shift_profile
+    edge_rows_px: int = 16
+    recruit_by_motion: bool = True  # surface models take every match they explain
     compensate_motion: bool = True  # LK on frame t+k warped back by the predicted motion
     # -- step 9: slip, variable frequency sampling ------------------------------------------------
-    min_displacement_px: float = 6.0  # pair frames further apart when the road moves less
+    # pair frames further apart when the road moves less: a match's noise (~0.05 px) stays
+    # well below a slip point of the displacement
+    min_displacement_px: float = 12.0
     max_interval_frames: int = 8
     max_pair_dt_s: float = 0.2  # older partners are a gap, not a measurement
     # -- step 10: validity ------------------------------------------------------------
     min_matches: int = 20
     min_road: int = 10
     min_tyre: int = 8
+    min_motion_inliers: int = 16  # a homography has 8 parameters: twice that many points
     max_slip_sigma: float = 0.01  # standard error of the slip above this: not valid
     slip_range: tuple[float, float] = (-1.6, 0.8)  # physically plausible
 

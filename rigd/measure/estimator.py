@@ -21,9 +21,9 @@ from rigd.measure.clustering import Label, cluster
 from rigd.measure.config import MeasureConfig
 from rigd.measure.contact import ContactPoint, DenseContact, dense_contact
 from rigd.measure.homography import fit_road_plane
-from rigd.measure.linefit import LineFit
+from rigd.measure.linefit import LineFit, fit_line
 from rigd.measure.matches import Matches
-from rigd.measure.motion import SurfaceMotion, fit_motion
+from rigd.measure.motion import SurfaceMotion, edge_shift_profile, fit_motion, recruit
 from rigd.measure.outliers import vertical_inliers
 from rigd.measure.slip import interval_frames, slip_ratio, slip_sigma
 from rigd.measure.tracker import CompensatedLk, FrameFeatures, make_tracker
@@ -84,6 +84,38 @@ class StepTimes:
         return now
 
 
+def _strip_shifts(a: npt.NDArray[np.float32], b: npt.NDArray[np.float32], strip: int,
+                  pre_shift: int) -> tuple[FloatArray, FloatArray]:
+    """Horizontal shift of b against a in overlapping strips of rows, by phase
+    correlation (b pre-shifted by `pre_shift` px); strips with a weak peak are dropped."""
+    w = a.shape[1]
+    s = max(-(w - 32), min(w - 32, pre_shift))
+    if s >= 0:
+        a_c, b_c = a[:, : w - s], b[:, s:]
+    else:
+        a_c, b_c = a[:, -s:], b[:, : w + s]
+    win = cv2.createHanningWindow((a_c.shape[1], strip), cv2.CV_32F)
+    centres: list[float] = []
+    shifts: list[float] = []
+    for s0 in range(0, a.shape[0] - strip + 1, max(1, strip // 2)):
+        (dx, _), response = cv2.phaseCorrelate(np.ascontiguousarray(a_c[s0:s0 + strip]),
+                                               np.ascontiguousarray(b_c[s0:s0 + strip]), win)
+        if response > 0.2:
+            centres.append(s0 + 0.5 * strip)
+            shifts.append(dx + s)
+    return np.asarray(centres, np.float64), np.asarray(shifts, np.float64)
+
+
+def _concat(a: Matches, b: Matches) -> Matches:
+    return Matches(np.concatenate([a.p0, b.p0]), np.concatenate([a.p1, b.p1]))
+
+
+def _scaled(h: FloatArray, factor: float) -> FloatArray:
+    """A homography's motion scaled to another interval (first order: I + f (H - I))."""
+    hn = h / h[2, 2]
+    return np.asarray(np.eye(3) + factor * (hn - np.eye(3)))
+
+
 class SlipEstimator:
     def __init__(self, config: MeasureConfig | None = None,
                  calibration: CameraModel | None = None, seed: int = 0) -> None:
@@ -102,7 +134,12 @@ class SlipEstimator:
         # predict the next pair's motion (motion-compensated tracking)
         self._motion_pred: tuple[SurfaceMotion, SurfaceMotion, int] | None = None
         self.contact_x_px: float | None = None  # eq. 7-filtered column of the contact
+        self._initial_motion: tuple[FloatArray, FloatArray] | None = None  # no model yet
+        self._pred_age = 0  # pairs since both surfaces' motions were last measured
         self._undistorter: Undistorter | None = None
+        self._sift: cv2.SIFT | None = None  # bootstraps the tyre's motion (LK tracker)
+        #: quality figures of the last measured pair (standard errors, residuals)
+        self.last_quality: dict[str, float] = {}
         self.last_debug: PairDebug | None = None
         self.times = StepTimes()
         self.extract_ms_total = 0.0
@@ -192,11 +229,21 @@ class SlipEstimator:
         in_x = (p[:, 0] >= x_lo) & (p[:, 0] < x_hi)
         rows = (p[:, 1] >= win[0]) & (p[:, 1] < max(win[1], road[1]))
         select = np.flatnonzero(in_x & rows)
+        self._initial_motion = None
         guess = self._predict_displacement(f0, f1, p[select], dt, r, road)
         max_dy = c.max_dy_px * k + c.max_dy_ratio * (
             float(np.max(np.abs(guess[:, 0]))) if guess is not None and guess.size else w_img / 4)
-        if self._motion_pred is not None and c.compensate_motion and c.tracker == "lk":
-            m = self._track_compensated(f0, f1, select, r, k)
+        compensate = c.compensate_motion and c.tracker == "lk"
+        if compensate and self._motion_pred is not None:
+            road_m, tyre_m, k_prev = self._motion_pred
+            m = self._track_compensated(f0, f1, select, r, _scaled(road_m.H, k / k_prev),
+                                        _scaled(tyre_m.H, k / k_prev))
+        elif compensate and self._initial_motion is not None:
+            # No tyre motion known yet: the road from its parallax shear, the tyre (which
+            # may turn by tens of degrees per frame at speed) by SIFT, which is invariant
+            # to the rotation; from the next pair on both are tracked compensated.
+            m = self._track_compensated(f0, f1, select, r, self._initial_motion[0], None)
+            m = _concat(m, self._sift_tyre(f0, f1, (win[0], r), (x_lo, x_hi), max_dy))
         else:
             track = self.tracker.match(f0, f1, select, guess, max_dy)
             m = Matches(f0.points[track.index0], track.p1_raw.astype(np.float64))
@@ -243,6 +290,13 @@ class SlipEstimator:
                                  min_points=c.min_road)
         tyre_motion = fit_motion(m.p0[tyre_mask], m.p1[tyre_mask], threshold_px=thr,
                                  min_points=c.min_tyre)
+        if tyre_motion is None or tyre_motion.n < c.min_motion_inliers:
+            # The tyre cluster is thin (its seeds were lost): the dominant plane motion of
+            # the matches above the contact row that are not road.
+            cand = ~road_mask & (m.p0[:, 1] < r - 0.5 * c.lk_window_px)
+            alt = fit_motion(m.p0[cand], m.p1[cand], threshold_px=thr, min_points=c.min_tyre)
+            if alt is not None and (tyre_motion is None or alt.n > tyre_motion.n):
+                tyre_motion = alt
         dense: DenseContact | None = None
 
         # Step 6: contact point (eq. 7).
@@ -294,14 +348,15 @@ class SlipEstimator:
             self._v_road_px_s = road_v.v_px_s
         if tyre_v is not None:
             self._tyre_line = tyre_v.line
-        if road_motion is not None and tyre_motion is not None:
-            self._motion_pred = (road_motion, tyre_motion, k)
-        else:
-            self._motion_pred = None
+        self._remember_motion(road_motion, tyre_motion, k)
         x_c = self.contact_x_px if self.contact_x_px is not None else 0.5 * (x_lo + x_hi)
         self.last_debug = PairDebug(past.frame, frame, m, clusters.labels, win, road, r_new,
                                     self._road_line, self._tyre_line, x_c, dense)
         n_tyre, n_road = int(tyre_mask.sum()), int(road_mask.sum())
+        if c.velocity_method == "homography":
+            # the points the velocities rest on: the motions' inliers (clusters refined)
+            n_tyre = tyre_motion.n if tyre_motion is not None else 0
+            n_road = road_motion.n if road_motion is not None else 0
         n_out = len(m) - n_tyre - n_road + n_vertical
         counts = {"n_tyre": n_tyre, "n_road": n_road, "n_outlier": n_out}
         if road_v is None or (c.velocity_method == "homography" and road_motion is None):
@@ -319,16 +374,33 @@ class SlipEstimator:
             se_road = road_motion.displacement_se_px(at) / dt
             v_tyre = tyre_motion.displacement_at(at)[0] / dt
             se_tyre = tyre_motion.displacement_se_px(at) / dt
+            if dense is not None and c.edge_rows_px > 0:
+                corr = self._edge_correction(f0, f1, tyre_motion, dense, r_new, -1)
+                if corr is not None:
+                    v_tyre += corr[0] / dt
+                    se_tyre = math.hypot(se_tyre, corr[1] / dt)
 
         # Steps 9, 10: slip and its quality.
         slip = slip_ratio(v_tyre, v_road)
-        sigma = slip_sigma(v_tyre, se_tyre, v_road, se_road)
+        sigma_v = slip_sigma(v_tyre, se_tyre, v_road, se_road)
+        sigma_r, sens = self._contact_sigma(road_motion, tyre_motion, dense, x_c, r_new, dt,
+                                            v_tyre, v_road)
+        sigma = math.hypot(sigma_v, sens * sigma_r)
+        self.last_quality = {"sigma_slip": sigma, "sigma_velocity": sigma_v,
+                             "sigma_contact_px": sigma_r, "slip_per_px": sens,
+                             "innovation_px": contact.last_innovation_px,
+                             "tyre_motion_rms_px": tyre_motion.rms_px if tyre_motion else math.nan,
+                             "road_motion_rms_px": road_motion.rms_px if road_motion else math.nan}
         reason = Reason.OK
-        if abs(road_v.v_px_s) * dt < 0.5 * c.min_displacement_px:
+        if abs(v_road) * dt < 0.5 * c.min_displacement_px:
             reason = Reason.LOW_SPEED
-        elif n_road < c.min_road:
+        elif c.contact_method == "dense" and dense is None:
+            reason = Reason.INCONSISTENT  # the contact row was not measured in this pair
+        elif n_road < c.min_road or (road_motion is not None
+                                     and road_motion.n < c.min_motion_inliers):
             reason = Reason.TOO_FEW_ROAD
-        elif n_tyre < c.min_tyre:
+        elif n_tyre < c.min_tyre or (tyre_motion is not None
+                                     and tyre_motion.n < c.min_motion_inliers):
             reason = Reason.TOO_FEW_TYRE
         elif not (c.slip_range[0] <= slip <= c.slip_range[1]) or not sigma <= c.max_slip_sigma:
             reason = Reason.INCONSISTENT
@@ -342,21 +414,18 @@ class SlipEstimator:
 
     # -- helpers ---------------------------------------------------------------------------------
     def _track_compensated(self, f0: FrameFeatures, f1: FrameFeatures,
-                           select: npt.NDArray[np.intp], contact_y: float, k: int) -> Matches:
+                           select: npt.NDArray[np.intp], contact_y: float, road_h: FloatArray,
+                           tyre_h: FloatArray | None) -> Matches:
         """LK on frame t+k warped back by the predicted motion of each point's surface
-        (tyre above the contact row, road below), scaled to this pair's interval."""
-        assert self._motion_pred is not None
-        road_m, tyre_m, k_prev = self._motion_pred
+        (tyre above the contact row, road below)."""
         c = self.config
         p = f0.points[select]
         above = p[:, 1] < contact_y
         p0_parts: list[FloatArray] = []
         p1_parts: list[FloatArray] = []
-        for motion, part in ((tyre_m, above), (road_m, ~above)):
-            if not part.any():
+        for h_pred, part in ((tyre_h, above), (road_h, ~above)):
+            if h_pred is None or not part.any():
                 continue
-            h = motion.H / motion.H[2, 2]
-            h_pred = np.eye(3) + (k / k_prev) * (h - np.eye(3))
             pts = f0.points_raw[select[part]]
             ok, p1 = CompensatedLk.track(f0.image, f1.image, pts, h_pred,
                                          window_px=c.lk_window_px, levels=c.lk_comp_levels,
@@ -366,6 +435,118 @@ class SlipEstimator:
         if not p0_parts:
             return Matches.empty()
         return Matches(np.concatenate(p0_parts), np.concatenate(p1_parts))
+
+    def _contact_sigma(self, road_motion: SurfaceMotion | None,
+                       tyre_motion: SurfaceMotion | None, dense: DenseContact | None,
+                       x_c: float, r: float, dt: float, v_tyre: float,
+                       v_road: float) -> tuple[float, float]:
+        """(standard error of the contact row used, |d slip / d row|).
+
+        The slip depends on the row through the surfaces' different velocity gradients
+        (the road's parallax, the tyre's rotation): ds/dR = (g_t v_r - g_r v_t) / v_r^2. The
+        row's error: the spread of the chord's blocks over their number, and the part of
+        the latest innovation the eq. 7 filter has not followed yet."""
+        if road_motion is None or tyre_motion is None or v_road == 0.0 or dt <= 0:
+            return math.inf, 0.0
+
+        def grad(mo: SurfaceMotion) -> float:
+            up = mo.displacement_at((x_c, r - 1.0))[0]
+            down = mo.displacement_at((x_c, r + 1.0))[0]
+            return 0.5 * (down - up) / dt
+
+        sens = abs(grad(tyre_motion) * v_road - grad(road_motion) * v_tyre) / v_road**2
+        if dense is None:
+            return math.inf, sens
+        measured = dense.spread_px / math.sqrt(max(dense.n_blocks, 1))
+        lag = (1.0 - self.config.contact_gain) * abs(self.contact.last_innovation_px
+                                                     if self.contact else 0.0)
+        # a chord of one block has no spread: at least half a pixel (the cut's resolution)
+        return math.hypot(max(measured, 0.5), lag), sens
+
+    def _edge_correction(self, f0: FrameFeatures, f1: FrameFeatures, motion: SurfaceMotion,
+                         dense: DenseContact, r: float, side: int) -> tuple[float, float] | None:
+        """The surface's residual displacement at the contact row, measured on the rows
+        just above (side -1) or below (+1) the edge in the chord's columns and extrapolated
+        linearly to the edge: (residual px, its standard error px)."""
+        c = self.config
+        ok = np.isfinite(dense.block_y_px) & (np.abs(dense.block_y_px - dense.y_px)
+                                              <= c.dense_chord_tol_px)
+        if not ok.any():
+            return None
+        half = 0.5 * c.dense_block_px
+        x0 = int(dense.block_x_px[ok].min() - half)
+        x1 = int(dense.block_x_px[ok].max() + half)
+        gap = 2  # rows next to the edge mix both surfaces (interpolation, blur)
+        offs = np.arange(gap + 1, gap + 1 + c.edge_rows_px)
+        rows = np.round(r + side * offs).astype(np.int_)
+        shift, weight = edge_shift_profile(f0.image, f1.image, motion.H, rows, (x0, x1))
+        good = np.isfinite(shift) & (weight > 0)
+        if good.sum() < 4:
+            return None
+        y, d, wt = rows[good].astype(np.float64), shift[good], weight[good]
+        a = np.column_stack([np.ones(y.size), y - r])
+        sw = np.sqrt(wt / wt.mean())
+        coef, *_ = np.linalg.lstsq(a * sw[:, None], d * sw, rcond=None)
+        res = (d - a @ coef) * sw
+        dof = max(y.size - 2, 1)
+        cov = np.linalg.pinv((a * sw[:, None]).T @ (a * sw[:, None])) * float(res @ res) / dof
+        return float(coef[0]), math.sqrt(max(float(cov[0, 0]), 0.0))
+
+    def _remember_motion(self, road: SurfaceMotion | None, tyre: SurfaceMotion | None,
+                         k: int) -> None:
+        """Motions predicting the next pair; one surface missing keeps its previous motion
+        (scaled to this interval) for a few pairs: the motions change slowly."""
+        prev = self._motion_pred
+        if road is not None and tyre is not None:
+            self._motion_pred = (road, tyre, k)
+            self._pred_age = 0
+            return
+        self._pred_age += 1
+        if prev is None or self._pred_age > 3:
+            self._motion_pred = None
+            return
+        old_road, old_tyre, k_prev = prev
+        if road is None:
+            road = SurfaceMotion(_scaled(old_road.H, k / k_prev), old_road.inliers,
+                                 old_road.rms_px, old_road.p0, old_road.d)
+        if tyre is None:
+            tyre = SurfaceMotion(_scaled(old_tyre.H, k / k_prev), old_tyre.inliers,
+                                 old_tyre.rms_px, old_tyre.p0, old_tyre.d)
+        self._motion_pred = (road, tyre, k)
+
+    def _sift_tyre(self, f0: FrameFeatures, f1: FrameFeatures, rows: tuple[float, float],
+                   cols: tuple[float, float], max_dy: float) -> Matches:
+        """SIFT matches of the tyre region (rows above the contact), for a first tyre
+        motion; computed only while no tyre motion is known."""
+        h, w = f0.image.shape[:2]
+        y0, y1 = max(0, int(rows[0])), min(h, int(rows[1]))
+        x0, x1 = max(0, int(cols[0])), min(w, int(cols[1]))
+        if y1 - y0 < 8 or x1 - x0 < 8:
+            return Matches.empty()
+        if self._sift is None:
+            self._sift = cv2.SIFT_create(nfeatures=self.config.max_keypoints)
+        m0 = np.zeros((h, w), np.uint8)
+        m0[y0:y1, x0:x1] = 255
+        m1 = np.zeros((h, w), np.uint8)
+        m1[max(0, int(y0 - max_dy)):min(h, int(y1 + max_dy)), :] = 255
+        k0, d0 = self._sift.detectAndCompute(f0.image, m0)
+        k1, d1 = self._sift.detectAndCompute(f1.image, m1)
+        if d0 is None or d1 is None or len(k0) < 2 or len(k1) < 2:
+            return Matches.empty()
+        p0 = np.array([k.pt for k in k0], np.float64)
+        p1 = np.array([k.pt for k in k1], np.float64)
+        knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2)
+        i0: list[int] = []
+        i1: list[int] = []
+        for pair in knn:
+            if len(pair) == 2 and pair[0].distance < self.config.sift_ratio * pair[1].distance:
+                i0.append(pair[0].queryIdx)
+                i1.append(pair[0].trainIdx)
+        if not i0:
+            return Matches.empty()
+        a, b = p0[i0], p1[i1]
+        keep = np.abs(b[:, 1] - a[:, 1]) <= max_dy
+        return Matches(a[keep], b[keep])
 
     def _refit_off_edge(self, m: Matches, road: npt.NDArray[np.bool_],
                         tyre: npt.NDArray[np.bool_], dense: DenseContact,
@@ -384,10 +565,15 @@ class SlipEstimator:
         road_keep = road & (dist > margin)
         tyre_keep = tyre & (dist < -margin)
         rm = fit_motion(m.p0[road_keep], m.p1[road_keep], threshold_px=thr,
-                        min_points=c.min_road)
+                        min_points=c.min_road) or road_motion
         tm = fit_motion(m.p0[tyre_keep], m.p1[tyre_keep], threshold_px=thr,
-                        min_points=c.min_tyre)
-        return rm or road_motion, tm or tyre_motion
+                        min_points=c.min_tyre) or tyre_motion
+        # Every match clearly above the edge that the tyre's motion explains is tyre (and
+        # below it, road): the models recruit what the clustering left out.
+        if c.recruit_by_motion:
+            rm = recruit(rm, m.p0, m.p1, (dist > margin) & ~tyre, thr, c.min_road)
+            tm = recruit(tm, m.p0, m.p1, (dist < -margin) & ~road, thr, c.min_tyre)
+        return rm, tm
 
     def _predict_displacement(self, f0: FrameFeatures, f1: FrameFeatures, p: FloatArray,
                               dt: float, contact_y: float,
@@ -401,15 +587,50 @@ class SlipEstimator:
             y = p[:, 1]
             v = np.where(y > contact_y, road.intercept + road.slope * y,
                          tyre.intercept + tyre.slope * y)
+            # The same lines as motions for the compensated tracker (shear along x).
+            self._initial_motion = tuple(  # type: ignore[assignment]
+                np.array([[1.0, ln.slope * dt, ln.intercept * dt], [0.0, 1.0, 0.0],
+                          [0.0, 0.0, 1.0]]) for ln in (road, tyre))
             return np.column_stack([v * dt, np.zeros_like(v)])
-        # No model yet: the dominant shift of the road region by phase correlation.
-        y0, y1 = int(road_rows[0]), int(road_rows[1])
-        if y1 - y0 < 16:
+        # No model yet: the road's shift in strips of rows below the contact by phase
+        # correlation of high-passed images (the static shading, vignetting and the
+        # tyre's shadow, would pull the peak to zero). One shift for the whole region
+        # fails at speed: parallax shears it by tens of pixels. Above the contact, the
+        # paper's no-slip start: the tyre moves like the road at the contact row.
+        strip = 24
+        h_img, w_img = f0.image.shape[:2]
+        x0 = max(0, int(p[:, 0].min()) - 8)
+        x1 = min(w_img, int(p[:, 0].max()) + 8)
+        y_lo = max(0, int(contact_y))
+        y_hi = min(h_img, int(road_rows[1]))
+        if x1 - x0 < 32 or y_hi - y_lo < strip:
             return None
-        a = f0.image[y0:y1].astype(np.float32)
-        b = f1.image[y0:y1].astype(np.float32)
-        (dx, dy), _ = cv2.phaseCorrelate(a, b)
-        return np.tile([dx, dy], (p.shape[0], 1)).astype(np.float64)
+        a_img = f0.image[y_lo:y_hi, x0:x1].astype(np.float32)
+        b_img = f1.image[y_lo:y_hi, x0:x1].astype(np.float32)
+        a_img -= cv2.GaussianBlur(a_img, (0, 0), 4.0)
+        b_img -= cv2.GaussianBlur(b_img, (0, 0), 4.0)
+        centres, shifts = _strip_shifts(a_img, b_img, strip, 0)
+        if shifts.size:
+            # Second pass with frame t+k pre-shifted by the typical shift: at speed the
+            # shift is a good part of the strip's width and the overlap too small.
+            centres, shifts = _strip_shifts(a_img, b_img, strip // 2,
+                                            round(float(np.median(shifts))))
+        if not centres.size:
+            return None
+        yc, sh = centres + y_lo, shifts
+        y = np.maximum(p[:, 1], contact_y)
+        a, b = float(np.median(sh)), 0.0
+        if yc.size >= 3:
+            line = fit_line(yc, sh, tol=2.0,
+                            iterations=20, rng=self._rng, min_points=2)
+            if line is not None:
+                a, b = line.intercept, line.slope
+        # As motions for the compensated tracker: the road sheared by its parallax, the
+        # tyre shifted like the road at the contact row.
+        road_h = np.array([[1.0, b, a], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+        tyre_h = np.array([[1.0, 0.0, a + b * contact_y], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+        self._initial_motion = (road_h, tyre_h)
+        return np.column_stack([a + b * y, np.zeros_like(y)])
 
     def _initial_tyre_seed(self, m: Matches, feats: FloatArray, road_seed: npt.NDArray[np.bool_],
                            seed_err: float) -> FloatArray:

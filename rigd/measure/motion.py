@@ -13,8 +13,8 @@ of a surface changes across the image (depth varies with the column: camera yaw;
 the row: parallax), so attributing a displacement of ~25 px to its start point biases it by
 up to ~1 %; the central difference removes the first-order term for both surfaces alike.
 
-The standard error of a velocity comes from a local affine least-squares fit of the
-displacements of the inliers (its covariance at `c`), which is cheap and scale-free.
+The standard error of a velocity: the homography's residual noise times the leverage of
+`c` in a local affine least-squares fit of the inliers' displacements (cheap, scale-free).
 """
 
 from __future__ import annotations
@@ -66,11 +66,27 @@ class SurfaceMotion:
             inv = np.linalg.inv(xtx)
         except np.linalg.LinAlgError:
             return math.inf
-        coef = inv @ (x.T @ self.d[:, 0])
-        res = self.d[:, 0] - x @ coef
-        sigma2 = float(res @ res) / max(n - 3, 1)
+        # The noise level is that of the homography (the model that fits); the affine
+        # design only supplies the leverage of the point c relative to the data (its
+        # own residuals would include the perspective it cannot model).
+        sigma2 = self.rms_px**2 * n / max(n - 8, 1)
         c = np.array([1.0, (c_xy[0] - centre[0]) / scale, (c_xy[1] - centre[1]) / scale])
         return math.sqrt(max(sigma2 * float(c @ inv @ c), 0.0))
+
+
+def recruit(motion: SurfaceMotion, p0: FloatArray, p1: FloatArray,
+            candidates: npt.NDArray[np.bool_], threshold_px: float,
+            min_points: int) -> SurfaceMotion:
+    """The motion refitted on every candidate match it explains (not only the cluster it
+    came from): the clustering's thresholds leave out surface points, the model does not."""
+    if not candidates.any():
+        return motion
+    err = np.linalg.norm(transfer(motion.H, p0) - p1, axis=1)
+    use = candidates & (err < threshold_px)
+    if use.sum() <= motion.n:
+        return motion
+    refit = fit_motion(p0[use], p1[use], threshold_px=threshold_px, min_points=min_points)
+    return refit if refit is not None and refit.n >= motion.n else motion
 
 
 def fit_motion(p0: FloatArray, p1: FloatArray, *, threshold_px: float,
@@ -101,3 +117,49 @@ def fit_motion(p0: FloatArray, p1: FloatArray, *, threshold_px: float,
     err = np.linalg.norm(transfer(H, p0[inl]) - p1[inl], axis=1)
     rms = float(np.sqrt(np.mean(err**2)))
     return SurfaceMotion(H, inl, rms, p0[inl].copy(), (p1[inl] - p0[inl]).copy())
+
+
+def edge_shift_profile(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
+                       h: FloatArray, rows: npt.NDArray[np.int_], cols: tuple[int, int]
+                       ) -> tuple[FloatArray, FloatArray]:
+    """Horizontal residual displacement (px) of each image row against a motion model.
+
+    Frame t+k is sampled at H p for the pixels p of each row; the residual shift d that
+    remains solves I1(H p + d) = I0(p) in least squares over the row (one Gauss-Newton
+    step from zero, then one more from the first estimate). Returns (shift, weight =
+    sum of squared gradients) per row. Used where the model is only approximately right:
+    the sidewall bulges, so its motion is not exactly a homography, and its speed at the
+    contact curves away from what points higher up predict; the rows just above the edge
+    measure it directly, with every pixel."""
+    x0, x1 = cols
+    w = x1 - x0
+    out = np.full(rows.size, np.nan)
+    weight = np.zeros(rows.size)
+    if w < 8 or rows.size == 0:
+        return out, weight
+    y0 = int(rows.min())
+    hgt = int(rows.max()) - y0 + 1
+    if y0 < 1 or y0 + hgt + 1 > img0.shape[0] or x0 < 1 or x1 + 1 > img0.shape[1]:
+        return out, weight
+    a = img0[y0:y0 + hgt, x0:x1].astype(np.float32)
+    # one spare column each side: base column j + 1 is image column x0 + j
+    t = np.array([[1.0, 0.0, x0 - 1], [0.0, 1.0, y0], [0.0, 0.0, 1.0]])
+    shift = np.zeros(hgt)
+    for _ in range(2):
+        # H followed by the current per-row shift: sample with a map.
+        base = cv2.warpPerspective(img1, h @ t, (w + 2, hgt),
+                                   flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                   borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
+        xs = np.arange(w, dtype=np.float32)[None, :] + 1.0 + shift[:, None].astype(np.float32)
+        ys = np.repeat(np.arange(hgt, dtype=np.float32)[:, None], w, axis=1)
+        warped = cv2.remap(base, xs.astype(np.float32), ys, cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+        gx = np.gradient(warped, axis=1)
+        e = warped - a
+        den = (gx * gx).sum(axis=1)
+        step = np.where(den > 0, -(gx * e).sum(axis=1) / np.maximum(den, 1e-9), 0.0)
+        shift = shift + step
+        weight = den
+    idx = rows - y0
+    out = shift[idx]
+    return np.asarray(out, np.float64), np.asarray(weight[idx], np.float64)

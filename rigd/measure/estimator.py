@@ -229,6 +229,14 @@ class SlipEstimator:
         in_x = (p[:, 0] >= x_lo) & (p[:, 0] < x_hi)
         rows = (p[:, 1] >= win[0]) & (p[:, 1] < max(win[1], road[1]))
         select = np.flatnonzero(in_x & rows)
+        below = p[select, 1] > r
+        if 0 < c.max_road_points < int(below.sum()):
+            # The road below the contact is rich in keypoints, the tyre is not: only the
+            # road's are thinned (evenly in the detector's order, so every part of the
+            # region keeps its share), which bounds the clustering's cost.
+            sel_road = select[below]
+            keep = np.linspace(0, sel_road.size - 1, c.max_road_points).astype(int)
+            select = np.sort(np.concatenate([select[~below], sel_road[keep]]))
         self._initial_motion = None
         guess = self._predict_displacement(f0, f1, p[select], dt, r, road)
         max_dy = c.max_dy_px * k + c.max_dy_ratio * (
@@ -383,8 +391,38 @@ class SlipEstimator:
         # Steps 9, 10: slip and its quality.
         slip = slip_ratio(v_tyre, v_road)
         sigma_v = slip_sigma(v_tyre, se_tyre, v_road, se_road)
+        if c.velocity_method == "line" and v_road != 0.0:
+            # The lines ignore the column (camera yaw and roll) and the sidewall's shape:
+            # their disagreement with the surfaces' motions at the contact point is a
+            # measured model error, part of the sample's uncertainty.
+            at = (x_c, r_new)
+            if road_motion is not None:
+                d_road = v_road - road_motion.displacement_at(at)[0] / dt
+                sigma_v = math.hypot(sigma_v, v_tyre * d_road / v_road**2)
+            if tyre_motion is not None:
+                d_tyre = v_tyre - tyre_motion.displacement_at(at)[0] / dt
+                sigma_v = math.hypot(sigma_v, d_tyre / v_road)
+            else:
+                sigma_v = math.inf
         sigma_r, sens = self._contact_sigma(road_motion, tyre_motion, dense, x_c, r_new, dt,
                                             v_tyre, v_road)
+        if dense is None and c.contact_method != "dense":
+            # The clusters' contact: somewhere between the lowest tyre point and the highest
+            # road point below it in the tyre's columns (uniform: gap / sqrt(12)), plus the
+            # part of the innovation the filter has not followed.
+            ty = y_mid[tyre_mask]
+            rd = y_mid[road_mask]
+            tx = m.p0[tyre_mask, 0]
+            if ty.size and rd.size:
+                lo, hi = np.percentile(tx, [10, 90])
+                rx = m.p0[road_mask, 0]
+                below = rd[(rx >= lo) & (rx <= hi) & (rd > float(ty.max()) - 1e-9)]
+                gap = float(below.min() - ty.max()) if below.size else math.inf
+            else:
+                gap = math.inf
+            lag = (1.0 - c.contact_gain) * abs(contact.last_innovation_px)
+            sigma_r = math.hypot(max(gap, 1.0) / math.sqrt(12.0), lag)
+            sens = abs(tyre_v.line.slope * v_road - road_v.line.slope * v_tyre) / v_road**2
         sigma = math.hypot(sigma_v, sens * sigma_r)
         self.last_quality = {"sigma_slip": sigma, "sigma_velocity": sigma_v,
                              "sigma_contact_px": sigma_r, "slip_per_px": sens,

@@ -1,0 +1,198 @@
+"""Accuracy of the slip estimator on the synthetic scenes, against their ground truth.
+
+Each scenario is rendered once per test session (module-scoped cache) and run through
+`SlipEstimator` frame by frame, as the daemon and `rigd analyze` do. The figures asserted
+are the ones reached (with a little margin for the platform's floating point), so a
+regression fails; the README's accuracy table comes from the same runs.
+
+Every scene: no valid sample more than 5 slip points off the truth. The braking ramp
+carries the project's targets (RMS <= 0.5 points, >= 95 % valid); where a bound here is
+looser than a target, the target is not reached yet (see the report in the commit log).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.sim.scenarios import get_scenario
+from drivers.sim.scene import Scene
+from rigd.measure.config import MeasureConfig
+from rigd.measure.estimator import SlipEstimator
+from rigd.measure.types import Reason
+from rigd.measure.undistort import Calibration
+
+REPO = Path(__file__).resolve().parents[1]
+MAX_VALID_ERROR = 0.05  # the honesty bound: 5 slip points
+
+
+@dataclass(frozen=True)
+class Run:
+    n: int  # samples after the first frame
+    valid: int
+    errors: np.ndarray  # slip - truth over valid samples
+    reasons: dict[str, int]
+    slips_true: np.ndarray  # truth of the valid samples
+
+    @property
+    def valid_fraction(self) -> float:
+        return self.valid / self.n
+
+    @property
+    def rms_points(self) -> float:
+        return 100.0 * float(np.sqrt(np.mean(self.errors**2))) if self.valid else math.nan
+
+    @property
+    def max_points(self) -> float:
+        return 100.0 * float(np.max(np.abs(self.errors))) if self.valid else 0.0
+
+
+_FRAMES: dict[tuple[str, float], tuple[Scene, list[np.ndarray]]] = {}
+_RUNS: dict[tuple[str, float, str, bool], Run] = {}  # the estimator is deterministic
+
+
+@pytest.fixture(scope="module")
+def frames() -> dict[tuple[str, float], tuple[Scene, list[np.ndarray]]]:
+    """Rendered frames per (scenario, duration), shared by the tests of this module."""
+    return _FRAMES
+
+
+def _scene(cache: dict[tuple[str, float], tuple[Scene, list[np.ndarray]]], name: str,
+           duration_s: float) -> tuple[Scene, list[np.ndarray]]:
+    key = (name, duration_s)
+    if key not in cache:
+        scene = Scene(get_scenario(name, duration_s=duration_s))
+        cache[key] = (scene, [scene.render(i) for i in range(scene.n_frames)])
+    return cache[key]
+
+
+def _run(cache: dict[tuple[str, float], tuple[Scene, list[np.ndarray]]], name: str,
+         duration_s: float, config: MeasureConfig | None = None,
+         calibration: Calibration | None = None) -> Run:
+    run_key = (name, duration_s, repr(config), calibration is not None)
+    if run_key in _RUNS:
+        return _RUNS[run_key]
+    scene, images = _scene(cache, name, duration_s)
+    est = SlipEstimator(config or MeasureConfig(), calibration=calibration)
+    errors: list[float] = []
+    truths: list[float] = []
+    reasons: dict[str, int] = {}
+    n = 0
+    for i, image in enumerate(images):
+        truth = scene.truth(i)
+        sample = est.update(est.extract(image), round(truth.t_s * 1e9), i)
+        if sample.reason is Reason.STARTING:
+            continue
+        n += 1
+        reasons[sample.reason.name] = reasons.get(sample.reason.name, 0) + 1
+        if sample.valid:
+            assert math.isfinite(sample.slip)
+            errors.append(sample.slip - truth.slip)
+            truths.append(truth.slip)
+        else:
+            assert sample.reason is not Reason.OK
+    run = Run(n, len(errors), np.asarray(errors), reasons, np.asarray(truths))
+    print(f"\n{name} ({duration_s} s, {(config or MeasureConfig()).tracker}): valid "
+          f"{run.valid}/{run.n}, RMS {run.rms_points:.2f}, max {run.max_points:.2f} points, "
+          f"reasons {run.reasons}")
+    _RUNS[run_key] = run
+    return run
+
+
+def _scene_lens(name: str) -> Calibration:
+    """The scene's own lens as a calibration (what a perfect checkerboard calibration of
+    that camera gives)."""
+    scene = Scene(get_scenario(name, duration_s=0.02))
+    k = scene.intrinsics.camera_matrix
+    d = np.asarray(scene.config.camera.dist_coeffs, np.float64)
+    return Calibration(k, d, (scene.intrinsics.width_px, scene.intrinsics.height_px), 0.0)
+
+
+# -- per scenario: (duration s, calibration, min valid fraction, max RMS points) ------------
+# Durations keep the file within ~3 minutes on the shared 2-core machine; braking-ramp and
+# lockup run in full (the ramp to -30 %, the lock and the backwards-turning wheel).
+CASES = {
+    "constant": (0.6, None, 0.93, 1.0),
+    "braking-ramp": (4.0, None, 0.95, 0.9),  # target RMS 0.5: not reached (bulged tyre)
+    "lockup": (3.0, None, 0.95, 0.8),
+    "slow-drive": (1.5, None, 0.90, 1.1),
+    "fast-blur": (1.2, "scene", 0.90, 1.8),
+    "distorted": (1.2, "file", 0.85, 1.1),
+    "sine-slip": (1.5, None, 0.95, 1.0),
+}
+
+
+def _calibration(kind: str | None, name: str) -> Calibration | None:
+    if kind == "file":
+        path = REPO / "configs" / "calibration-example.json"
+        if not path.exists():
+            pytest.skip(f"{path} missing")
+        return Calibration.load(path)
+    if kind == "scene":
+        return _scene_lens(name)
+    return None
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_scenario_accuracy(frames: dict[tuple[str, float], tuple[Scene, list[np.ndarray]]],
+                           name: str) -> None:
+    duration, cal, min_valid, max_rms = CASES[name]
+    run = _run(frames, name, duration, calibration=_calibration(cal, name))
+    assert run.valid_fraction >= min_valid
+    assert run.rms_points <= max_rms
+    # honesty: no valid sample more than 5 points off, in any scene
+    assert run.max_points <= 100 * MAX_VALID_ERROR
+
+
+def test_lockup_reports_the_locked_and_backwards_wheel(
+        frames: dict[tuple[str, float], tuple[Scene, list[np.ndarray]]]) -> None:
+    run = _run(frames, "lockup", CASES["lockup"][0])
+    locked = run.slips_true <= -0.99
+    backwards = run.slips_true < -1.02
+    # the lock and the backwards-turning wheel are measured, not just flagged
+    assert locked.sum() >= 30 and backwards.sum() >= 20
+    assert np.all(np.abs(run.errors[backwards]) < 0.03)
+
+
+def test_braking_ramp_covers_the_ramp(
+        frames: dict[tuple[str, float], tuple[Scene, list[np.ndarray]]]) -> None:
+    run = _run(frames, "braking-ramp", CASES["braking-ramp"][0])
+    # valid samples along the whole ramp, down to -30 %
+    assert run.slips_true.min() <= -0.29
+    assert (run.slips_true < -0.2).sum() >= 100
+
+
+def test_distorted_lens_needs_its_calibration(
+        frames: dict[tuple[str, float], tuple[Scene, list[np.ndarray]]]) -> None:
+    """Without undistortion the surfaces' motions are no homographies: the estimator must
+    then flag, not report wrong values (or be right)."""
+    run = _run(frames, "distorted", CASES["distorted"][0])
+    if run.valid:
+        assert run.max_points <= 100 * MAX_VALID_ERROR
+
+
+def test_sift_tracker(frames: dict[tuple[str, float], tuple[Scene, list[np.ndarray]]]) -> None:
+    """The paper's SIFT tracker on the braking ramp's first second."""
+    run = _run(frames, "braking-ramp", 1.0, config=MeasureConfig(tracker="sift"))
+    assert run.valid_fraction >= SIFT_MIN_VALID
+    if run.valid:
+        assert run.max_points <= 100 * MAX_VALID_ERROR
+        assert run.rms_points <= SIFT_MAX_RMS
+
+
+def test_paper_variant_is_honest(
+        frames: dict[tuple[str, float], tuple[Scene, list[np.ndarray]]]) -> None:
+    """The paper's choices (midpoint contact, velocity lines, global-centroid clustering)
+    stay selectable; they are less accurate, but what they call valid is within bounds."""
+    cfg = MeasureConfig(contact_method="midpoint", velocity_method="line", cluster_linkage_k=0)
+    run = _run(frames, "braking-ramp", 1.0, config=cfg)
+    if run.valid:
+        assert run.max_points <= 100 * MAX_VALID_ERROR
+
+
+SIFT_MIN_VALID = 0.4
+SIFT_MAX_RMS = 2.0

@@ -116,13 +116,13 @@ def _scene_lens(name: str) -> Calibration:
 # Durations keep the file within ~3 minutes on the shared 2-core machine; braking-ramp and
 # lockup run in full (the ramp to -30 %, the lock and the backwards-turning wheel).
 CASES = {
-    "constant": (0.6, None, 0.93, 1.0),
-    "braking-ramp": (4.0, None, 0.95, 0.9),  # target RMS 0.5: not reached (bulged tyre)
-    "lockup": (3.0, None, 0.95, 0.8),
-    "slow-drive": (1.5, None, 0.90, 1.1),
-    "fast-blur": (1.2, "scene", 0.90, 1.8),
-    "distorted": (1.2, "file", 0.85, 1.1),
-    "sine-slip": (1.5, None, 0.95, 1.0),
+    "constant": (0.6, None, 0.93, 0.8),
+    "braking-ramp": (4.0, None, 0.95, 0.75),  # target RMS 0.5: not reached (bulged tyre)
+    "lockup": (3.0, None, 0.95, 0.7),
+    "slow-drive": (1.5, None, 0.90, 1.0),
+    "fast-blur": (1.2, "scene", 0.93, 0.6),
+    "distorted": (1.2, "file", 0.88, 1.0),
+    "sine-slip": (1.5, None, 0.95, 0.75),
 }
 
 

@@ -49,7 +49,7 @@ class MeasureConfig:
     tyre_seed_range_px: float = 60.0  # first frame: tyre seeds this far above the road
     tyre_seed_speed_tol: float = 0.15  # first frame: |v - v_road| / |v_road| (no slip)
     # -- step 6: contact point ---------------------------------------------------------------
-    contact_gain: float = 0.2  # c in eq. 7
+    contact_gain: float = 0.6  # c in eq. 7: the dense edge is precise (~0.5 px), bounce is fast
     contact_max_step_px: float = 3.0  # per frame; a wild estimate cannot throw R_y
     contact_max_innovation_px: float = 15.0  # beyond: the sample is not valid
     # "midpoint" (the paper: halfway between the clusters' centres), "boundary" (the row

@@ -378,9 +378,9 @@ class SlipEstimator:
         if c.velocity_method == "homography":
             assert road_motion is not None and tyre_motion is not None
             at = (x_c, r_new)
-            v_road = road_motion.displacement_at(at)[0] / dt
+            v_road = road_motion.velocity_at(at, dt)[0]
             se_road = road_motion.displacement_se_px(at) / dt
-            v_tyre = tyre_motion.displacement_at(at)[0] / dt
+            v_tyre = tyre_motion.velocity_at(at, dt)[0]
             se_tyre = tyre_motion.displacement_se_px(at) / dt
             if dense is not None and c.edge_rows_px > 0:
                 corr = self._edge_correction(f0, f1, tyre_motion, dense, r_new, -1)

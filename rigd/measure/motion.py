@@ -53,6 +53,38 @@ class SurfaceMotion:
             q = c - 0.5 * d
         return float(d[0, 0]), float(d[0, 1])
 
+    def velocity_at(self, c_xy: tuple[float, float], dt_s: float) -> tuple[float, float]:
+        """Instantaneous image velocity (px/s) at c from the motion's generator.
+
+        Both surfaces move as one-parameter groups (the road translates, the sidewall
+        turns about the axle at a steady rate over a frame interval), so the homographies
+        of their plane motions are H(t) = exp(t L) and the velocity field is L itself; the
+        displacement over the interval, even centred, overestimates a turning surface's
+        speed by tan(a/2) / (a/2) (1.5 % at 25 degrees per frame, a fast wheel). L is
+        the matrix logarithm, as a series in coordinates centred on c and scaled to O(1)."""
+        cx, cy = c_xy
+        s = 256.0
+        t = np.array([[1.0 / s, 0.0, -cx / s], [0.0, 1.0 / s, -cy / s], [0.0, 0.0, 1.0]])
+        t_inv = np.array([[s, 0.0, cx], [0.0, s, cy], [0.0, 0.0, 1.0]])
+        hn = t @ self.H @ t_inv
+        det = float(np.linalg.det(hn))
+        if not det > 0:
+            d = self.displacement_at(c_xy)
+            return d[0] / dt_s, d[1] / dt_s
+        x = hn / det ** (1.0 / 3.0) - np.eye(3)
+        if float(np.abs(x).max()) > 0.8:  # outside the series' reach: central difference
+            d = self.displacement_at(c_xy)
+            return d[0] / dt_s, d[1] / dt_s
+        log = np.zeros((3, 3))
+        term = np.eye(3)
+        for k in range(1, 60):
+            term = term @ x
+            log += term * ((-1.0) ** (k + 1) / k)
+            if float(np.abs(term).max()) < 1e-12:
+                break
+        # at the centre (0, 0, 1): q' = L q, image velocity (L02 - 0 L22, L12 - 0 L22)
+        return float(log[0, 2]) * s / dt_s, float(log[1, 2]) * s / dt_s
+
     def displacement_se_px(self, c_xy: tuple[float, float]) -> float:
         """Standard error of the horizontal displacement at c (local affine fit)."""
         n = self.p0.shape[0]

@@ -16,7 +16,7 @@ from rigd.measure.linefit import fit_line
 from rigd.measure.matches import Matches
 from rigd.measure.outliers import vertical_inliers
 from rigd.measure.slip import interval_frames, slip_ratio, slip_sigma
-from rigd.measure.tracker import LkTracker, SiftTracker
+from rigd.measure.tracker import LkTracker, SiftTracker, Tracker
 from rigd.measure.velocity import road_velocity, tyre_velocity
 
 
@@ -33,11 +33,11 @@ def texture(h: int = 240, w: int = 320, seed: int = 1) -> np.ndarray:
 # -- step 2: trackers ------------------------------------------------------------------------
 
 @pytest.mark.parametrize("tracker_cls", [LkTracker, SiftTracker])
-def test_tracker_recovers_a_known_shift(tracker_cls: type) -> None:
+def test_tracker_recovers_a_known_shift(tracker_cls: type[Tracker]) -> None:
     big = texture(300, 420)
     shift_x, shift_y = 17.25, 1.5
     a = big[30:270, 40:360]
-    m = np.float32([[1, 0, shift_x], [0, 1, shift_y]])
+    m = np.array([[1, 0, shift_x], [0, 1, shift_y]], np.float32)
     b = cv2.warpAffine(big, m, (big.shape[1], big.shape[0]), flags=cv2.INTER_CUBIC)[30:270, 40:360]
     cfg = MeasureConfig(tracker=tracker_cls.name)
     tr = tracker_cls(cfg)
@@ -210,3 +210,85 @@ def test_config_from_mapping_names_the_key() -> None:
         MeasureConfig.from_mapping({"min_road": "ten"}, file="x.toml")
     with pytest.raises(ConfigError, match="tracker"):
         MeasureConfig.from_mapping({"tracker": "orb"}, file="x.toml")
+
+
+# -- surface motions, dense contact edge ------------------------------------------------------
+
+def test_motion_velocity_is_the_instantaneous_one() -> None:
+    """A wheel turning 0.43 rad per frame about (300, 100): the generator's velocity at
+    (300, 300) is omega * 200 px; the centred chord overestimates it by tan(a/2)/(a/2)."""
+    from rigd.measure.motion import SurfaceMotion
+
+    a, dt = 0.43, 0.01
+    rot = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1.0]])
+    t = np.array([[1.0, 0, 300], [0, 1.0, 100], [0, 0, 1.0]])
+    h = t @ rot @ np.linalg.inv(t)
+    m = SurfaceMotion(h, np.ones(1, bool), 0.0, np.zeros((1, 2)), np.zeros((1, 2)))
+    vx, vy = m.velocity_at((300.0, 300.0), dt)
+    assert vx == pytest.approx(-a / dt * 200, rel=1e-9)
+    assert vy == pytest.approx(0.0, abs=1e-6)
+    chord = m.displacement_at((300.0, 300.0))[0] / dt
+    assert chord / vx == pytest.approx(math.tan(a / 2) / (a / 2), rel=1e-6)
+
+
+def test_fit_motion_recovers_a_plane_motion_among_outliers() -> None:
+    from rigd.measure.motion import SurfaceMotion, fit_motion
+
+    rng = np.random.default_rng(5)
+    h = np.array([[1.02, 0.15, 20.0], [0.0, 1.0, 0.3], [0.0, 2e-4, 1.0]])
+    p0 = rng.uniform([100, 250], [540, 400], size=(150, 2))
+    p1 = transfer(h, p0) + rng.normal(0, 0.05, size=p0.shape)
+    p1[:30] += rng.uniform(3, 10, size=(30, 2))
+    m = fit_motion(p0, p1, threshold_px=0.5)
+    assert m is not None
+    assert not m.inliers[:30].any() and m.inliers[30:].mean() > 0.95
+    c = (320.0, 260.0)
+    exact = SurfaceMotion(h, m.inliers, 0.0, m.p0, m.d)
+    got, want = m.displacement_at(c), exact.displacement_at(c)
+    assert got[0] == pytest.approx(want[0], abs=0.05)
+    assert got[1] == pytest.approx(want[1], abs=0.05)
+    assert m.displacement_se_px(c) < 0.05
+
+
+def _two_surfaces(edge_row: int, d_top: float, d_bottom: float) -> tuple[np.ndarray, ...]:
+    """Frame pair: texture above `edge_row` shifted by d_top, below by d_bottom."""
+    big = texture(300, 520, seed=4)
+    other = texture(300, 520, seed=9)
+
+    def shifted(img: np.ndarray, d: float) -> np.ndarray:
+        m = np.array([[1, 0, d], [0, 1, 0]], np.float32)
+        return cv2.warpAffine(img, m, (img.shape[1], img.shape[0]), flags=cv2.INTER_CUBIC)
+
+    a = np.where(np.arange(300)[:, None] < edge_row, big, other).astype(np.uint8)
+    b = np.where(np.arange(300)[:, None] < edge_row, shifted(big, d_top),
+                 shifted(other, d_bottom)).astype(np.uint8)
+    return a, b
+
+
+def test_dense_contact_finds_the_edge_between_two_motions() -> None:
+    from rigd.measure.contact import dense_contact
+
+    a, b = _two_surfaces(150, 10.0, 13.0)
+    shift = np.eye(3)
+    h_tyre, h_road = shift.copy(), shift.copy()
+    h_tyre[0, 2], h_road[0, 2] = 10.0, 13.0
+    dc = dense_contact(a, b, h_road, h_tyre, rows=(120, 185), cols=(60, 460))
+    assert dc is not None
+    assert dc.y_px == pytest.approx(149.5, abs=1.0)
+    assert dc.n_blocks >= 10
+    # the same surfaces moving alike: no edge to find, nothing claimed
+    same = dense_contact(a, a, shift, shift, rows=(120, 185), cols=(60, 460))
+    assert same is None or same.n_blocks < 10
+
+
+def test_edge_shift_profile_measures_what_the_model_misses() -> None:
+    from rigd.measure.motion import edge_shift_profile
+
+    a, b = _two_surfaces(150, 5.3, 9.0)
+    h = np.eye(3)
+    h[0, 2] = 5.0  # the model is 0.3 px short above the edge
+    rows = np.arange(120, 140)
+    shift, weight = edge_shift_profile(a, b, h, rows, (80, 440))
+    assert np.all(weight > 0)
+    # (linear interpolation of the warp biases sub-pixel shifts by a few hundredths)
+    assert np.median(shift) == pytest.approx(0.3, abs=0.06)

@@ -48,9 +48,12 @@ class SurfaceMotion:
         c = np.array([c_xy], np.float64)
         q = c.copy()
         d = np.zeros((1, 2))
-        for _ in range(4):
+        for _ in range(30):
             d = transfer(self.H, q) - q
-            q = c - 0.5 * d
+            q_new = c - 0.5 * d
+            if float(np.abs(q_new - q).max()) < 1e-9:
+                break
+            q = q_new
         return float(d[0, 0]), float(d[0, 1])
 
     def velocity_at(self, c_xy: tuple[float, float], dt_s: float) -> tuple[float, float]:
@@ -177,7 +180,7 @@ def edge_shift_profile(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
     # one spare column each side: base column j + 1 is image column x0 + j
     t = np.array([[1.0, 0.0, x0 - 1], [0.0, 1.0, y0], [0.0, 0.0, 1.0]])
     shift = np.zeros(hgt)
-    for _ in range(2):
+    for _ in range(3):
         # H followed by the current per-row shift: sample with a map.
         base = cv2.warpPerspective(img1, h @ t, (w + 2, hgt),
                                    flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,

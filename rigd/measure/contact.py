@@ -3,8 +3,14 @@
 The new estimate `Rbar_y` comes from the two clusters: the paper takes the point halfway
 between their vertical centres ("midpoint"); "boundary" takes the row that best separates
 tyre points (above) from road points (below), which does not depend on how the keypoints
-are spread inside each cluster. Either feeds `R_y <- R_y + c (Rbar_y - R_y)`, and `R_y`
-places the windows of the next frame. Its history is the rolling-radius signal.
+are spread inside each cluster; "changepoint" fits the velocity profile; "dense" (the
+default, `dense_contact`) compares every pixel near the tyre's lower edge with the road's
+and the tyre's motion models and finds the flat bottom of the tyre's silhouette: the
+contact chord. The clusters' rows are ambiguous near the edge (tracking windows there
+straddle both surfaces and are rejected or biased), and a pixel of row is ~0.3 slip
+points on the synthetic scenes; the dense edge is found to ~0.5 px RMS. Any estimate
+feeds `R_y <- R_y + c (Rbar_y - R_y)`, and `R_y` places the windows of the next frame.
+Its history is the rolling-radius signal.
 """
 
 from __future__ import annotations

@@ -1,8 +1,39 @@
 """The stateful measurement: all ten steps, frame by frame, in frame order.
 
-`extract` is a pure function of one frame (the worker pool runs it in parallel);
-`update` must see the frames in order: it keeps the contact point, the tyre seeds, the
-previous velocity lines and a short history of frames for variable-interval pairing.
+`extract` is a pure function of one frame (the worker pool runs it in parallel): with a
+calibration it undistorts the whole image, then detects keypoints. `update` must see the
+frames in order: it keeps the contact point, the tyre seeds, the previous velocity lines
+and surface motions, and a short history of frames for variable-interval pairing.
+
+Every step of the paper (section 3) runs; where the default deviates, the paper's
+variant stays selectable (MeasureConfig) and the reason is measured on the synthetic
+scenes (tests/test_accuracy.py):
+
+* tracking (step 2): LK by default, after warping frame t+k back by each surface's
+  predicted motion (the tyre turns ~8 degrees per frame at 4 m/s, the road shears by
+  its parallax: a translating LK window drifts otherwise). The first pair (no motion
+  yet): the road's shear from phase correlation in strips, the tyre by SIFT (rotation
+  invariant). `tracker="sift"` is the paper's tracker throughout.
+* clustering (step 5) as the paper describes (local-centroid linkage by default, see
+  clustering.py), then each surface's plane motion (a homography, RANSAC + least
+  squares) fitted on its cluster and extended to every match it explains.
+* contact (step 6): "dense" by default (contact.dense_contact: every pixel near the
+  tyre's lower edge judged by the two motions), filtered by eq. 7; "midpoint" (paper),
+  "boundary", "changepoint" remain. Cluster rows are ambiguous near the edge, where
+  tracking windows straddle both surfaces, and a few pixels of contact row are a few
+  slip points (ds/dR = (g_tyre v_road - g_road v_tyre) / v_road^2).
+* velocities (steps 7, 8): each surface's motion evaluated at the contact point (x and
+  y: camera yaw and roll make the road's speed depend on the column), as the
+  instantaneous velocity of the motion's generator (motion.py); the tyre's speed is
+  corrected by the residual motion of the rows just above the edge (a bulged sidewall
+  is not a plane). The paper's parallax line and tyre mean / gradient line are always
+  fitted (predictions, residuals, the gradient check); `velocity_method="line"` uses
+  them for the slip.
+* quality (step 10): the slip's standard error combines the velocities' errors (fit
+  residuals and leverage at the contact point), the contact row's error times the slip's
+  sensitivity to it, and for the line variant the lines' disagreement with the motions;
+  a sample is valid only when that error is below `max_slip_sigma` and enough points
+  support both motions.
 """
 
 from __future__ import annotations

@@ -27,7 +27,7 @@ def run(args: argparse.Namespace) -> int:
 
     from rigd.config import load_config
     from rigd.errors import RigdError
-    from rigd.runtime.daemon import Daemon, format_summary, rss_bytes
+    from rigd.runtime.daemon import Daemon, format_summary, rss_bytes, with_sim_duration
 
     try:
         cfg = load_config(args.config)
@@ -47,6 +47,7 @@ def run(args: argparse.Namespace) -> int:
     if args.no_record:
         cfg = dataclasses.replace(cfg, recording=dataclasses.replace(cfg.recording,
                                                                      enabled=False))
+    cfg = with_sim_duration(cfg, args.duration)
     rss: list[int] = []
     cpu_s: dict[str, float] = {}
     stop = threading.Event()

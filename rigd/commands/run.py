@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
 
     from rigd.config import load_config, log_resolved
     from rigd.errors import RigdError
-    from rigd.runtime.daemon import Daemon, format_summary
+    from rigd.runtime.daemon import Daemon, format_summary, with_sim_duration
 
     try:
         cfg = load_config(args.config)
@@ -68,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
     except RigdError as err:
         print(f"rigd run: {err}", file=sys.stderr)
         return 2
+    cfg = with_sim_duration(cfg, args.duration)
     # the one-line-per-second status goes to the log when stdout is not a terminal
     logging.getLogger("rigd.status").setLevel(logging.INFO)
     log_resolved(cfg)

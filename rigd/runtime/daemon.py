@@ -16,6 +16,7 @@ second on the `rigd.status` logger).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import os
@@ -137,6 +138,22 @@ def _load_calibration(cfg: Config) -> Any:
     except (OSError, ValueError, KeyError) as err:
         raise ConfigError(cfg.source, "calibration.file",
                           f"{cfg.calibration.file}: {err}") from err
+
+
+def with_sim_duration(cfg: Config, duration_s: float | None) -> Config:
+    """For a run of known length on the simulated camera, make the scene that long.
+
+    drivers.sim precomputes the wheel's kinematics over the scene's duration; past it each
+    query integrates from the end of the table, so the cost grows with time (truth_at:
+    0.1 ms at 1 s, 21 ms at 60 s; rendering 9 -> 32 ms), which starves a long run. The
+    scenario's profiles hold their last values either way, so only the speed changes.
+    An explicit `duration_s` in [camera.options] is kept.
+    """
+    if cfg.camera.backend != "sim" or duration_s is None or "duration_s" in cfg.camera.options:
+        return cfg
+    options = dict(cfg.camera.options)
+    options["duration_s"] = float(duration_s) + 5.0
+    return dataclasses.replace(cfg, camera=dataclasses.replace(cfg.camera, options=options))
 
 
 def build_camera(cfg: Config) -> Camera:

@@ -196,3 +196,25 @@ def test_paper_variant_is_honest(
 
 SIFT_MIN_VALID = 0.4
 SIFT_MAX_RMS = 2.0
+
+
+@pytest.mark.parametrize("overrides", [
+    {"side": -1},  # outboard camera: mirrored view, the road moves towards -x
+    {"height_m": 0.25, "lateral_m": 0.7, "yaw_deg": -8.0, "roll_deg": 1.5},  # other mount
+], ids=["outboard", "other-mount"])
+def test_other_camera_placements(overrides: dict[str, float]) -> None:
+    """Placements the defaults were not developed on: still honest, still accurate."""
+    scene = Scene(get_scenario("braking-ramp", duration_s=1.2, **overrides))
+    est = SlipEstimator()
+    errors = []
+    for i in range(scene.n_frames):
+        truth = scene.truth(i)
+        sample = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
+        if sample.valid:
+            errors.append(sample.slip - truth.slip)
+    e = np.asarray(errors)
+    print(f"\nbraking-ramp {overrides}: valid {e.size}/{scene.n_frames - 1}, RMS "
+          f"{100 * np.sqrt(np.mean(e**2)):.2f}, max {100 * np.abs(e).max():.2f} points")
+    assert e.size >= 0.5 * (scene.n_frames - 1)
+    assert np.abs(e).max() <= MAX_VALID_ERROR
+    assert 100 * np.sqrt(np.mean(e**2)) <= 1.0

@@ -167,6 +167,7 @@ class SlipEstimator:
         self.contact_x_px: float | None = None  # eq. 7-filtered column of the contact
         self._initial_motion: tuple[FloatArray, FloatArray] | None = None  # no model yet
         self._pred_age = 0  # pairs since both surfaces' motions were last measured
+        self._x_innovation_px = 0.0  # last new contact column minus the filtered one
         self._undistorter: Undistorter | None = None
         self._sift: cv2.SIFT | None = None  # bootstraps the tyre's motion (LK tracker)
         #: quality figures of the last measured pair (standard errors, residuals)
@@ -351,10 +352,16 @@ class SlipEstimator:
                     # surfaces' motions: refit both models without them.
                     road_motion, tyre_motion = self._refit_off_edge(
                         m, road_mask, tyre_mask, dense, road_motion, tyre_motion, thr)
-            contact.apply(None if dense is None else dense.y_px)
+            x_new, y_new = (math.nan, math.nan) if dense is None else (dense.x_px, dense.y_px)
+            if dense is not None and road_motion is not None and tyre_motion is not None:
+                below_hub = self._below_hub(road_motion, tyre_motion, dense, dt)
+                if below_hub is not None:
+                    x_new, y_new = below_hub
+            contact.apply(None if dense is None else y_new)
             if dense is not None:
-                x_prev = self.contact_x_px if self.contact_x_px is not None else dense.x_px
-                self.contact_x_px = x_prev + c.contact_gain * (dense.x_px - x_prev)
+                x_prev = self.contact_x_px if self.contact_x_px is not None else x_new
+                self._x_innovation_px = x_new - x_prev
+                self.contact_x_px = x_prev + c.contact_gain * (x_new - x_prev)
         else:
             # Road seen beside the tyre (above the contact row) would bias it: only the
             # road points in the columns the tyre points occupy count.
@@ -455,6 +462,17 @@ class SlipEstimator:
             sigma_r = math.hypot(max(gap, 1.0) / math.sqrt(12.0), lag)
             sens = abs(tyre_v.line.slope * v_road - road_v.line.slope * v_tyre) / v_road**2
         sigma = math.hypot(sigma_v, sens * sigma_r)
+        with_motions = road_motion is not None and tyre_motion is not None
+        if with_motions and c.velocity_method == "homography":
+            assert road_motion is not None and tyre_motion is not None
+            # The column matters too (yaw, roll): its error, the part of its innovation
+            # not yet followed (at least a pixel), times the slip's change along the row.
+            def slip_at(x: float) -> float:
+                vr = road_motion.velocity_at((x, r_new), dt)[0]
+                return tyre_motion.velocity_at((x, r_new), dt)[0] / vr - 1.0 if vr else math.nan
+            sens_x = abs(slip_at(x_c + 5.0) - slip_at(x_c - 5.0)) / 10.0
+            sigma_x = max(1.0, (1.0 - c.contact_gain) * abs(self._x_innovation_px))
+            sigma = math.hypot(sigma, sens_x * sigma_x) if math.isfinite(sens_x) else math.inf
         self.last_quality = {"sigma_slip": sigma, "sigma_velocity": sigma_v,
                              "sigma_contact_px": sigma_r, "slip_per_px": sens,
                              "innovation_px": contact.last_innovation_px,
@@ -504,6 +522,47 @@ class SlipEstimator:
         if not p0_parts:
             return Matches.empty()
         return Matches(np.concatenate(p0_parts), np.concatenate(p1_parts))
+
+    def _below_hub(self, road: SurfaceMotion, tyre: SurfaceMotion, dense: DenseContact,
+                   dt: float) -> tuple[float, float] | None:
+        """The contact point proper: the point of the contact line straight below the hub.
+
+        Along the contact line (the sidewall meeting the road) the tyre's material moves
+        along the road only below the hub; at a distance X from there it also moves
+        vertically (omega X), which the camera's yaw and roll turn into image x speed. So
+        it is where the tyre's image velocity is parallel to the road's: the root of their
+        cross product along the edge (a line through the chord's blocks). Needs no
+        knowledge of the camera; None when the root is not bracketed nearby (a locked
+        wheel has no tyre velocity: then the column does not matter)."""
+        c = self.config
+        ok = np.isfinite(dense.block_y_px) & (np.abs(dense.block_y_px - dense.y_px)
+                                              <= c.dense_chord_tol_px)
+        if ok.sum() < 2:
+            return None
+        bx, by = dense.block_x_px[ok], dense.block_y_px[ok]
+        slope = float(np.polyfit(bx, by, 1)[0]) if np.ptp(bx) > 0 else 0.0
+
+        def edge(x: float) -> float:
+            return dense.y_px + slope * (x - dense.x_px)
+
+        def cross(x: float) -> float:
+            vt = tyre.velocity_at((x, edge(x)), dt)
+            vr = road.velocity_at((x, edge(x)), dt)
+            return vt[0] * vr[1] - vt[1] * vr[0]
+
+        span = max(float(np.ptp(bx)), 2.0 * c.dense_block_px)
+        x1, x2 = dense.x_px - 0.5 * span, dense.x_px + 0.5 * span
+        f1, f2 = cross(x1), cross(x2)
+        if not (math.isfinite(f1) and math.isfinite(f2)) or f1 == f2:
+            return None
+        x = x1 - f1 * (x2 - x1) / (f2 - f1)
+        # one secant refinement; the root must stay within a chord's length of the chord
+        f = cross(x)
+        if math.isfinite(f) and f != f1:
+            x = x - f * (x - x1) / (f - f1)
+        if not abs(x - dense.x_px) <= span:
+            return None
+        return x, edge(x)
 
     def _contact_sigma(self, road_motion: SurfaceMotion | None,
                        tyre_motion: SurfaceMotion | None, dense: DenseContact | None,

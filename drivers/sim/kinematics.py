@@ -114,6 +114,7 @@ class Kinematics:
         self._theta = _cumtrapz(omega, _DT_GRID_S)
         self._dist = _cumtrapz(speed, _DT_GRID_S)
         self._t_end = float(self._t[-1])
+        self._anchors: dict[int, tuple[float, float]] = {}  # see _integral
 
     # -- instantaneous quantities (vectorised) -----------------------------------------
     def height_m(self, t_s: F64 | float) -> F64:
@@ -158,14 +159,22 @@ class Kinematics:
         beyond = t > self._t_end
         if np.any(beyond):
             # omega past the grid varies only through the bounce of R_e; integrate that
-            # span on its own fine grid so theta stays continuous and exact.
+            # span on a fine grid so theta stays continuous and exact. A live camera asks
+            # for ever later times, so integrate on from the last answer (an anchor per
+            # table) instead of from the end of the grid: constant cost, no growing table.
             assert callable(rate)
+            key = id(table)
             tb = np.atleast_1d(t)[np.atleast_1d(beyond)]
             vals = []
             for tt in tb:
-                n = max(2, math.ceil((tt - self._t_end) / _DT_GRID_S) + 1)
-                grid = np.linspace(self._t_end, tt, n)
-                vals.append(table[-1] + float(np.trapezoid(rate(grid), grid)))
+                t0, v0 = self._anchors.get(key, (self._t_end, float(table[-1])))
+                if tt < t0:
+                    t0, v0 = self._t_end, float(table[-1])
+                n = max(2, math.ceil((tt - t0) / _DT_GRID_S) + 1)
+                grid = np.linspace(t0, tt, n)
+                value = v0 + float(np.trapezoid(rate(grid), grid))
+                self._anchors[key] = (float(tt), value)
+                vals.append(value)
             out = np.atleast_1d(inside).copy()
             out[np.atleast_1d(beyond)] = vals
             return out.reshape(np.shape(t))

@@ -699,8 +699,10 @@ class SlipEstimator:
         # Every match clearly above the edge that the tyre's motion explains is tyre (and
         # below it, road): the models recruit what the clustering left out.
         if c.recruit_by_motion:
-            rm = recruit(rm, m.p0, m.p1, (dist > margin) & ~tyre, thr, c.min_road)
-            tm = recruit(tm, m.p0, m.p1, (dist < -margin) & ~road, thr, c.min_tyre)
+            # (whatever their cluster: at low slip the tyre just above the edge moves like
+            # the road and the clustering may have put it there; the model decides)
+            rm = recruit(rm, m.p0, m.p1, dist > margin, thr, c.min_road)
+            tm = recruit(tm, m.p0, m.p1, dist < -margin, thr, c.min_tyre)
         return rm, tm
 
     def _predict_displacement(self, f0: FrameFeatures, f1: FrameFeatures, p: FloatArray,

@@ -251,3 +251,11 @@ def test_can_log_is_bounded(tmp_path: Path) -> None:
     c = canlog.counters()
     assert c["written"] + c["dropped"] == 2000 and c["errors"] == 0
     assert len(list(can.BLFReader(str(tmp_path / "x.blf")))) == c["written"]
+
+
+def test_packaged_dbc_equals_configs_copy() -> None:
+    """The installed DBC (rigd/data) is the one in configs/ that the brake controller loads."""
+    from pathlib import Path
+
+    configs = Path(__file__).resolve().parents[1] / "configs" / "rigd.dbc"
+    assert DEFAULT_DBC_PATH.read_bytes() == configs.read_bytes()

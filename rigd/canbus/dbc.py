@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.resources
 from pathlib import Path
 
 import cantools
@@ -9,8 +10,10 @@ import cantools.database
 
 from rigd.errors import ConfigError
 
-#: the DBC as shipped with the project (the brake-controller team loads the same file)
-DEFAULT_DBC_PATH = Path(__file__).resolve().parents[2] / "configs" / "rigd.dbc"
+#: the DBC as installed with the package: rigd/data/rigd.dbc, kept identical to
+#: configs/rigd.dbc (the copy the brake-controller team loads; a test compares them), so a
+#: plain `pip install .` finds it without the source tree
+DEFAULT_DBC_PATH = Path(str(importlib.resources.files("rigd").joinpath("data/rigd.dbc")))
 
 
 def load_dbc(path: str | Path | None = None, key: str = "can.dbc") -> cantools.database.Database:

@@ -11,6 +11,7 @@ import errno
 import math
 import os
 import signal
+import sys
 import threading
 import time
 import uuid
@@ -451,3 +452,27 @@ def test_unknown_and_malformed_can_frames_are_counted_and_skipped(tmp_path: Path
     # the real transducer frames still decoded, and slip kept flowing
     assert daemon.sensors.readings["/wft"] > 0
     assert len(brake.decoded(SLIP_ID)) == summary.samples > 0
+
+
+# -- live view ------------------------------------------------------------------------
+
+
+def test_run_and_replay_save_a_live_view_rerun_accepts(tmp_path: Path) -> None:
+    import shutil
+    import subprocess
+
+    cfg, _ = _write_config(tmp_path, {"scenario": "slow-drive", "fps": 25.0})
+    live = tmp_path / "live.rrd"
+    assert cli.main(["run", "--config", str(cfg), "--duration", "1.5", "--view", str(live)]) == 0
+    original = _only_recording(tmp_path / "rec")
+    replayed = tmp_path / "replay.rrd"
+    assert cli.main(["replay", str(original), "--fast", "--config", str(cfg), "-o",
+                     str(tmp_path / "out"), "--view", str(replayed)]) == 0
+    rerun = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
+    for path in (live, replayed):
+        assert path.stat().st_size > 1000
+        if not Path(rerun).exists():
+            pytest.skip("rerun CLI not installed")
+        res = subprocess.run([rerun, "rrd", "verify", str(path)], capture_output=True,
+                             text=True, timeout=120, check=False)
+        assert res.returncode == 0, res.stderr

@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from rigd.commands._view_option import add_view_argument, apply_view_option
+
 NAME = "replay"
 HELP = "feed a recording's frames and sensor messages through the pipeline; new recording"
 
@@ -22,6 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "[calibration])")
     parser.add_argument("--can-log", metavar="FILE", default=None,
                         help="log every CAN frame sent and received (.asc, .blf, ...)")
+    add_view_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,9 +41,8 @@ def run(args: argparse.Namespace) -> int:
     def forward(topic: str, log_ns: int, pub_ns: int, obj: object) -> None:
         import time
 
-        rec = holder[0].recorder if holder else None
-        if rec is not None:
-            rec.log(topic, obj, time.monotonic_ns(), pub_ns)
+        if holder:
+            holder[0].sensor_message(topic, obj, time.monotonic_ns(), pub_ns)
 
     try:
         cfg = load_config(args.config)
@@ -56,6 +58,7 @@ def run(args: argparse.Namespace) -> int:
                     cfg, calibration=CalibrationConfig(file=calib["file"]))
         cfg = dataclasses.replace(
             cfg, recording=dataclasses.replace(cfg.recording, enabled=True, image_every_n=1))
+        cfg = apply_view_option(cfg, args.view)
         log_resolved(cfg)
         daemon = Daemon(cfg, camera=camera, can_log=args.can_log,
                         record_dir=args.output or "replays", record_prefix="replay",

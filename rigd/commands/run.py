@@ -8,6 +8,8 @@ import signal
 import sys
 from types import FrameType
 
+from rigd.commands._view_option import add_view_argument, apply_view_option
+
 NAME = "run"
 HELP = "run the daemon: camera -> slip on CAN and MCAP (default: the simulated rig)"
 
@@ -24,10 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record-dir", metavar="DIR", default=None,
                         help="override recording.directory")
     parser.add_argument("--no-record", action="store_true", help="do not record MCAP")
-    parser.add_argument("--view", choices=("off", "serve", "save"), default=None,
-                        help="live view (rerun): override view.mode")
-    parser.add_argument("--view-file", metavar="FILE", default=None,
-                        help="with --view save: the .rrd file")
+    add_view_argument(parser)
 
 
 def install_stop_handlers(stop: object) -> dict[int, object]:
@@ -55,16 +54,7 @@ def run(args: argparse.Namespace) -> int:
         if args.no_record:
             cfg = dataclasses.replace(
                 cfg, recording=dataclasses.replace(cfg.recording, enabled=False))
-        if args.view is not None or args.view_file is not None:
-            view = dataclasses.replace(
-                cfg.view,
-                mode=args.view if args.view is not None else cfg.view.mode,
-                file=args.view_file if args.view_file is not None else cfg.view.file,
-            )
-            if view.mode == "save" and not view.file:
-                print("rigd run: --view save needs --view-file FILE", file=sys.stderr)
-                return 2
-            cfg = dataclasses.replace(cfg, view=view)
+        cfg = apply_view_option(cfg, args.view)
     except RigdError as err:
         print(f"rigd run: {err}", file=sys.stderr)
         return 2

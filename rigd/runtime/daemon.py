@@ -203,6 +203,7 @@ class Daemon:
         self._ready_sent = False
         self._alarm_reported = False
         self.recorder: Any = None
+        self.view: Any = None  # rigd.view.LiveViewPublisher when [view] is on
         self.pipeline: Pipeline | None = None
         self._closers: list[tuple[str, Callable[[], Any]]] = []
         self._threads: list[threading.Thread] = []
@@ -255,11 +256,12 @@ class Daemon:
             self._recpub = RecorderPublisher(self.recorder)
             publishers.append(self._recpub)
         if cfg.view.mode != "off":
-            from rigd.runtime.view import LiveView
+            from rigd.view import LiveViewPublisher
 
-            view = LiveView(cfg.view.mode, cfg.view.every_n, cfg.view.file, cfg.source)
-            self._closers.append(("live view", view.close))
-            publishers.append(view)
+            self.view = LiveViewPublisher.from_config(cfg.view, estimator)
+            if self.view is not None:
+                self._closers.append(("live view", self.view.close))
+                publishers.append(self.view)
         publishers.extend(self._extra)
 
         def opener() -> can.BusABC:
@@ -298,8 +300,15 @@ class Daemon:
         return self.pipeline
 
     def _sensor_reading(self, topic: str, reading: Any) -> None:
+        self.sensor_message(topic, reading, reading.t_ns)
+
+    def sensor_message(self, topic: str, obj: Any, log_time_ns: int,
+                       publish_time_ns: int | None = None) -> None:
+        """A sensor reading (live, or forwarded by replay) to the recorder and the view."""
         if self.recorder is not None:
-            self.recorder.log(topic, reading, reading.t_ns)
+            self.recorder.log(topic, obj, log_time_ns, publish_time_ns)
+        if self.view is not None:
+            self.view.sensor(topic, obj)
 
     def _on_first_frame(self) -> None:
         if not self._ready_sent:

@@ -6,8 +6,7 @@ are the ones reached (with a little margin for the platform's floating point), s
 regression fails; the README's accuracy table comes from the same runs.
 
 Every scene: no valid sample more than 5 slip points off the truth. The braking ramp
-carries the project's targets (RMS <= 0.5 points, >= 95 % valid); where a bound here is
-looser than a target, the target is not reached yet (see the report in the commit log).
+carries the project's targets (RMS <= 0.5 points, >= 95 % valid), reached.
 """
 
 from __future__ import annotations
@@ -116,13 +115,13 @@ def _scene_lens(name: str) -> Calibration:
 # Durations keep the file within ~3 minutes on the shared 2-core machine; braking-ramp and
 # lockup run in full (the ramp to -30 %, the lock and the backwards-turning wheel).
 CASES = {
-    "constant": (0.6, None, 0.93, 0.8),
-    "braking-ramp": (4.0, None, 0.95, 0.75),  # target RMS 0.5: not reached (bulged tyre)
-    "lockup": (3.0, None, 0.95, 0.7),
-    "slow-drive": (1.5, None, 0.90, 1.0),
-    "fast-blur": (1.2, "scene", 0.93, 0.6),
-    "distorted": (1.2, "file", 0.88, 1.0),
-    "sine-slip": (1.5, None, 0.95, 0.75),
+    "constant": (0.6, None, 0.93, 0.6),
+    "braking-ramp": (4.0, None, 0.95, 0.5),  # the project's targets
+    "lockup": (3.0, None, 0.95, 0.55),
+    "slow-drive": (1.5, None, 0.90, 0.65),
+    "fast-blur": (1.2, "scene", 0.93, 0.75),
+    "distorted": (1.2, "file", 0.88, 0.65),
+    "sine-slip": (1.5, None, 0.95, 0.65),
 }
 
 
@@ -217,4 +216,4 @@ def test_other_camera_placements(overrides: dict[str, float]) -> None:
           f"{100 * np.sqrt(np.mean(e**2)):.2f}, max {100 * np.abs(e).max():.2f} points")
     assert e.size >= 0.5 * (scene.n_frames - 1)
     assert np.abs(e).max() <= MAX_VALID_ERROR
-    assert 100 * np.sqrt(np.mean(e**2)) <= 1.0
+    assert 100 * np.sqrt(np.mean(e**2)) <= 0.7

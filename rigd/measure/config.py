@@ -72,7 +72,7 @@ class MeasureConfig:
     motion_ransac_px: float = 0.6  # inlier threshold of the surfaces' homographies (k=1)
     # rows just above the edge whose residual motion against the tyre's homography is
     # measured densely and extrapolated to the contact (0: off); see motion.edge_shift_profile
-    edge_rows_px: int = 16
+    edge_rows_px: int = 32
     recruit_by_motion: bool = True  # surface models take every match they explain
     compensate_motion: bool = True  # LK on frame t+k warped back by the predicted motion
     # -- step 9: slip, variable frequency sampling ------------------------------------------------

@@ -21,7 +21,7 @@ class MeasureConfig:
     # -- tracker (step 2) -------------------------------------------------------------
     tracker: str = "lk"  # "lk" (pyramidal Lucas-Kanade, fast) or "sift" (the paper's)
     max_keypoints: int = 1500  # per frame; bounds the cost of matching
-    max_road_points: int = 150  # road keypoints (below the contact) tracked per pair (0: all)
+    max_road_points: int = 100  # road keypoints (below the contact) tracked per pair (0: all)
     sift_ratio: float = 0.75  # Lowe's nearest / second-nearest distance ratio test
     lk_window_px: int = 21
     lk_levels: int = 4

@@ -690,19 +690,14 @@ class SlipEstimator:
         edge = np.interp(m.p0[:, 0], dense.block_x_px[ok], dense.block_y_px[ok])
         margin = 0.5 * c.lk_window_px
         dist = m.p0[:, 1] - edge  # > 0 below the edge
-        road_keep = road & (dist > margin)
-        tyre_keep = tyre & (dist < -margin)
-        rm = fit_motion(m.p0[road_keep], m.p1[road_keep], threshold_px=thr,
-                        min_points=c.min_road) or road_motion
-        tm = fit_motion(m.p0[tyre_keep], m.p1[tyre_keep], threshold_px=thr,
-                        min_points=c.min_tyre) or tyre_motion
-        # Every match clearly above the edge that the tyre's motion explains is tyre (and
-        # below it, road): the models recruit what the clustering left out.
-        if c.recruit_by_motion:
-            # (whatever their cluster: at low slip the tyre just above the edge moves like
-            # the road and the clustering may have put it there; the model decides)
-            rm = recruit(rm, m.p0, m.p1, dist > margin, thr, c.min_road)
-            tm = recruit(tm, m.p0, m.p1, dist < -margin, thr, c.min_tyre)
+        below, above = dist > margin, dist < -margin
+        if not c.recruit_by_motion:
+            below &= road
+            above &= tyre
+        # (by default whatever their cluster: at low slip the tyre just above the edge
+        # moves like the road and the clustering may have put it there; the model decides)
+        rm = recruit(road_motion, m.p0, m.p1, below, thr, c.min_road)
+        tm = recruit(tyre_motion, m.p0, m.p1, above, thr, c.min_tyre)
         return rm, tm
 
     def _predict_displacement(self, f0: FrameFeatures, f1: FrameFeatures, p: FloatArray,

@@ -112,34 +112,41 @@ class SurfaceMotion:
 def recruit(motion: SurfaceMotion, p0: FloatArray, p1: FloatArray,
             candidates: npt.NDArray[np.bool_], threshold_px: float,
             min_points: int) -> SurfaceMotion:
-    """The motion refitted on every candidate match it explains (not only the cluster it
-    came from): the clustering's thresholds leave out surface points, the model does not."""
+    """The motion refitted (least squares) on every candidate match it explains, not only
+    the cluster it came from: the clustering's thresholds leave out surface points, the
+    model does not. The motion itself when too few candidates agree."""
     if not candidates.any():
         return motion
     err = np.linalg.norm(transfer(motion.H, p0) - p1, axis=1)
     use = candidates & (err < threshold_px)
-    if use.sum() <= motion.n:
-        return motion
-    refit = fit_motion(p0[use], p1[use], threshold_px=threshold_px, min_points=min_points)
-    return refit if refit is not None and refit.n >= motion.n else motion
+    refit = fit_motion(p0[use], p1[use], threshold_px=threshold_px, min_points=min_points,
+                       initial=motion.H)
+    return refit if refit is not None else motion
 
 
 def fit_motion(p0: FloatArray, p1: FloatArray, *, threshold_px: float,
-               min_points: int = 8) -> SurfaceMotion | None:
-    """RANSAC homography p0 -> p1 with a least-squares refit on the inliers."""
+               min_points: int = 8, initial: FloatArray | None = None) -> SurfaceMotion | None:
+    """RANSAC homography p0 -> p1 with a least-squares refit on the inliers; with an
+    `initial` model, its inliers replace RANSAC's (one refit)."""
     n = p0.shape[0]
     if n < max(min_points, 4):
         return None
-    H, mask = cv2.findHomography(p0.reshape(-1, 1, 2), p1.reshape(-1, 1, 2), cv2.RANSAC,
-                                 threshold_px, maxIters=300, confidence=0.995)
-    if H is None or mask is None:
-        return None
-    inl = mask.ravel().astype(bool)
+    if initial is None:
+        H, mask = cv2.findHomography(p0.reshape(-1, 1, 2), p1.reshape(-1, 1, 2), cv2.RANSAC,
+                                     threshold_px, maxIters=300, confidence=0.995)
+        if H is None or mask is None:
+            return None
+        inl = mask.ravel().astype(bool)
+        refits = 2
+    else:
+        H = initial
+        inl = np.linalg.norm(transfer(initial, p0) - p1, axis=1) < threshold_px
+        refits = 1
     if inl.sum() < min_points:
         return None
     # Least-squares refit on the inliers (RANSAC's model rests on four points only), then
     # the inliers of the refitted model.
-    for _ in range(2):
+    for _ in range(refits):
         H2, _ = cv2.findHomography(p0[inl].reshape(-1, 1, 2), p1[inl].reshape(-1, 1, 2), 0)
         if H2 is None:
             break

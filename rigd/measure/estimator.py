@@ -168,6 +168,7 @@ class SlipEstimator:
         self._initial_motion: tuple[FloatArray, FloatArray] | None = None  # no model yet
         self._pred_age = 0  # pairs since both surfaces' motions were last measured
         self._x_innovation_px = 0.0  # last new contact column minus the filtered one
+        self._road_fb_rms_px = math.nan  # forward-backward error of the road's tracks
         self._undistorter: Undistorter | None = None
         self._sift: cv2.SIFT | None = None  # bootstraps the tyre's motion (LK tracker)
         #: quality figures of the last measured pair (standard errors, residuals)
@@ -477,7 +478,8 @@ class SlipEstimator:
                              "sigma_contact_px": sigma_r, "slip_per_px": sens,
                              "innovation_px": contact.last_innovation_px,
                              "tyre_motion_rms_px": tyre_motion.rms_px if tyre_motion else math.nan,
-                             "road_motion_rms_px": road_motion.rms_px if road_motion else math.nan}
+                             "road_motion_rms_px": road_motion.rms_px if road_motion else math.nan,
+                             "road_fb_rms_px": self._road_fb_rms_px}
         reason = Reason.OK
         if abs(v_road) * dt < 0.5 * c.min_displacement_px:
             reason = Reason.LOW_SPEED
@@ -514,9 +516,13 @@ class SlipEstimator:
             if h_pred is None or not part.any():
                 continue
             pts = f0.points_raw[select[part]]
-            ok, p1 = CompensatedLk.track(f0.image, f1.image, pts, h_pred,
-                                         window_px=c.lk_window_px, levels=c.lk_comp_levels,
-                                         max_fb_px=c.lk_max_fb_error_px)
+            ok, p1, fb = CompensatedLk.track(f0.image, f1.image, pts, h_pred,
+                                             window_px=c.lk_window_px,
+                                             levels=c.lk_comp_levels,
+                                             max_fb_px=c.lk_max_fb_error_px)
+            if h_pred is road_h and ok.sum() >= 8:
+                # the tracking noise of the road, independent of any motion model
+                self._road_fb_rms_px = float(np.sqrt(np.mean(fb[ok] ** 2)))
             p0_parts.append(f0.points[select[part]][ok])
             p1_parts.append(p1[ok].astype(np.float64))
         if not p0_parts:

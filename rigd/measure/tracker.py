@@ -159,11 +159,12 @@ class CompensatedLk:
     @staticmethod
     def track(img0: Image, img1: Image, p0: npt.NDArray[np.float32], h_pred: FloatArray,
               *, window_px: int, levels: int, max_fb_px: float
-              ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float32]]:
-        """(ok mask, positions in img1) of the raw points p0 (N, 2) of img0."""
+              ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float32], FloatArray]:
+        """(ok mask, positions in img1, forward-backward errors px) of the raw points p0
+        (N, 2) of img0."""
         n = p0.shape[0]
         if n == 0:
-            return np.zeros(0, bool), np.zeros((0, 2), np.float32)
+            return np.zeros(0, bool), np.zeros((0, 2), np.float32), np.zeros(0)
         h, w = img0.shape[:2]
         m = window_px + 8
         x0 = int(max(0, np.floor(p0[:, 0].min()) - m))
@@ -192,7 +193,7 @@ class CompensatedLk:
         den = np.where(np.abs(q[:, 2]) < 1e-12, 1e-12, q[:, 2])
         p1 = (q[:, :2] / den[:, None]).astype(np.float32)
         ok &= (p1[:, 0] >= 0) & (p1[:, 0] < w) & (p1[:, 1] >= 0) & (p1[:, 1] < h)
-        return ok, p1
+        return ok, p1, fb.astype(np.float64)
 
 
 def make_tracker(config: MeasureConfig) -> Tracker:

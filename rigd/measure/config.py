@@ -73,6 +73,10 @@ class MeasureConfig:
     # rows just above the edge whose residual motion against the tyre's homography is
     # measured densely and extrapolated to the contact (0: off); see motion.edge_shift_profile
     edge_rows_px: int = 32
+    # the bulge changes the tyre's speed at the edge by a small fraction (~1 % on the
+    # synthetic tyres); a correction beyond this means the tyre's motion model does not
+    # describe the edge (too few or wrong points): the sample is not valid
+    max_edge_correction: float = 0.03
     recruit_by_motion: bool = True  # surface models take every match they explain
     compensate_motion: bool = True  # LK on frame t+k warped back by the predicted motion
     # -- step 9: slip, variable frequency sampling ------------------------------------------------

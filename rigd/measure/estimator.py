@@ -413,6 +413,7 @@ class SlipEstimator:
             return self._sample(frame, t_ns, dt, Reason.TOO_FEW_TYRE, **counts,
                                 v_road=road_v.v_px_s, road_rms=road_v.rms_px_s)
         v_road, se_road = road_v.v_px_s, road_v.se_px_s
+        edge_fraction = 0.0  # the edge rows' correction of the tyre speed, relative
         v_tyre, se_tyre = tyre_v.v_px_s, tyre_v.se_px_s
         if c.velocity_method == "homography":
             assert road_motion is not None and tyre_motion is not None
@@ -424,6 +425,7 @@ class SlipEstimator:
             if dense is not None and c.edge_rows_px > 0:
                 corr = self._edge_correction(f0, f1, tyre_motion, dense, r_new, -1)
                 if corr is not None:
+                    edge_fraction = abs(corr[0] / dt) / max(abs(v_road), abs(v_tyre), 1e-9)
                     v_tyre += corr[0] / dt
                     se_tyre = math.hypot(se_tyre, corr[1] / dt)
 
@@ -479,9 +481,12 @@ class SlipEstimator:
                              "innovation_px": contact.last_innovation_px,
                              "tyre_motion_rms_px": tyre_motion.rms_px if tyre_motion else math.nan,
                              "road_motion_rms_px": road_motion.rms_px if road_motion else math.nan,
-                             "road_fb_rms_px": self._road_fb_rms_px}
+                             "road_fb_rms_px": self._road_fb_rms_px,
+                             "edge_correction": edge_fraction}
         reason = Reason.OK
-        if abs(v_road) * dt < 0.5 * c.min_displacement_px:
+        if edge_fraction > c.max_edge_correction:
+            reason = Reason.INCONSISTENT  # the tyre's motion does not describe its edge
+        elif abs(v_road) * dt < 0.5 * c.min_displacement_px:
             reason = Reason.LOW_SPEED
         elif c.contact_method == "dense" and dense is None:
             reason = Reason.INCONSISTENT  # the contact row was not measured in this pair

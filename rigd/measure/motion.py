@@ -89,24 +89,40 @@ class SurfaceMotion:
         return float(log[0, 2]) * s / dt_s, float(log[1, 2]) * s / dt_s
 
     def displacement_se_px(self, c_xy: tuple[float, float]) -> float:
-        """Standard error of the horizontal displacement at c (local affine fit)."""
+        """Standard error of the horizontal displacement at c, from the homography's own
+        parameter covariance (Gauss-Newton: sigma^2 (J^T J)^-1 over the inliers) carried
+        to c. With few points or points far from c, the perspective terms are poorly
+        determined and this grows, as it should; an affine leverage would not show it."""
         n = self.p0.shape[0]
-        if n < 4:
+        if n < 5:
             return math.inf
-        scale = max(float(np.std(self.p0)), 1.0)
         centre = self.p0.mean(axis=0)
-        x = np.column_stack([np.ones(n), (self.p0 - centre) / scale])
-        xtx = x.T @ x
+        scale = max(float(np.abs(self.p0 - centre).max()), 1.0)
+        t = np.array([[1.0 / scale, 0.0, -centre[0] / scale],
+                      [0.0, 1.0 / scale, -centre[1] / scale], [0.0, 0.0, 1.0]])
+        t_inv = np.linalg.inv(t)
+        hn = t @ self.H @ t_inv
+        hn = hn / hn[2, 2]
+        q0 = (self.p0 - centre) / scale
+        qc = (np.array([c_xy], np.float64) - centre) / scale
+        base = transfer(hn, q0)
+        base_c = transfer(hn, qc)[0, 0]
+        eps = 1e-6
+        jac = np.empty((2 * n, 8))
+        grad = np.empty(8)
+        for j in range(8):
+            hp = hn.copy()
+            hp.flat[j] += eps
+            jac[:, j] = ((transfer(hp, q0) - base) / eps).ravel()
+            grad[j] = (transfer(hp, qc)[0, 0] - base_c) / eps
         try:
-            inv = np.linalg.inv(xtx)
+            inv = np.linalg.inv(jac.T @ jac)
         except np.linalg.LinAlgError:
             return math.inf
-        # The noise level is that of the homography (the model that fits); the affine
-        # design only supplies the leverage of the point c relative to the data (its
-        # own residuals would include the perspective it cannot model).
-        sigma2 = self.rms_px**2 * n / max(n - 8, 1)
-        c = np.array([1.0, (c_xy[0] - centre[0]) / scale, (c_xy[1] - centre[1]) / scale])
-        return math.sqrt(max(sigma2 * float(c @ inv @ c), 0.0))
+        # residual noise per coordinate, in normalised units
+        sigma2 = (self.rms_px / scale) ** 2 * n / max(2 * n - 8, 1) * 2 / 2
+        var = sigma2 * float(grad @ inv @ grad)
+        return math.sqrt(max(var, 0.0)) * scale
 
 
 def recruit(motion: SurfaceMotion, p0: FloatArray, p1: FloatArray,

@@ -71,6 +71,12 @@ class SiftTracker(Tracker):
         pts = np.array([k.pt for k in keypoints], dtype=np.float32).reshape(-1, 2)
         if descriptors is None:
             descriptors = np.zeros((0, 128), np.float32)
+        elif pts.shape[0]:
+            # SIFT repeats a keypoint for each dominant orientation: one point, counted
+            # once (duplicates would inflate the counts and shrink the standard errors).
+            _, first = np.unique(np.round(pts * 8).astype(np.int64), axis=0, return_index=True)
+            first = np.sort(first)
+            pts, descriptors = pts[first], descriptors[first]
         extra = FrameFeatures(image, pts, pts.astype(np.float64), descriptors=descriptors)
         return pts, extra
 

@@ -4,5 +4,8 @@
     -> homography (road plane, RANSAC) -> clustering (tyre / road / outliers)
     -> contact (eq. 7) -> road_velocity (parallax line) -> tyre_velocity -> slip (eq. 8)
 
+`motion` fits each surface's plane motion (homography) and evaluates it at the contact
+point; by default the velocities come from there (the paper's lines in `velocity` remain
+fitted and selectable), see `estimator` for where and why the defaults deviate.
 `estimator.SlipEstimator` holds all the state and runs the steps in frame order.
 """

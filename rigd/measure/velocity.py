@@ -9,6 +9,12 @@ Tyre (step 8): the paper averages the tyre points because its tyre showed no ver
 gradient. A rigidly turning sidewall does show one (points higher up are nearer the hub
 and move slower), so a line is fitted as for the road and used when its slope is
 significant (t-statistic above a threshold); otherwise the plain mean is used.
+
+These lines are always fitted (they predict displacements and give the residuals on the
+samples); the slip uses them with `velocity_method="line"`. The default ("homography",
+motion.py) evaluates each surface's plane motion at the contact point instead: the lines
+ignore the column (camera yaw and roll change the road's speed along a row by ~1-3 %
+over the window on the synthetic scenes) and a bulged sidewall's curvature.
 """
 
 from __future__ import annotations

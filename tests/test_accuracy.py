@@ -217,3 +217,27 @@ def test_other_camera_placements(overrides: dict[str, float]) -> None:
     assert e.size >= 0.5 * (scene.n_frames - 1)
     assert np.abs(e).max() <= MAX_VALID_ERROR
     assert 100 * np.sqrt(np.mean(e**2)) <= 0.7
+
+
+def test_corrupt_frames_are_never_valid_and_the_estimator_recovers() -> None:
+    scene = Scene(get_scenario("braking-ramp", duration_s=0.6))
+    est = SlipEstimator()
+    rng = np.random.default_rng(0)
+    corrupt = set(range(20, 25)) | set(range(30, 33)) | {40, 41}
+    recovered = 0
+    for i in range(scene.n_frames):
+        image = scene.render(i)
+        if 20 <= i < 25:
+            image = np.zeros_like(image)  # black frames
+        elif 30 <= i < 33:
+            image = rng.integers(0, 255, image.shape, dtype=np.uint8)  # noise
+        elif i in (40, 41):
+            image = np.full_like(image, 255)  # saturated
+        truth = scene.truth(i)
+        sample = est.update(est.extract(image), round(truth.t_s * 1e9), i)
+        if i in corrupt or i - 1 in corrupt:  # the corrupt frame or its partner
+            assert not sample.valid
+        elif sample.valid:
+            assert abs(sample.slip - truth.slip) <= MAX_VALID_ERROR
+            recovered += i > 42
+    assert recovered >= 10

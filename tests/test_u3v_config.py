@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from drivers.camera import FrameStatus, open_camera
 from drivers.camera.u3v import U3VCamera
@@ -25,3 +26,34 @@ def test_sim_u3v_config_streams_through_the_emulated_usb_camera(tmp_path: Path) 
     assert all(f.status is FrameStatus.OK and f.image.shape == (480, 640) for f in frames)
     assert [f.seq for f in frames] == sorted({f.seq for f in frames})
     assert np.array_equal(frames[-1].image, cam.emulator.source(frames[-1].seq - 1, 480, 640))
+
+
+def test_rigd_run_on_sim_u3v_records_frames_with_device_times_and_sequence(
+        tmp_path: Path) -> None:
+    """`rigd run --config configs/sim-u3v.toml`: the camera is reached through the real
+    driver over the emulated USB device; its frames reach the estimator (slip samples) and
+    the recording, with the device's sequence numbers and trigger-spaced timestamps."""
+    from rigd.cli import main
+    from rigd.record.reader import open_recording
+
+    status = main(["run", "--config", str(CONFIG), "--duration", "2.5", "--record-dir",
+                   str(tmp_path / "rec")])
+    assert status == 0
+    (path,) = sorted((tmp_path / "rec").glob("*.mcap"))
+    rec = open_recording(path)
+    infos = [obj for topic, _, _, obj in rec.iter(["/camera/frame_info"])]
+    slips = [obj for topic, _, _, obj in rec.iter(["/slip"])]
+    assert len(infos) > 50 and len(slips) > 10  # frames reached the estimator
+    seqs = [int(i["seq"]) for i in infos]
+    assert seqs == sorted(set(seqs))  # increasing, never repeated
+    # Device timestamps are mapped onto the host clock (offset and drift fitted from the
+    # camera's timestamp latches): they run with the host receive times, a few ms ahead.
+    t_dev = np.array([int(i["t_device_ns"]) for i in infos], dtype=np.float64)
+    t_host = np.array([int(i["t_host_ns"]) for i in infos], dtype=np.float64)
+    lead_ms = (t_host - t_dev) / 1e6
+    assert np.all(np.diff(t_dev) > 0)
+    assert 0.0 <= np.median(lead_ms) < 50.0  # render + transfer + GIL on a loaded machine
+    assert np.percentile(np.abs(lead_ms - np.median(lead_ms)), 90) < 30.0
+    span = (t_dev[-1] - t_dev[0]) / (t_host[-1] - t_host[0])
+    assert span == pytest.approx(1.0, abs=0.02)
+    assert all(int(s["frame"]) in set(seqs) for s in slips)

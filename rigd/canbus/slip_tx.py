@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import math
 
-import can
 import cantools.database
 
-from rigd.canbus.e2e import SLIP_DATA_ID, next_counter, protect
+from rigd.canbus.e2e import SLIP_DATA_ID, protect
+from rigd.canbus.protected_tx import ProtectedTx
 from rigd.measure.types import Reason, SlipSample
 
 MESSAGE_NAME = "RigdSlip"
@@ -61,35 +61,13 @@ def encode_slip(
     return protect(data_id, payload, counter)
 
 
-class SlipTx:
-    """Makes consecutive RigdSlip messages; one instance per bus (it owns the counter).
+class SlipTx(ProtectedTx[SlipSample]):
+    """Consecutive RigdSlip messages (`message(sample)`); one per bus (owns the counter).
 
     `arbitration_id` overrides the DBC's frame id (configuration `can.slip_id`); the CRC's
     data ID stays fixed (`data_id`), as documented in the DBC.
     """
 
-    def __init__(
-        self,
-        db: cantools.database.Database,
-        arbitration_id: int | None = None,
-        data_id: int = SLIP_DATA_ID,
-    ) -> None:
-        self._message = db.get_message_by_name(MESSAGE_NAME)
-        self.arbitration_id = (
-            self._message.frame_id if arbitration_id is None else arbitration_id
-        )
-        self.data_id = data_id
-        self._counter = 0
-
-    @property
-    def counter(self) -> int:
-        """The counter the next message will carry."""
-        return self._counter
-
-    def message(self, sample: SlipSample) -> can.Message:
-        """The next RigdSlip frame for `sample` (advances the alive counter)."""
-        data = encode_slip(self._message, sample, self._counter, self.data_id)
-        self._counter = next_counter(self._counter)
-        return can.Message(
-            arbitration_id=self.arbitration_id, data=data, is_extended_id=False, dlc=8
-        )
+    def __init__(self, db: cantools.database.Database, arbitration_id: int | None = None,
+                 data_id: int = SLIP_DATA_ID) -> None:
+        super().__init__(db, MESSAGE_NAME, encode_slip, data_id, arbitration_id)

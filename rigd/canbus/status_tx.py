@@ -5,11 +5,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import can
 import cantools.database
 
 from drivers.camera.base import CameraState
-from rigd.canbus.e2e import STATUS_DATA_ID, next_counter, protect
+from rigd.canbus.e2e import STATUS_DATA_ID, protect
+from rigd.canbus.protected_tx import ProtectedTx
 
 MESSAGE_NAME = "RigdStatus"
 
@@ -54,29 +54,9 @@ def encode_status(
     return protect(data_id, message.encode(status_fields(report), strict=True), counter)
 
 
-class StatusTx:
-    """Makes consecutive RigdStatus messages (owns the status alive counter)."""
+class StatusTx(ProtectedTx[StatusReport]):
+    """Consecutive RigdStatus messages (`message(report)`); owns the status alive counter."""
 
-    def __init__(
-        self,
-        db: cantools.database.Database,
-        arbitration_id: int | None = None,
-        data_id: int = STATUS_DATA_ID,
-    ) -> None:
-        self._message = db.get_message_by_name(MESSAGE_NAME)
-        self.arbitration_id = (
-            self._message.frame_id if arbitration_id is None else arbitration_id
-        )
-        self.data_id = data_id
-        self._counter = 0
-
-    @property
-    def counter(self) -> int:
-        return self._counter
-
-    def message(self, report: StatusReport) -> can.Message:
-        data = encode_status(self._message, report, self._counter, self.data_id)
-        self._counter = next_counter(self._counter)
-        return can.Message(
-            arbitration_id=self.arbitration_id, data=data, is_extended_id=False, dlc=8
-        )
+    def __init__(self, db: cantools.database.Database, arbitration_id: int | None = None,
+                 data_id: int = STATUS_DATA_ID) -> None:
+        super().__init__(db, MESSAGE_NAME, encode_status, data_id, arbitration_id)

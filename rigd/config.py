@@ -108,9 +108,20 @@ class SensorConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class LaserSensorConfig(SensorConfig):
+    #: the mount's height relative to the wheel centre: R_e = laser distance + this
+    #: (negative when the laser sits above the wheel centre, as it usually does)
+    mount_offset_m: float = field(default=0.0, metadata=_range(-5.0, 5.0))
+    #: Micro-Epsilon ILD scaling (protocol "ild" only): the sensor's measuring range MR
+    #: and start of range SMR, from its data sheet (defaults: an ILD1420-500)
+    measuring_range_m: float = field(default=0.5, metadata=_range(0.001, 10.0))
+    start_of_range_m: float = field(default=0.1, metadata=_range(0.0, 10.0))
+
+
+@dataclass(frozen=True, slots=True)
 class SensorsConfig:
     gps: SensorConfig = field(default_factory=lambda: SensorConfig(protocol="nmea"))
-    laser: SensorConfig = field(default_factory=lambda: SensorConfig(protocol="ascii"))
+    laser: LaserSensorConfig = field(default_factory=lambda: LaserSensorConfig(protocol="ascii"))
     wft: SensorConfig = field(default_factory=lambda: SensorConfig(protocol="dbc"))
 
 
@@ -119,6 +130,28 @@ _SENSOR_PROTOCOLS: dict[str, tuple[str, ...]] = {
     "laser": ("ascii", "ild"),
     "wft": ("dbc",),
 }
+
+
+@dataclass(frozen=True, slots=True)
+class ReferenceSection:
+    """The traditional slip (eq. 1), `rigd.reference.ReferenceConfig`; its laser offset is
+    `sensors.laser.mount_offset_m`. Defaults are ReferenceConfig's (a test keeps them so)."""
+
+    #: low-pass cutoff of the wheel speed derived from the WFT angle; its delay is
+    #: 1 / (2 pi f_c), 32 ms at 5 Hz. Below the WFT's Nyquist rate (50 Hz at 100 Hz)
+    omega_cutoff_hz: float = field(default=5.0, metadata=_range(0.01, 50.0))
+    #: 1, or -1 if the WFT angle decreases when the wheel rolls forward
+    angle_sign: float = 1.0
+    #: an input older than this at the evaluation time makes the sample invalid
+    wft_max_age_s: float = field(default=0.1, metadata=_range(0.001, 10.0))
+    laser_max_age_s: float = field(default=0.2, metadata=_range(0.001, 10.0))
+    gps_max_age_s: float = field(default=0.5, metadata=_range(0.001, 10.0))
+    #: a longer gap between WFT readings restarts the derivative and its filter
+    max_wft_gap_s: float = field(default=0.1, metadata=_range(0.001, 10.0))
+    #: derivative samples after a (re)start before omega is trusted
+    settle_samples: int = field(default=3, metadata=_range(1, 1000))
+    #: eq. 1 divides by V: slower than this is invalid (LOW_SPEED)
+    min_speed_m_s: float = field(default=0.5, metadata=_range(0.01, 100.0))
 
 
 @dataclass(frozen=True, slots=True)
@@ -160,6 +193,7 @@ class Config:
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     can: CanConfig = field(default_factory=CanConfig)
     sensors: SensorsConfig = field(default_factory=SensorsConfig)
+    reference: ReferenceSection = field(default_factory=ReferenceSection)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
     view: ViewConfig = field(default_factory=ViewConfig)
     health: HealthConfig = field(default_factory=HealthConfig)
@@ -251,7 +285,8 @@ class _Loader:
                 sensor: SensorConfig = getattr(obj, name)
                 if not sensor.protocol:
                     sensor = dataclasses.replace(sensor, protocol=allowed[0])
-                    obj = dataclasses.replace(obj, **{name: sensor})
+                    filled: dict[str, Any] = {name: sensor}  # the sensor's own subclass
+                    obj = dataclasses.replace(obj, **filled)
                 if sensor.protocol not in allowed:
                     raise self.fail(
                         f"{prefix}{name}.protocol",
@@ -261,6 +296,8 @@ class _Loader:
                     raise self.fail(f"{prefix}{name}.url", "a serial source needs a port or URL")
             if obj.wft.source == "serial":
                 raise self.fail(f"{prefix}wft.source", "the WFT is on CAN (or sim), not serial")
+        elif isinstance(obj, ReferenceSection) and obj.angle_sign not in (1.0, -1.0):
+            raise self.fail(f"{prefix}angle_sign", f"{obj.angle_sign!r} is not 1 or -1")
         elif isinstance(obj, CanConfig) and obj.slip_id == obj.status_id:
             raise self.fail(f"{prefix}status_id", "must differ from can.slip_id")
         elif isinstance(obj, ViewConfig) and obj.mode == "save" and not obj.file:
@@ -319,9 +356,11 @@ __all__ = [
     "CanConfig",
     "Config",
     "HealthConfig",
+    "LaserSensorConfig",
     "MeasureSection",
     "PipelineConfig",
     "RecordingConfig",
+    "ReferenceSection",
     "SensorConfig",
     "SensorsConfig",
     "ViewConfig",

@@ -105,6 +105,8 @@ class RunSummary:
     rss_end_bytes: int = 0
     #: a pipeline thread died (a bug): the run ended early and must not look successful
     error: str | None = None
+    #: `SensorHub.counters()` at the end: readings per topic, each reader's garbage counts
+    sensors: dict[str, Any] = field(default_factory=dict)
 
     @property
     def fps(self) -> float:
@@ -400,6 +402,7 @@ class Daemon:
             rss_start_bytes=rss_start,
             rss_end_bytes=rss_bytes(),
             error=self.pipeline.error if self.pipeline is not None else None,
+            sensors=self.sensors.counters() if self.sensors is not None else {},
         )
 
     # -- CAN receive ------------------------------------------------------------------
@@ -537,6 +540,13 @@ def format_summary(s: RunSummary) -> str:
         lines.append("recording: " + ", ".join(str(p) for p in s.recordings)
                      + f" ({s.recorder.get('written', 0)} messages, "
                      f"{s.recorder.get('dropped', 0)} dropped)")
+    for name in ("gps", "laser"):
+        c = s.sensors.get(name)
+        if c:  # the parser's garbage counts tell the user how far to trust the readings
+            other = ", ".join(f"{k} {v}" for k, v in c.items()
+                              if k not in ("bytes", "readings") and v)
+            lines.append(f"{name}: {c.get('readings', 0)} readings from {c.get('bytes', 0)} "
+                         f"bytes ({other or 'nothing skipped'})")
     if s.recorder.get("alarm"):
         lines.append(f"RECORDING ALARM: {s.recorder['alarm']}")
     if s.error:

@@ -12,9 +12,13 @@ Each sensor's `source` chooses where its readings come from:
 - ``off``: not read.
 
 Every reading goes to the sink (the recorder's /gps, /laser, /wft topics) and into the
-traditional slip estimate (`rigd.reference.ReferenceSlip`, eq. 1), evaluated at each WFT
-sample and recorded on /slip/reference. Readers never raise into the daemon: port
-failures are counted by the readers and reopened.
+traditional slip estimate (`rigd.reference.ReferenceSlip`, eq. 1, configured from
+`[reference]` and `sensors.laser.mount_offset_m`), evaluated at each WFT sample and
+recorded on /slip/reference. The laser's ILD scaling (`measuring_range_m`,
+`start_of_range_m`) and mount offset go to the serial reader and to the simulated twin
+alike, so the simulated rig's R_e is the scene's wheel-centre height whatever the offset.
+Readers never raise into the daemon: port failures and garbage are counted by the readers
+(`counters()`, kept after `stop()` for the run summary) and ports reopened.
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ from drivers.gps.types import GpsReading
 from drivers.laser.types import LaserReading
 from rigd.config import Config
 from rigd.errors import ConfigError
-from rigd.reference import ReferenceSlip
+from rigd.reference import ReferenceConfig, ReferenceSlip
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +46,22 @@ log = logging.getLogger(__name__)
 TOPIC_OF: dict[type, str] = {GpsReading: "/gps", LaserReading: "/laser", WftReading: "/wft"}
 
 Sink = Callable[[str, Any], None]
+
+
+def reference_config(cfg: Config) -> ReferenceConfig:
+    """eq. 1's configuration: `[reference]`, with R_e's offset from the laser's mount."""
+    r = cfg.reference
+    return ReferenceConfig(
+        laser_offset_m=cfg.sensors.laser.mount_offset_m,
+        omega_cutoff_hz=r.omega_cutoff_hz,
+        angle_sign=r.angle_sign,
+        wft_max_age_s=r.wft_max_age_s,
+        laser_max_age_s=r.laser_max_age_s,
+        gps_max_age_s=r.gps_max_age_s,
+        max_wft_gap_s=r.max_wft_gap_s,
+        settle_samples=r.settle_samples,
+        min_speed_m_s=r.min_speed_m_s,
+    )
 
 
 class SensorHub:
@@ -64,12 +84,14 @@ class SensorHub:
                 db, wft=on_can["wft"], gnss=on_can["gps"], laser=on_can["laser"]
             )
         self.unavailable: list[str] = []
-        self.reference = ReferenceSlip()
+        self.reference = ReferenceSlip(reference_config(cfg))
         self.references = 0
         self._db = db
         self._links: list[Any] = []
         self._runner: Any = None
         self._twin_bus: can.BusABC | None = None
+        #: the readers' counters as they were when stopped (stop() drops the readers)
+        self._final: dict[str, Any] = {}
 
     def start(self, camera: Camera | None = None) -> None:
         s = self.cfg.sensors
@@ -82,7 +104,8 @@ class SensorHub:
 
             self._add(
                 LaserReader(s.laser.url, protocol=s.laser.protocol, baudrate=s.laser.baud,
-                            sink=self._deliver),
+                            measuring_range_m=s.laser.measuring_range_m,
+                            start_of_range_m=s.laser.start_of_range_m, sink=self._deliver),
                 "laser",
             )
         sims = [n for n in ("gps", "laser", "wft") if getattr(s, n).source == "sim"]
@@ -114,8 +137,16 @@ class SensorHub:
         if "laser" in names:
             link = LoopLink()
             self._links.append(link)
-            twins.append(SimLaser(truth_at, link.write, protocol=s.laser.protocol))
-            self._add(LaserReader(port=link.port, protocol=s.laser.protocol,
+            laser = s.laser
+            # the twin reports distance = wheel-centre height - offset, which the reference
+            # adds back: the simulated R_e is the scene's, whatever the configured mount
+            twins.append(SimLaser(truth_at, link.write, protocol=laser.protocol,
+                                  mount_offset_m=laser.mount_offset_m,
+                                  measuring_range_m=laser.measuring_range_m,
+                                  start_of_range_m=laser.start_of_range_m))
+            self._add(LaserReader(port=link.port, protocol=laser.protocol,
+                                  measuring_range_m=laser.measuring_range_m,
+                                  start_of_range_m=laser.start_of_range_m,
                                   sink=self._deliver), "laser")
         if "wft" in names:
             can_cfg = self.cfg.can
@@ -187,15 +218,20 @@ class SensorHub:
                 r.stop()
             except Exception:
                 log.exception("stopping a sensor reader failed")
+        self._final = self._reader_counters()
         self._readers.clear()
         for link in self._links:
             link.close()
         self._links.clear()
 
+    def _reader_counters(self) -> dict[str, Any]:
+        return {getattr(r, "_name", "reader"): r.counters() for r in self._readers}
+
     def counters(self) -> dict[str, Any]:
+        """Readings per topic, and each reader's port and parser counters (bytes, readings,
+        bad checksums, bad lines, garbage bytes, ...); after `stop()`, their final values."""
         out: dict[str, Any] = {"readings": dict(self.readings), "reference": self.references}
-        for r in self._readers:
-            out[getattr(r, "_name", "reader")] = r.counters()
+        out.update(self._reader_counters() if self._readers else self._final)
         if self.can_decoder is not None:
             out["can"] = self.can_decoder.counters()
         return out

@@ -13,14 +13,14 @@ while idle, less when data flows).
 
 from __future__ import annotations
 
-import collections
 import logging
-import threading
 import time
 from collections.abc import Callable, Sequence
-from typing import Generic, Protocol, Self, TypeVar
+from typing import Protocol, TypeVar
 
 import serial
+
+from drivers.reader_thread import ReaderThread
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +55,7 @@ def open_port(url: str, baudrate: int, timeout_s: float) -> serial.SerialBase:
         raise SensorPortError(url, f"cannot open: {err}") from err
 
 
-class SerialSensorReader(Generic[R]):
+class SerialSensorReader(ReaderThread[R]):
     """Reads a serial sensor on its own thread. Either pass `url` (the reader opens and
     reopens the port) or an already open `port` (used as is, e.g. a `loop://` a test
     also writes into; it is not reopened if it fails)."""
@@ -75,74 +75,31 @@ class SerialSensorReader(Generic[R]):
     ) -> None:
         if port is None and not url:
             raise ValueError("SerialSensorReader needs a url or an open port")
+        super().__init__(name=name, sink=sink, max_queue=max_queue,
+                         counters=("bytes", "port_errors", "reopens"))
         self.parser = parser
         self.url = url or str(getattr(port, "port", "") or "<port>")
         self._port = port
         self._own_port = port is None
         self._baudrate = baudrate
-        self._sink = sink
-        self._queue: collections.deque[R] = collections.deque(maxlen=max_queue)
-        self._cond = threading.Condition()
         self._read_timeout_s = read_timeout_s
         self._reopen_interval_s = reopen_interval_s
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._name = name
-        self._counts = {"bytes": 0, "readings": 0, "dropped": 0, "port_errors": 0,
-                        "reopens": 0, "sink_errors": 0}
-        self.last_error = ""
 
     # -- lifecycle ---------------------------------------------------------------------
     def start(self) -> None:
         if self._own_port:
             self._port = open_port(self.url, self._baudrate, self._read_timeout_s)
-        self._thread = threading.Thread(target=self._run, name=self._name, daemon=True)
-        self._thread.start()
+        super().start()
 
     def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
+        super().stop()
         if self._own_port and self._port is not None:
             self._port.close()
 
-    def __enter__(self) -> Self:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
-    # -- consuming ---------------------------------------------------------------------
-    def get(self, timeout_s: float = 1.0) -> R | None:
-        """The oldest queued reading, or None after `timeout_s` without one."""
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while not self._queue:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return None
-                self._cond.wait(remaining)
-            return self._queue.popleft()
-
-    def drain(self) -> list[R]:
-        """All queued readings, oldest first."""
-        with self._cond:
-            out = list(self._queue)
-            self._queue.clear()
-            return out
-
-    def counters(self) -> dict[str, int]:
-        with self._cond:
-            out = dict(self._counts)
-        out.update(self.parser.counters())
-        return out
+    def _source_counters(self) -> dict[str, int]:
+        return self.parser.counters()
 
     # -- the thread --------------------------------------------------------------------
-    def _count(self, key: str, n: int = 1) -> None:
-        with self._cond:
-            self._counts[key] += n
-
     def _run(self) -> None:
         while not self._stop.is_set():
             port = self._port
@@ -163,20 +120,6 @@ class SerialSensorReader(Generic[R]):
             self._count("bytes", len(data))
             for reading in self.parser.feed(data, t_ns):
                 self._deliver(reading)
-
-    def _deliver(self, reading: R) -> None:
-        with self._cond:
-            if len(self._queue) == self._queue.maxlen:
-                self._counts["dropped"] += 1  # deque(maxlen) drops the oldest
-            self._queue.append(reading)
-            self._counts["readings"] += 1
-            self._cond.notify()
-        if self._sink is not None:
-            try:
-                self._sink(reading)
-            except Exception:  # a consumer's bug must not kill the reader; counted
-                self._count("sink_errors")
-                log.exception("%s: reading callback failed", self.url)
 
     def _port_failed(self, err: Exception) -> None:
         self._count("port_errors")

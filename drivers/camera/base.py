@@ -9,14 +9,24 @@ from __future__ import annotations
 
 import abc
 import enum
+import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
 
-from drivers.camera.errors import CameraError, CameraTimeout, EndOfStream
+from drivers.camera.errors import (
+    CameraDisconnected,
+    CameraError,
+    CameraNotFound,
+    CameraTimeout,
+    EndOfStream,
+)
+
+_log = logging.getLogger(__name__)
 
 
 class FrameStatus(enum.IntEnum):
@@ -144,6 +154,32 @@ class Camera(abc.ABC):
         with self._lock:
             self._counters.reconnects += 1
             self._last_seq = None  # a re-bootstrapped device may restart its counter
+
+    def poll_reconnect(self, deadline: float, connect: Callable[[], bool], *, poll_s: float,
+                       still_gone: str, back: str) -> None:
+        """Call `connect` (True once the same device is back and configured) until the
+        monotonic `deadline`; then `CameraDisconnected` with `still_gone` and the last error.
+
+        Any failure while the device comes back (not there yet, still booting, permissions
+        not yet set, gone again) means "not back yet"; the last one goes into the message,
+        except a plain "not found".
+        """
+        last: CameraError | None = None
+        while True:
+            try:
+                if connect():
+                    self.note_reconnect()
+                    _log.warning("%s", back)
+                    return
+            except CameraError as err:
+                last = err
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self.state = CameraState.DISCONNECTED
+                why = f" ({last})" if last is not None and not isinstance(
+                    last, CameraNotFound) else ""
+                raise CameraDisconnected(f"{still_gone}{why}")
+            time.sleep(min(poll_s, left))
 
     def __enter__(self) -> Camera:
         self.open()

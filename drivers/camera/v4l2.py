@@ -911,26 +911,12 @@ class V4L2Camera(Camera):
         raise CameraDisconnected(f"{self.device}: device gone ({what})")
 
     def _reconnect(self, deadline: float) -> None:
-        """Reopen the same path until `deadline`, with the same configuration.
+        """Reopen the same path until `deadline`, with the same configuration."""
 
-        Any failure while the device comes back (node not there yet, permissions not yet
-        set by udev, gone again) means "not back yet"; the last one is in the message.
-        """
-        last: CameraError | None = None
-        while True:
-            try:
-                self._connect()
-            except CameraError as err:
-                last = err
-            if self._session is not None:
-                self.note_reconnect()
-                _log.warning("%s: reopened (%s)", self.device, self.card)
-                return
-            left = deadline - time.monotonic()
-            if left <= 0:
-                self.state = CameraState.DISCONNECTED
-                why = f" ({last})" if last is not None and not isinstance(
-                    last, CameraNotFound) else ""
-                raise CameraDisconnected(f"{self.device}: still gone (reopening it){why}")
-            time.sleep(min(self.reconnect_poll_s, left))
+        def connect() -> bool:
+            self._connect()
+            return self._session is not None
 
+        self.poll_reconnect(deadline, connect, poll_s=self.reconnect_poll_s,
+                            still_gone=f"{self.device}: still gone (reopening it)",
+                            back=f"{self.device}: reopened ({self.card})")

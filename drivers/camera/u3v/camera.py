@@ -29,7 +29,6 @@ from drivers.camera.base import Camera, CameraState, Frame
 from drivers.camera.errors import (
     CameraDisconnected,
     CameraError,
-    CameraNotFound,
     CameraProtocolError,
     CameraTimeout,
 )
@@ -436,30 +435,16 @@ class U3VCamera(Camera):
         raise CameraDisconnected(f"camera {self._bound_serial} disconnected: {err}") from err
 
     def _reconnect(self, deadline: float) -> None:
-        """Poll for the same serial until `deadline`; re-bootstrap and reconfigure.
+        """Poll for the same serial until `deadline`; re-bootstrap and reconfigure."""
 
-        Any failure while the device comes back (not enumerated yet, still booting and not
-        answering GenCP, gone again) means "not back yet"; the error is kept for the message.
-        """
-        last: CameraError | None = None
-        while True:
-            try:
-                self._connect()
-            except CameraError as err:
-                last = err
-            if self._session is not None:
-                self.note_reconnect()
-                _log.warning("camera %s reconnected, configuration re-applied",
-                             self._bound_serial)
-                return
-            left = deadline - time.monotonic()
-            if left <= 0:
-                self.state = CameraState.DISCONNECTED
-                why = f": {last}" if last is not None and not isinstance(
-                    last, CameraNotFound) else ""
-                raise CameraDisconnected(
-                    f"camera {self._bound_serial} still disconnected (polling for it){why}")
-            time.sleep(min(self.reconnect_poll_s, left))
+        def connect() -> bool:
+            self._connect()
+            return self._session is not None
+
+        self.poll_reconnect(
+            deadline, connect, poll_s=self.reconnect_poll_s,
+            still_gone=f"camera {self._bound_serial} still disconnected (polling for it)",
+            back=f"camera {self._bound_serial} reconnected, configuration re-applied")
 
     # -- diagnostics ------------------------------------------------------------------
     def gencp_counters(self) -> dict[str, int]:

@@ -99,9 +99,14 @@ def cluster(features: FloatArray, road_seed: npt.NDArray[np.bool_], tyre_seed: F
 
     dist = np.column_stack([linkage(Label.TYRE), linkage(Label.ROAD)])
     dist[~free] = inf
+    # Every pairwise distance once (N is a few hundred): each join then only looks up its
+    # row instead of recomputing it, and only the free points whose k nearest change are
+    # updated. The joins (order, labels, stop) are exactly the one-at-a-time rule's.
+    diff_all = fn[:, None, :] - fn[None, :, :]
+    pair = np.sqrt(np.einsum("ijk,ijk->ij", diff_all, diff_all))
     joined_tyre = 0
     for _ in range(n):
-        flat = int(np.argmin(dist))
+        flat = int(dist.argmin())
         i, col = divmod(flat, 2)
         if not dist[i, col] <= threshold:
             break
@@ -109,16 +114,20 @@ def cluster(features: FloatArray, road_seed: npt.NDArray[np.bool_], tyre_seed: F
         labels[i] = label
         joined_tyre += label is Label.TYRE
         free[i] = False
-        # Insert the new member's distance into every point's k nearest for that cluster.
-        d_new = np.sqrt(np.einsum("ij,ij->i", fn - fn[i], fn - fn[i]))
-        m = near[label]
-        ins = d_new < m[:, -1]
-        if ins.any():
-            merged = np.sort(np.concatenate([m[ins], d_new[ins, None]], axis=1), axis=1)[:, :k]
-            m[ins] = merged
-            dist[ins, col] = linkage(label)[ins]
         dist[i] = inf
-        dist[~free] = inf
+        # Insert the new member's distance into every free point's k nearest for that
+        # cluster (points already joined keep an infinite distance).
+        d_new = pair[i]
+        m = near[label]
+        ins = np.flatnonzero(free & (d_new < m[:, -1]))
+        if ins.size:
+            merged = np.sort(np.concatenate([m[ins, : k - 1], d_new[ins, None]], axis=1),
+                             axis=1)
+            m[ins] = merged
+            finite = np.isfinite(merged)
+            counts = finite.sum(axis=1)
+            total = np.where(finite, merged, 0.0).sum(axis=1)
+            dist[ins, col] = np.where(counts > 0, total / np.maximum(counts, 1), inf)
     return Clusters(labels, joined_tyre)
 
 

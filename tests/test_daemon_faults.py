@@ -1,0 +1,409 @@
+"""The daemon under faults a real rig produces: the laser/reference configuration reaching
+the sensors, garbage on the serial lines of GPS and laser (real pty devices), and a
+kill -9 in the middle of a run (the recording must be readable and recoverable).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+import tty
+import uuid
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from drivers.gps.nmea import with_checksum
+from drivers.gps.types import KNOT_M_S
+from drivers.laser.ild import distance_to_value, encode_value, value_to_distance_m
+from rigd import cli
+from rigd.canbus.dbc import load_dbc
+from rigd.config import ReferenceSection, parse_config
+from rigd.errors import ConfigError
+from rigd.record.reader import open_recording
+from rigd.reference import ReferenceConfig
+from rigd.runtime.daemon import Daemon
+from rigd.runtime.sensors import SensorHub
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _base_config(record_dir: Path, *, sensors: str, extra: str = "",
+                 camera: str = 'scenario = "slow-drive"\nfps = 25.0\n') -> str:
+    """A simulated camera on a fresh virtual CAN channel; `sensors` holds the [sensors.*]
+    tables (each test wires its own)."""
+    return (
+        "[camera]\nbackend = \"sim\"\nstall_timeout_s = 0.1\nreconnect_interval_s = 0.02\n"
+        f"[camera.options]\n{camera}"
+        f"[can]\ninterface = \"virtual\"\nchannel = \"faults-{uuid.uuid4().hex}\"\n"
+        f"[recording]\ndirectory = \"{record_dir}\"\n"
+        f"{sensors}{extra}"
+    )
+
+
+def _only_recording(directory: Path) -> Path:
+    files = sorted(directory.glob("*.mcap"))
+    assert len(files) == 1, files
+    return files[0]
+
+
+def _messages(path: Path, topic: str) -> list[dict[str, Any]]:
+    return [dict(obj) for _, _, _, obj in open_recording(path).iter([topic])]
+
+
+class Pty:
+    """A pseudo-terminal standing in for a USB serial adapter: the daemon opens `path` (the
+    slave) like /dev/ttyUSB0; the test writes the sensor's bytes into the master."""
+
+    def __init__(self) -> None:
+        self.master, self.slave = os.openpty()
+        # raw from the start: no echo, no CR->LF mapping, no line buffering of binary
+        tty.setraw(self.slave)
+        self.path = os.ttyname(self.slave)
+        self.written = 0
+
+    def write(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:  # blocking master: a full pty buffer waits for the daemon to read
+            n = os.write(self.master, view)
+            view = view[n:]
+        self.written += len(data)
+
+    def opened_elsewhere(self) -> bool:
+        """True once another fd of this process (the daemon's reader) has the slave open."""
+        mine = 0
+        for fd in os.listdir("/proc/self/fd"):
+            with contextlib.suppress(OSError):
+                if os.readlink(f"/proc/self/fd/{fd}") == self.path:
+                    mine += 1
+        return mine > 1  # our own slave fd is one of them
+
+    def close(self) -> None:
+        for fd in (self.master, self.slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+# -- 1. laser and reference configuration ----------------------------------------------
+
+_RIG_KEYS = """
+[sensors.laser]
+source = "{source}"
+url = "{url}"
+protocol = "ild"
+mount_offset_m = 0.1
+measuring_range_m = 0.2
+start_of_range_m = 0.06
+[reference]
+omega_cutoff_hz = 2.5
+angle_sign = -1
+wft_max_age_s = 0.05
+laser_max_age_s = 0.3
+gps_max_age_s = 1.0
+max_wft_gap_s = 0.2
+settle_samples = 5
+min_speed_m_s = 1.5
+"""
+
+
+def test_laser_and_reference_keys_reach_the_serial_reader_and_the_reference() -> None:
+    pty = Pty()
+    text = _RIG_KEYS.format(source="serial", url=pty.path) + (
+        "[sensors.gps]\nsource = \"off\"\n[sensors.wft]\nsource = \"off\"\n")
+    cfg = parse_config(text, "rig-keys.toml")
+    assert cfg.sensors.laser.mount_offset_m == 0.1
+    assert cfg.reference.angle_sign == -1.0
+    got: list[Any] = []
+    ready = threading.Event()
+
+    def sink(topic: str, reading: Any) -> None:
+        got.append((topic, reading))
+        ready.set()
+
+    hub = SensorHub(cfg, load_dbc(), sink)
+    assert hub.reference.config == ReferenceConfig(
+        laser_offset_m=0.1, omega_cutoff_hz=2.5, angle_sign=-1.0, wft_max_age_s=0.05,
+        laser_max_age_s=0.3, gps_max_age_s=1.0, max_wft_gap_s=0.2, settle_samples=5,
+        min_speed_m_s=1.5)
+    x = distance_to_value(0.1234, 0.2, 0.06)
+    try:
+        hub.start()
+        deadline = time.monotonic() + 10.0
+        while not pty.opened_elsewhere() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.2)  # pyserial flushes its input once it has configured the port
+        pty.write(encode_value(x) * 3)
+        assert ready.wait(10.0)
+        deadline = time.monotonic() + 5.0
+        while len(got) < 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        hub.stop()
+        pty.close()
+    assert len(got) == 3
+    for topic, reading in got:
+        assert topic == "/laser" and reading.valid
+        # decoded with this sensor's range (an ILD1420-200), not the reader's default
+        assert reading.distance_m == pytest.approx(value_to_distance_m(x, 0.2, 0.06), abs=1e-12)
+        assert reading.distance_m == pytest.approx(0.1234, abs=5e-6)
+    assert value_to_distance_m(x, 0.5, 0.1) != pytest.approx(0.1234, abs=1e-3)
+
+
+def test_reference_section_defaults_are_reference_config_defaults() -> None:
+    d = ReferenceConfig()
+    r = ReferenceSection()
+    for name in ("omega_cutoff_hz", "angle_sign", "wft_max_age_s", "laser_max_age_s",
+                 "gps_max_age_s", "max_wft_gap_s", "settle_samples", "min_speed_m_s"):
+        assert getattr(r, name) == getattr(d, name), name
+    cfg = parse_config("", "empty.toml")
+    assert SensorHub(cfg, load_dbc(), lambda t, r: None).reference.config == d
+
+
+def test_simulated_rig_reports_its_mount_offset_and_range_consistently(tmp_path: Path) -> None:
+    """The sim laser twin (ILD) and the reference use the configured mount and range: the
+    recorded laser distance is the scene's wheel-centre height (0.295..0.302 m in this
+    scenario) minus the offset, and eq. 1's R_e is the height again."""
+    text = _base_config(tmp_path / "rec", sensors=(
+        _RIG_KEYS.format(source="sim", url="")
+        + "[sensors.gps]\nsource = \"sim\"\n[sensors.wft]\nsource = \"sim\"\n"))
+    cfg = parse_config(text, "sim-keys.toml")
+    daemon = Daemon(cfg)
+    summary = daemon.run(duration_s=1.5)
+    assert summary.error is None
+    assert daemon.sensors.reference.config.laser_offset_m == 0.1
+    rec = _only_recording(tmp_path / "rec")
+    lasers = _messages(rec, "/laser")
+    assert len(lasers) > 20
+    for m in lasers:
+        assert m["valid"] and 0.19 < m["distance_m"] < 0.21, m
+    refs = [m for m in _messages(rec, "/slip/reference") if m["r_e_m"] is not None
+            and math.isfinite(m["r_e_m"])]
+    assert len(refs) > 20
+    for m in refs:
+        assert 0.29 < m["r_e_m"] < 0.31, m
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        ("[sensors.laser]\nmount_offset_m = \"0.1\"\n", "sensors.laser.mount_offset_m"),
+        ("[sensors.laser]\nmount_offset_m = 7.0\n", "sensors.laser.mount_offset_m"),
+        ("[sensors.laser]\nmeasuring_range_m = 0\n", "sensors.laser.measuring_range_m"),
+        ("[sensors.laser]\nstart_of_range_m = -0.1\n", "sensors.laser.start_of_range_m"),
+        ("[sensors.laser]\nstart_of_range_m = nan\n", "sensors.laser.start_of_range_m"),
+        ("[sensors.gps]\nmount_offset_m = 0.1\n", "sensors.gps.mount_offset_m"),
+        ("[reference]\nomega_cutoff_hz = 0\n", "reference.omega_cutoff_hz"),
+        ("[reference]\nomega_cutoff_hz = 500.0\n", "reference.omega_cutoff_hz"),
+        ("[reference]\nangle_sign = 0.5\n", "reference.angle_sign"),
+        ("[reference]\nangle_sign = true\n", "reference.angle_sign"),
+        ("[reference]\ngps_max_age_s = -1\n", "reference.gps_max_age_s"),
+        ("[reference]\nsettle_samples = 2.5\n", "reference.settle_samples"),
+        ("[reference]\nmin_speed_m_s = 0\n", "reference.min_speed_m_s"),
+        ("[reference]\nlaser_offset_m = 0.1\n", "reference.laser_offset_m"),
+        ("reference = 3\n", "reference"),
+    ],
+)
+def test_bad_laser_and_reference_values_name_file_and_key(text: str, key: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        parse_config(text, "/etc/rigd/rig.toml")
+    assert info.value.key == key
+    assert str(info.value).startswith(f"/etc/rigd/rig.toml: {key}: ")
+
+
+# -- 2. garbage on the serial lines ----------------------------------------------------
+
+def _nmea_epoch(k: int) -> tuple[bytes, list[float]]:
+    """RMC + VTG with speed 20 + k/16 knots (exact in binary): the bytes and the speeds."""
+    knots = 20.0 + k / 16.0
+    tod = f"1200{k % 60:02d}.00"
+    lines = [
+        with_checksum(f"GPRMC,{tod},A,3354.9120,S,01851.8120,E,{knots:.4f},90.0,141226,,,A"),
+        with_checksum(f"GPVTG,90.0,T,,M,{knots:.4f},N,{knots * 1.852:.4f},K,A"),
+    ]
+    return "".join(line + "\r\n" for line in lines).encode(), [knots * KNOT_M_S] * 2
+
+
+def _gps_garbage(rng: random.Random, k: int) -> tuple[bytes, str]:
+    kind = k % 4
+    if kind == 0:
+        # random binary, without the UBX sync byte 0xB5: a false UBX sync makes the parser
+        # wait for the claimed length (up to 4 kB) before rescanning, which only delays
+        return bytes(b for b in rng.randbytes(64) if b != 0xB5), "random"
+    if kind == 1:  # a sentence cut by line noise, then one cut by the next '$'
+        return b"$GPRMC,120000.00,A,3354.91\x00\xff$GPVTG,90.0,T,,M,77", "broken"
+    if kind == 2:  # a plausible sentence (99 knots) whose checksum is wrong
+        good = with_checksum("GPRMC,120000.00,A,3354.9120,S,01851.8120,E,99.0000,90.0,141226,,,A")
+        bad = good[:-2] + ("00" if good[-2:] != "00" else "01")
+        return (bad + "\r\n").encode(), "bad_checksum"
+    return (("$GPRMC," + "9" * 200 + "*00\r\n").encode()), "too_long"  # > 128 bytes
+
+
+def _laser_garbage(rng: random.Random, k: int) -> tuple[bytes, str]:
+    kind = k % 4
+    if kind == 0:
+        # random binary (high-bit and control bytes: never digits, so it cannot form a
+        # number), ended by a terminator as a real line break would
+        data = bytes(b for b in rng.randbytes(48) if b >= 0x80 or b < 0x20)
+        return data.replace(b"\r", b"").replace(b"\n", b"") + b"\r\n", "random"
+    if kind == 1:
+        return b"D 0.2x13\r\nD -0.5\r\nD nan\r\n", "broken"
+    if kind == 2:
+        return b"D " + b"9" * 80 + b"\r\n", "too_long"
+    return b"\x00\x01\x02\r\n", "control"
+
+
+def test_garbage_on_real_serial_ports_gives_only_the_valid_readings(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    gps, laser = Pty(), Pty()
+    sensors = (
+        f"[sensors.gps]\nsource = \"serial\"\nurl = \"{gps.path}\"\nprotocol = \"nmea\"\n"
+        f"[sensors.laser]\nsource = \"serial\"\nurl = \"{laser.path}\"\nprotocol = \"ascii\"\n"
+        "[sensors.wft]\nsource = \"off\"\n"
+    )
+    cfg = tmp_path / "serial.toml"
+    cfg.write_text(_base_config(tmp_path / "rec", sensors=sensors))
+    expected_speeds: list[float] = []
+    expected_distances: list[float] = []
+    written: dict[str, int] = {}
+    errors: list[BaseException] = []
+
+    def writer() -> None:
+        try:
+            deadline = time.monotonic() + 30.0
+            while not (gps.opened_elsewhere() and laser.opened_elsewhere()):
+                if time.monotonic() > deadline:
+                    raise TimeoutError("the daemon never opened the ptys")
+                time.sleep(0.01)
+            time.sleep(0.3)  # pyserial flushes its input when it has configured the port
+            rng = random.Random(3)
+            for k in range(40):
+                data, speeds = _nmea_epoch(k)
+                junk, kind = _gps_garbage(rng, k)
+                written[f"gps_{kind}"] = written.get(f"gps_{kind}", 0) + 1
+                gps.write(junk + data)  # garbage right before a sentence, in one chunk
+                expected_speeds.extend(speeds)
+                for j in range(2):
+                    d = round(0.25 + (2 * k + j) * 0.000125, 6)
+                    junk, kind = _laser_garbage(rng, 2 * k + j)
+                    written[f"laser_{kind}"] = written.get(f"laser_{kind}", 0) + 1
+                    laser.write(junk + f"D {d:.6f}\r\n".encode())
+                    expected_distances.append(d)
+                time.sleep(0.015)
+        except BaseException as err:  # reported by the test thread
+            errors.append(err)
+
+    t = threading.Thread(target=writer, daemon=True)
+    t.start()
+    try:
+        status = cli.main(["run", "--config", str(cfg), "--duration", "2"])
+    finally:
+        t.join(10.0)
+        gps.close()
+        laser.close()
+    assert not errors, errors
+    assert status == 0
+    rec = _only_recording(tmp_path / "rec")
+    gps_msgs = _messages(rec, "/gps")
+    laser_msgs = _messages(rec, "/laser")
+    # every valid reading, with the value written, in order; nothing from the garbage
+    assert len(gps_msgs) == len(expected_speeds) == 80
+    for m, v in zip(gps_msgs, expected_speeds, strict=True):
+        assert m["valid"] and m["speed_m_s"] == pytest.approx(v, abs=1e-9)
+    assert len(laser_msgs) == len(expected_distances) == 80
+    for m, d in zip(laser_msgs, expected_distances, strict=True):
+        assert m["valid"] and m["distance_m"] == d
+    # the parsers' counts are in the run summary the user sees
+    out = capsys.readouterr().out
+    g = re.search(r"^gps: (\d+) readings from (\d+) bytes \((.*)\)$", out, re.M)
+    lz = re.search(r"^laser: (\d+) readings from (\d+) bytes \((.*)\)$", out, re.M)
+    assert g is not None and lz is not None, out
+    assert int(g.group(1)) == 80 and int(g.group(2)) == gps.written
+    assert int(lz.group(1)) == 80 and int(lz.group(2)) == laser.written
+    gc = {k: int(v) for k, v in re.findall(r"(\w+) (\d+)", g.group(3))}
+    lc = {k: int(v) for k, v in re.findall(r"(\w+) (\d+)", lz.group(3))}
+    assert gc["bad_checksum"] >= written["gps_bad_checksum"]
+    assert gc["too_long"] >= written["gps_too_long"]
+    assert gc["broken_lines"] >= 2 * written["gps_broken"]
+    assert gc["garbage_bytes"] > 0
+    assert lc["too_long"] >= written["laser_too_long"]
+    assert lc["bad_lines"] >= 3 * written["laser_broken"] + written["laser_control"]
+
+
+# -- 3. kill -9 -------------------------------------------------------------------------
+
+def test_kill_9_leaves_a_file_readable_up_to_about_a_second_and_recoverable(
+    tmp_path: Path,
+) -> None:
+    rec_dir = tmp_path / "rec"
+    cfg = tmp_path / "kill.toml"
+    off = "".join(f"[sensors.{n}]\nsource = \"off\"\n" for n in ("gps", "laser", "wft"))
+    cfg.write_text(_base_config(rec_dir, sensors=off))
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
+    log_path = tmp_path / "child.log"
+    with open(log_path, "wb") as child_log:
+        child = subprocess.Popen(
+            [sys.executable, "-m", "rigd.cli", "run", "--config", str(cfg),
+             "--duration", "60"],
+            cwd=REPO, env=env, stdout=child_log, stderr=subprocess.STDOUT,
+        )
+        try:
+            path = _wait_for_growing_recording(rec_dir, child, log_path)
+            t_kill_ns = time.monotonic_ns()
+            child.send_signal(signal.SIGKILL)
+            assert child.wait(10.0) == -signal.SIGKILL
+        finally:
+            if child.poll() is None:
+                child.kill()
+                child.wait(10.0)
+    recording = open_recording(path)
+    assert not recording.finished
+    last: dict[str, int] = {}
+    for msg in recording.iter_raw(["/camera/image", "/slip"]):
+        last[msg.topic] = max(last.get(msg.topic, 0), msg.log_time_ns)
+    assert set(last) == {"/camera/image", "/slip"}, last
+    for topic, t_ns in last.items():
+        lost_s = (t_kill_ns - t_ns) * 1e-9
+        print(f"{topic}: last message {lost_s:.3f} s before the kill")
+        # the daemon stamps log_time with time.monotonic_ns(), one clock for all processes
+        assert -0.1 < lost_s < 1.5, (topic, lost_s)
+    out = tmp_path / "recovered.mcap"
+    assert cli.main(["recover", str(path), "-o", str(out)]) == 0
+    recovered = open_recording(out)
+    assert recovered.finished and recovered.indexed
+    counts = recovered.message_counts()
+    assert counts.get("/camera/image", 0) > 0 and counts.get("/slip", 0) > 0
+
+
+def _wait_for_growing_recording(rec_dir: Path, child: subprocess.Popen[bytes],
+                                log_path: Path) -> Path:
+    """The recording once camera data has flowed into it for about 2 s.
+
+    The header and the configuration metadata are written before the camera streams, so
+    "growing" means past 1 MiB (three 640x480 images), and still growing 2 s later.
+    """
+    deadline = time.monotonic() + 90.0
+    flowing_since: float | None = None
+    size_then = 0
+    while time.monotonic() < deadline:
+        if child.poll() is not None:
+            raise AssertionError(f"rigd run exited early: {log_path.read_text()[-2000:]}")
+        files = sorted(rec_dir.glob("*.mcap"))
+        size = files[0].stat().st_size if files else 0
+        if flowing_since is None and size > 1 << 20:
+            flowing_since, size_then = time.monotonic(), size
+        elif flowing_since is not None and time.monotonic() - flowing_since >= 2.0 \
+                and size > size_then:
+            return files[0]
+        time.sleep(0.05)
+    raise AssertionError(f"no growing recording in {rec_dir}: {log_path.read_text()[-2000:]}")

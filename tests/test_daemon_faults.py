@@ -327,6 +327,8 @@ def test_garbage_on_real_serial_ports_gives_only_the_valid_readings(
     g = re.search(r"^gps: (\d+) readings from (\d+) bytes \((.*)\)$", out, re.M)
     lz = re.search(r"^laser: (\d+) readings from (\d+) bytes \((.*)\)$", out, re.M)
     assert g is not None and lz is not None, out
+    with capsys.disabled():
+        print(f"\n{g.group(0)}\n{lz.group(0)}")
     assert int(g.group(1)) == 80 and int(g.group(2)) == gps.written
     assert int(lz.group(1)) == 80 and int(lz.group(2)) == laser.written
     gc = {k: int(v) for k, v in re.findall(r"(\w+) (\d+)", g.group(3))}

@@ -75,17 +75,19 @@ def fit_line(y: FloatArray, v: FloatArray, *, tol: float, iterations: int,
         mask = np.abs(v - (previous.intercept + previous.slope * y)) < tol
         best_count, best_mask = int(mask.sum()), mask
     pairs = rng.integers(0, n, size=(iterations, 2))
-    for i, j in pairs:
-        if y[i] == y[j]:
-            continue
+    # Every candidate line at once; the first candidate with the most inliers wins (what
+    # trying them in order and keeping strict improvements selects).
+    i, j = pairs[:, 0], pairs[:, 1]
+    distinct = y[i] != y[j]
+    if distinct.any():
+        i, j = i[distinct], j[distinct]
         b = (v[j] - v[i]) / (y[j] - y[i])
         a = v[i] - b * y[i]
-        mask = np.abs(v - (a + b * y)) < tol
-        count = int(mask.sum())
-        if count > best_count:
-            best_count, best_mask = count, mask
-            if count == n:
-                break
+        masks = np.abs(v[None, :] - (a[:, None] + b[:, None] * y[None, :])) < tol
+        counts = masks.sum(axis=1)
+        best = int(np.argmax(counts))
+        if int(counts[best]) > best_count:
+            best_count, best_mask = int(counts[best]), masks[best]
     if best_mask is None or best_count < min_points:
         return None
     # Two refits: the least-squares line on the inliers, then the inliers of that line.

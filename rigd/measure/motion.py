@@ -45,16 +45,22 @@ class SurfaceMotion:
 
     def displacement_at(self, c_xy: tuple[float, float]) -> tuple[float, float]:
         """Displacement (px) centred on c: solves (q + H q) / 2 = c by fixed point."""
-        c = np.array([c_xy], np.float64)
-        q = c.copy()
-        d = np.zeros((1, 2))
+        # One point: plain floats (numpy's per-call overhead dominates 2-vectors).
+        h00, h01, h02, h10, h11, h12, h20, h21, h22 = self.H.ravel().tolist()
+        cx, cy = float(c_xy[0]), float(c_xy[1])
+        qx, qy = cx, cy
+        dx = dy = 0.0
         for _ in range(30):
-            d = transfer(self.H, q) - q
-            q_new = c - 0.5 * d
-            if float(np.abs(q_new - q).max()) < 1e-9:
+            w = h20 * qx + h21 * qy + h22
+            if abs(w) < 1e-12:
+                w = 1e-12  # as `transfer`
+            dx = (h00 * qx + h01 * qy + h02) / w - qx
+            dy = (h10 * qx + h11 * qy + h12) / w - qy
+            nx, ny = cx - 0.5 * dx, cy - 0.5 * dy
+            if max(abs(nx - qx), abs(ny - qy)) < 1e-9:
                 break
-            q = q_new
-        return float(d[0, 0]), float(d[0, 1])
+            qx, qy = nx, ny
+        return dx, dy
 
     def velocity_at(self, c_xy: tuple[float, float], dt_s: float) -> tuple[float, float]:
         """Instantaneous image velocity (px/s) at c from the motion's generator.
@@ -78,13 +84,19 @@ class SurfaceMotion:
         if float(np.abs(x).max()) > 0.8:  # outside the series' reach: central difference
             d = self.displacement_at(c_xy)
             return d[0] / dt_s, d[1] / dt_s
-        log = np.zeros((3, 3))
-        term = np.eye(3)
-        for k in range(1, 60):
-            term = term @ x
-            log += term * ((-1.0) ** (k + 1) / k)
-            if float(np.abs(term).max()) < 1e-12:
+        # log A = 2 sum_j Y^(2j+1) / (2j+1), Y = (A - I)(A + I)^-1 = X (X + 2I)^-1: the
+        # Mercator series' logarithm, but |Y| ~ |X| / 2 and only odd powers, so a handful
+        # of terms instead of ~15 (the ordered stage evaluates this a dozen times a pair).
+        y = x @ np.linalg.inv(x + 2.0 * np.eye(3))
+        y2 = y @ y
+        term = y
+        log = y.copy()
+        for j in range(1, 40):
+            term = term @ y2
+            log += term / (2 * j + 1)
+            if float(np.abs(term).max()) < 1e-13:
                 break
+        log *= 2.0
         # at the centre (0, 0, 1): q' = L q, image velocity (L02 - 0 L22, L12 - 0 L22)
         return float(log[0, 2]) * s / dt_s, float(log[1, 2]) * s / dt_s
 

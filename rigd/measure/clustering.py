@@ -104,6 +104,11 @@ def cluster(features: FloatArray, road_seed: npt.NDArray[np.bool_], tyre_seed: F
     # updated. The joins (order, labels, stop) are exactly the one-at-a-time rule's.
     diff_all = fn[:, None, :] - fn[None, :, :]
     pair = np.sqrt(np.einsum("ijk,ijk->ij", diff_all, diff_all))
+    # members per cluster: from k members on, every point's k nearest are all finite
+    # (given finite features)
+    finite_all = bool(np.isfinite(fn).all()) and (seeds is None or bool(np.isfinite(seeds).all()))
+    size = {Label.ROAD: int(road_seed.sum()),
+            Label.TYRE: 0 if seeds is None else seeds.shape[0]}
     joined_tyre = 0
     for _ in range(n):
         flat = int(dist.argmin())
@@ -115,6 +120,7 @@ def cluster(features: FloatArray, road_seed: npt.NDArray[np.bool_], tyre_seed: F
         joined_tyre += label is Label.TYRE
         free[i] = False
         dist[i] = inf
+        size[label] += 1
         # Insert the new member's distance into every free point's k nearest for that
         # cluster (points already joined keep an infinite distance).
         d_new = pair[i]
@@ -124,10 +130,13 @@ def cluster(features: FloatArray, road_seed: npt.NDArray[np.bool_], tyre_seed: F
             merged = np.sort(np.concatenate([m[ins, : k - 1], d_new[ins, None]], axis=1),
                              axis=1)
             m[ins] = merged
-            finite = np.isfinite(merged)
-            counts = finite.sum(axis=1)
-            total = np.where(finite, merged, 0.0).sum(axis=1)
-            dist[ins, col] = np.where(counts > 0, total / np.maximum(counts, 1), inf)
+            if finite_all and size[label] >= k:
+                dist[ins, col] = merged.sum(axis=1) / k
+            else:
+                finite = np.isfinite(merged)
+                counts = finite.sum(axis=1)
+                total = np.where(finite, merged, 0.0).sum(axis=1)
+                dist[ins, col] = np.where(counts > 0, total / np.maximum(counts, 1), inf)
     return Clusters(labels, joined_tyre)
 
 

@@ -327,10 +327,15 @@ class SlipEstimator:
         # the clusters; they feed the dense contact search, the velocities and the next
         # pair's motion-compensated tracking.
         thr = c.motion_ransac_px * math.sqrt(k)
+        road_guess = tyre_guess = None
+        if self._motion_pred is not None:
+            pred_road, pred_tyre, k_prev = self._motion_pred
+            road_guess = _scaled(pred_road.H, k / k_prev)
+            tyre_guess = _scaled(pred_tyre.H, k / k_prev)
         road_motion = fit_motion(m.p0[road_mask], m.p1[road_mask], threshold_px=thr,
-                                 min_points=c.min_road)
+                                 min_points=c.min_road, guess=road_guess)
         tyre_motion = fit_motion(m.p0[tyre_mask], m.p1[tyre_mask], threshold_px=thr,
-                                 min_points=c.min_tyre)
+                                 min_points=c.min_tyre, guess=tyre_guess)
         if tyre_motion is None or tyre_motion.n < c.min_motion_inliers:
             # The tyre cluster is thin (its seeds were lost): the dominant plane motion of
             # the matches above the contact row that are not road.

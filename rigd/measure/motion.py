@@ -153,13 +153,27 @@ def recruit(motion: SurfaceMotion, p0: FloatArray, p1: FloatArray,
 
 
 def fit_motion(p0: FloatArray, p1: FloatArray, *, threshold_px: float,
-               min_points: int = 8, initial: FloatArray | None = None) -> SurfaceMotion | None:
+               min_points: int = 8, initial: FloatArray | None = None,
+               guess: FloatArray | None = None,
+               guess_fraction: float = 0.8) -> SurfaceMotion | None:
     """RANSAC homography p0 -> p1 with a least-squares refit on the inliers; with an
-    `initial` model, its inliers replace RANSAC's (one refit)."""
+    `initial` model, its inliers replace RANSAC's (one refit). A `guess` (the motion
+    predicted from the previous pair) that explains `guess_fraction` of the points
+    replaces RANSAC's hypotheses: its inliers are a consensus set as good as RANSAC's,
+    and the two refits then converge to the same model (RANSAC costs ~0.5 ms a call)."""
     n = p0.shape[0]
     if n < max(min_points, 4):
         return None
-    if initial is None:
+    guessed = None
+    if guess is not None and initial is None:
+        g_inl = np.linalg.norm(transfer(guess, p0) - p1, axis=1) < threshold_px
+        if g_inl.sum() >= max(min_points, guess_fraction * n):
+            guessed = g_inl
+    if guessed is not None:
+        assert guess is not None
+        H, inl = guess, guessed
+        refits = 2
+    elif initial is None:
         H, mask = cv2.findHomography(p0.reshape(-1, 1, 2), p1.reshape(-1, 1, 2), cv2.RANSAC,
                                      threshold_px, maxIters=300, confidence=0.995)
         if H is None or mask is None:
@@ -182,7 +196,10 @@ def fit_motion(p0: FloatArray, p1: FloatArray, *, threshold_px: float,
         new = err < threshold_px
         if new.sum() < min_points:
             break
+        stable = bool(np.array_equal(new, inl))
         H, inl = H2, new
+        if stable:
+            break  # another refit would fit the same points again: the same model
     H = np.asarray(H, np.float64)
     err = np.linalg.norm(transfer(H, p0[inl]) - p1[inl], axis=1)
     rms = float(np.sqrt(np.mean(err**2)))
@@ -215,13 +232,13 @@ def edge_shift_profile(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
     # one spare column each side: base column j + 1 is image column x0 + j
     t = np.array([[1.0, 0.0, x0 - 1], [0.0, 1.0, y0], [0.0, 0.0, 1.0]])
     shift = np.zeros(hgt)
+    # H, then the current per-row shift: frame t+k warped once, then sampled with a map.
+    base = cv2.warpPerspective(img1, h @ t, (w + 2, hgt),
+                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
+    ys = np.repeat(np.arange(hgt, dtype=np.float32)[:, None], w, axis=1)
     for _ in range(3):
-        # H followed by the current per-row shift: sample with a map.
-        base = cv2.warpPerspective(img1, h @ t, (w + 2, hgt),
-                                   flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                   borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
         xs = np.arange(w, dtype=np.float32)[None, :] + 1.0 + shift[:, None].astype(np.float32)
-        ys = np.repeat(np.arange(hgt, dtype=np.float32)[:, None], w, axis=1)
         warped = cv2.remap(base, xs.astype(np.float32), ys, cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_REPLICATE)
         gx = np.gradient(warped, axis=1)

@@ -12,6 +12,7 @@ nearest distance exceeds a threshold. What is left over is outliers.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -109,6 +110,9 @@ def cluster(features: FloatArray, road_seed: npt.NDArray[np.bool_], tyre_seed: F
     finite_all = bool(np.isfinite(fn).all()) and (seeds is None or bool(np.isfinite(seeds).all()))
     size = {Label.ROAD: int(road_seed.sum()),
             Label.TYRE: 0 if seeds is None else seeds.shape[0]}
+    if finite_all:
+        return Clusters(labels, _join_in_order(pair, near[Label.TYRE], near[Label.ROAD], dist,
+                                               free, labels, threshold))
     joined_tyre = 0
     for _ in range(n):
         flat = int(dist.argmin())
@@ -138,6 +142,52 @@ def cluster(features: FloatArray, road_seed: npt.NDArray[np.bool_], tyre_seed: F
                 total = np.where(finite, merged, 0.0).sum(axis=1)
                 dist[ins, col] = np.where(counts > 0, total / np.maximum(counts, 1), inf)
     return Clusters(labels, joined_tyre)
+
+
+def _join_in_order(pair: FloatArray, near_tyre: FloatArray, near_road: FloatArray,
+                   dist: FloatArray, free: npt.NDArray[np.bool_], labels: npt.NDArray[np.int8],
+                   threshold: float) -> int:
+    """The one-at-a-time agglomeration over the free points, in plain Python: each join
+    touches a few dozen points, where numpy's per-call overhead would dominate. The same
+    arithmetic as the vectorised rule (k nearest kept sorted, their mean), so the same
+    joins in the same order (ties: lowest index, tyre first, as numpy's argmin); needs
+    finite distances. Returns the number of points that joined the tyre."""
+    inf = math.inf
+    near = (near_tyre.tolist(), near_road.tolist())
+    link = (dist[:, 0].tolist(), dist[:, 1].tolist())
+    todo = np.flatnonzero(free).tolist()  # ascending: ties go to the lowest index
+    joined_tyre = 0
+    while todo:
+        best, bi, bc = inf, -1, 0
+        lt, lr = link
+        for j in todo:
+            if lt[j] < best:
+                best, bi, bc = lt[j], j, 0
+            if lr[j] < best:
+                best, bi, bc = lr[j], j, 1
+        if not best <= threshold:
+            break
+        labels[bi] = Label.TYRE if bc == 0 else Label.ROAD
+        joined_tyre += bc == 0
+        todo.remove(bi)
+        row, members, lk = pair[bi].tolist(), near[bc], link[bc]
+        for j in todo:
+            d = row[j]
+            m = members[j]
+            if d < m[-1]:
+                # insert d into the sorted k nearest (the largest drops out)
+                pos = len(m) - 1
+                while pos > 0 and m[pos - 1] > d:
+                    m[pos] = m[pos - 1]
+                    pos -= 1
+                m[pos] = d
+                total, count = 0.0, 0
+                for v in m:
+                    if v != inf:
+                        total += v
+                        count += 1
+                lk[j] = total / count if count else inf
+    return joined_tyre
 
 
 def _cluster_centroid(fn: FloatArray, seeds: FloatArray | None, labels: npt.NDArray[np.int8],

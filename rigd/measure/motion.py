@@ -117,16 +117,17 @@ class SurfaceMotion:
         hn = hn / hn[2, 2]
         q0 = (self.p0 - centre) / scale
         qc = (np.array([c_xy], np.float64) - centre) / scale
-        base = transfer(hn, q0)
-        base_c = transfer(hn, qc)[0, 0]
         eps = 1e-6
-        jac = np.empty((2 * n, 8))
-        grad = np.empty(8)
-        for j in range(8):
-            hp = hn.copy()
-            hp.flat[j] += eps
-            jac[:, j] = ((transfer(hp, q0) - base) / eps).ravel()
-            grad[j] = (transfer(hp, qc)[0, 0] - base_c) / eps
+        # the model and its 8 perturbations (forward differences), applied all at once
+        hs = np.repeat(hn[None], 9, axis=0)
+        hs.reshape(9, 9)[1:, :8] += eps * np.eye(8)
+        pts = np.concatenate([q0, qc])
+        q = np.einsum("nk,jmk->jnm", pts, hs[:, :, :2]) + hs[:, None, :, 2]
+        w = q[:, :, 2:3]
+        moved = q[:, :, :2] / np.where(np.abs(w) < 1e-12, 1e-12, w)  # as `transfer`
+        diff = (moved[1:] - moved[0]) / eps  # (8, n + 1, 2)
+        jac = diff[:, :n].reshape(8, 2 * n).T
+        grad = diff[:, n, 0]
         try:
             inv = np.linalg.inv(jac.T @ jac)
         except np.linalg.LinAlgError:

@@ -26,8 +26,8 @@ class MeasureConfig:
     lk_window_px: int = 21
     lk_levels: int = 4
     lk_max_fb_error_px: float = 0.7  # forward-backward consistency: rejects drift
-    lk_comp_levels: int = 1  # pyramid levels after motion compensation (small residuals:
-    # one level is enough and costs half of two; same accuracy on the synthetic scenes)
+    lk_comp_levels: int = 0  # pyramid levels after motion compensation (small residuals:
+    # none needed, a third of the cost of two; the same accuracy on the synthetic scenes)
     # -- windows (steps 2, 4, 6) --------------------------------------------------------
     initial_contact_y_px: float | None = None  # None: the middle of the image
     window_half_height_px: int = 70  # tyre above / road below the contact point

@@ -7,5 +7,8 @@
 `motion` fits each surface's plane motion (homography) and evaluates it at the contact
 point; by default the velocities come from there (the paper's lines in `velocity` remain
 fitted and selectable), see `estimator` for where and why the defaults deviate.
+`bootstrap` gives the first pair's motions (no model yet: the road's shear by phase
+correlation, the tyre by SIFT); `quality` the contact row's standard error and the tyre
+speed's edge-row correction that feed step 10's validity gates.
 `estimator.SlipEstimator` holds all the state and runs the steps in frame order.
 """

@@ -48,14 +48,16 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from rigd.measure.bootstrap import road_shear_guess, sift_tyre_matches
 from rigd.measure.clustering import Label, cluster
 from rigd.measure.config import MeasureConfig
 from rigd.measure.contact import ContactPoint, DenseContact, dense_contact
 from rigd.measure.homography import fit_road_plane
-from rigd.measure.linefit import LineFit, fit_line
+from rigd.measure.linefit import LineFit
 from rigd.measure.matches import Matches
-from rigd.measure.motion import SurfaceMotion, edge_shift_profile, fit_motion, recruit
+from rigd.measure.motion import SurfaceMotion, fit_motion, recruit
 from rigd.measure.outliers import vertical_inliers
+from rigd.measure.quality import contact_sigma, edge_correction
 from rigd.measure.slip import interval_frames, slip_ratio, slip_sigma
 from rigd.measure.tracker import CompensatedLk, FrameFeatures, make_tracker
 from rigd.measure.types import Reason, SlipSample
@@ -113,28 +115,6 @@ class StepTimes:
         self.last_ms[name] = ms
         self.total_ms[name] = self.total_ms.get(name, 0.0) + ms
         return now
-
-
-def _strip_shifts(a: npt.NDArray[np.float32], b: npt.NDArray[np.float32], strip: int,
-                  pre_shift: int) -> tuple[FloatArray, FloatArray]:
-    """Horizontal shift of b against a in overlapping strips of rows, by phase
-    correlation (b pre-shifted by `pre_shift` px); strips with a weak peak are dropped."""
-    w = a.shape[1]
-    s = max(-(w - 32), min(w - 32, pre_shift))
-    if s >= 0:
-        a_c, b_c = a[:, : w - s], b[:, s:]
-    else:
-        a_c, b_c = a[:, -s:], b[:, : w + s]
-    win = cv2.createHanningWindow((a_c.shape[1], strip), cv2.CV_32F)
-    centres: list[float] = []
-    shifts: list[float] = []
-    for s0 in range(0, a.shape[0] - strip + 1, max(1, strip // 2)):
-        (dx, _), response = cv2.phaseCorrelate(np.ascontiguousarray(a_c[s0:s0 + strip]),
-                                               np.ascontiguousarray(b_c[s0:s0 + strip]), win)
-        if response > 0.2:
-            centres.append(s0 + 0.5 * strip)
-            shifts.append(dx + s)
-    return np.asarray(centres, np.float64), np.asarray(shifts, np.float64)
 
 
 def _concat(a: Matches, b: Matches) -> Matches:
@@ -284,7 +264,10 @@ class SlipEstimator:
             # may turn by tens of degrees per frame at speed) by SIFT, which is invariant
             # to the rotation; from the next pair on both are tracked compensated.
             m = self._track_compensated(f0, f1, select, r, self._initial_motion[0], None)
-            m = _concat(m, self._sift_tyre(f0, f1, (win[0], r), (x_lo, x_hi), max_dy))
+            if self._sift is None:
+                self._sift = cv2.SIFT_create(nfeatures=c.max_keypoints)
+            m = _concat(m, sift_tyre_matches(self._sift, f0.image, f1.image, (win[0], r),
+                                             (x_lo, x_hi), max_dy, c.sift_ratio))
         else:
             track = self.tracker.match(f0, f1, select, guess, max_dy)
             m = Matches(f0.points[track.index0], track.p1_raw.astype(np.float64))
@@ -428,7 +411,10 @@ class SlipEstimator:
             v_tyre = tyre_motion.velocity_at(at, dt)[0]
             se_tyre = tyre_motion.displacement_se_px(at) / dt
             if dense is not None and c.edge_rows_px > 0:
-                corr = self._edge_correction(f0, f1, tyre_motion, dense, r_new, -1)
+                corr = edge_correction(f0.image, f1.image, tyre_motion, dense, r_new, -1,
+                                       block_px=c.dense_block_px,
+                                       chord_tol_px=c.dense_chord_tol_px,
+                                       edge_rows_px=c.edge_rows_px)
                 if corr is not None:
                     edge_fraction = abs(corr[0] / dt) / max(abs(v_road), abs(v_tyre), 1e-9)
                     v_tyre += corr[0] / dt
@@ -450,8 +436,9 @@ class SlipEstimator:
                 sigma_v = math.hypot(sigma_v, d_tyre / v_road)
             else:
                 sigma_v = math.inf
-        sigma_r, sens = self._contact_sigma(road_motion, tyre_motion, dense, x_c, r_new, dt,
-                                            v_tyre, v_road)
+        sigma_r, sens = contact_sigma(road_motion, tyre_motion, dense, x_c, r_new, dt, v_tyre,
+                                      v_road, contact_gain=c.contact_gain,
+                                      last_innovation_px=contact.last_innovation_px)
         if dense is None and c.contact_method != "dense":
             # The clusters' contact: somewhere between the lowest tyre point and the highest
             # road point below it in the tyre's columns (uniform: gap / sqrt(12)), plus the
@@ -580,62 +567,6 @@ class SlipEstimator:
             return None
         return x, edge(x)
 
-    def _contact_sigma(self, road_motion: SurfaceMotion | None,
-                       tyre_motion: SurfaceMotion | None, dense: DenseContact | None,
-                       x_c: float, r: float, dt: float, v_tyre: float,
-                       v_road: float) -> tuple[float, float]:
-        """(standard error of the contact row used, |d slip / d row|).
-
-        The slip depends on the row through the surfaces' different velocity gradients
-        (the road's parallax, the tyre's rotation): ds/dR = (g_t v_r - g_r v_t) / v_r^2. The
-        row's error: the spread of the chord's blocks over their number, and the part of
-        the latest innovation the eq. 7 filter has not followed yet."""
-        if road_motion is None or tyre_motion is None or v_road == 0.0 or dt <= 0:
-            return math.inf, 0.0
-
-        def grad(mo: SurfaceMotion) -> float:
-            up = mo.displacement_at((x_c, r - 1.0))[0]
-            down = mo.displacement_at((x_c, r + 1.0))[0]
-            return 0.5 * (down - up) / dt
-
-        sens = abs(grad(tyre_motion) * v_road - grad(road_motion) * v_tyre) / v_road**2
-        if dense is None:
-            return math.inf, sens
-        measured = dense.spread_px / math.sqrt(max(dense.n_blocks, 1))
-        lag = (1.0 - self.config.contact_gain) * abs(self.contact.last_innovation_px
-                                                     if self.contact else 0.0)
-        # a chord of one block has no spread: at least half a pixel (the cut's resolution)
-        return math.hypot(max(measured, 0.5), lag), sens
-
-    def _edge_correction(self, f0: FrameFeatures, f1: FrameFeatures, motion: SurfaceMotion,
-                         dense: DenseContact, r: float, side: int) -> tuple[float, float] | None:
-        """The surface's residual displacement at the contact row, measured on the rows
-        just above (side -1) or below (+1) the edge in the chord's columns and extrapolated
-        linearly to the edge: (residual px, its standard error px)."""
-        c = self.config
-        ok = np.isfinite(dense.block_y_px) & (np.abs(dense.block_y_px - dense.y_px)
-                                              <= c.dense_chord_tol_px)
-        if not ok.any():
-            return None
-        half = 0.5 * c.dense_block_px
-        x0 = int(dense.block_x_px[ok].min() - half)
-        x1 = int(dense.block_x_px[ok].max() + half)
-        gap = 2  # rows next to the edge mix both surfaces (interpolation, blur)
-        offs = np.arange(gap + 1, gap + 1 + c.edge_rows_px)
-        rows = np.round(r + side * offs).astype(np.int_)
-        shift, weight = edge_shift_profile(f0.image, f1.image, motion.H, rows, (x0, x1))
-        good = np.isfinite(shift) & (weight > 0)
-        if good.sum() < 4:
-            return None
-        y, d, wt = rows[good].astype(np.float64), shift[good], weight[good]
-        a = np.column_stack([np.ones(y.size), y - r])
-        sw = np.sqrt(wt / wt.mean())
-        coef, *_ = np.linalg.lstsq(a * sw[:, None], d * sw, rcond=None)
-        res = (d - a @ coef) * sw
-        dof = max(y.size - 2, 1)
-        cov = np.linalg.pinv((a * sw[:, None]).T @ (a * sw[:, None])) * float(res @ res) / dof
-        return float(coef[0]), math.sqrt(max(float(cov[0, 0]), 0.0))
-
     def _remember_motion(self, road: SurfaceMotion | None, tyre: SurfaceMotion | None,
                          k: int) -> None:
         """Motions predicting the next pair; one surface missing keeps its previous motion
@@ -657,40 +588,6 @@ class SlipEstimator:
             tyre = SurfaceMotion(_scaled(old_tyre.H, k / k_prev), old_tyre.inliers,
                                  old_tyre.rms_px, old_tyre.p0, old_tyre.d)
         self._motion_pred = (road, tyre, k)
-
-    def _sift_tyre(self, f0: FrameFeatures, f1: FrameFeatures, rows: tuple[float, float],
-                   cols: tuple[float, float], max_dy: float) -> Matches:
-        """SIFT matches of the tyre region (rows above the contact), for a first tyre
-        motion; computed only while no tyre motion is known."""
-        h, w = f0.image.shape[:2]
-        y0, y1 = max(0, int(rows[0])), min(h, int(rows[1]))
-        x0, x1 = max(0, int(cols[0])), min(w, int(cols[1]))
-        if y1 - y0 < 8 or x1 - x0 < 8:
-            return Matches.empty()
-        if self._sift is None:
-            self._sift = cv2.SIFT_create(nfeatures=self.config.max_keypoints)
-        m0 = np.zeros((h, w), np.uint8)
-        m0[y0:y1, x0:x1] = 255
-        m1 = np.zeros((h, w), np.uint8)
-        m1[max(0, int(y0 - max_dy)):min(h, int(y1 + max_dy)), :] = 255
-        k0, d0 = self._sift.detectAndCompute(f0.image, m0)
-        k1, d1 = self._sift.detectAndCompute(f1.image, m1)
-        if d0 is None or d1 is None or len(k0) < 2 or len(k1) < 2:
-            return Matches.empty()
-        p0 = np.array([k.pt for k in k0], np.float64)
-        p1 = np.array([k.pt for k in k1], np.float64)
-        knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2)
-        i0: list[int] = []
-        i1: list[int] = []
-        for pair in knn:
-            if len(pair) == 2 and pair[0].distance < self.config.sift_ratio * pair[1].distance:
-                i0.append(pair[0].queryIdx)
-                i1.append(pair[0].trainIdx)
-        if not i0:
-            return Matches.empty()
-        a, b = p0[i0], p1[i1]
-        keep = np.abs(b[:, 1] - a[:, 1]) <= max_dy
-        return Matches(a[keep], b[keep])
 
     def _refit_off_edge(self, m: Matches, road: npt.NDArray[np.bool_],
                         tyre: npt.NDArray[np.bool_], dense: DenseContact,
@@ -733,45 +630,13 @@ class SlipEstimator:
                 np.array([[1.0, ln.slope * dt, ln.intercept * dt], [0.0, 1.0, 0.0],
                           [0.0, 0.0, 1.0]]) for ln in (road, tyre))
             return np.column_stack([v * dt, np.zeros_like(v)])
-        # No model yet: the road's shift in strips of rows below the contact by phase
-        # correlation of high-passed images (the static shading, vignetting and the
-        # tyre's shadow, would pull the peak to zero). One shift for the whole region
-        # fails at speed: parallax shears it by tens of pixels. Above the contact, the
-        # paper's no-slip start: the tyre moves like the road at the contact row.
-        strip = 24
-        h_img, w_img = f0.image.shape[:2]
-        x0 = max(0, int(p[:, 0].min()) - 8)
-        x1 = min(w_img, int(p[:, 0].max()) + 8)
-        y_lo = max(0, int(contact_y))
-        y_hi = min(h_img, int(road_rows[1]))
-        if x1 - x0 < 32 or y_hi - y_lo < strip:
+        # No model yet: the road's shear from phase correlation (bootstrap.py).
+        first = road_shear_guess(f0.image, f1.image, p, contact_y, road_rows, self._rng)
+        if first is None:
             return None
-        a_img = f0.image[y_lo:y_hi, x0:x1].astype(np.float32)
-        b_img = f1.image[y_lo:y_hi, x0:x1].astype(np.float32)
-        a_img -= cv2.GaussianBlur(a_img, (0, 0), 4.0)
-        b_img -= cv2.GaussianBlur(b_img, (0, 0), 4.0)
-        centres, shifts = _strip_shifts(a_img, b_img, strip, 0)
-        if shifts.size:
-            # Second pass with frame t+k pre-shifted by the typical shift: at speed the
-            # shift is a good part of the strip's width and the overlap too small.
-            centres, shifts = _strip_shifts(a_img, b_img, strip // 2,
-                                            round(float(np.median(shifts))))
-        if not centres.size:
-            return None
-        yc, sh = centres + y_lo, shifts
-        y = np.maximum(p[:, 1], contact_y)
-        a, b = float(np.median(sh)), 0.0
-        if yc.size >= 3:
-            line = fit_line(yc, sh, tol=2.0,
-                            iterations=20, rng=self._rng, min_points=2)
-            if line is not None:
-                a, b = line.intercept, line.slope
-        # As motions for the compensated tracker: the road sheared by its parallax, the
-        # tyre shifted like the road at the contact row.
-        road_h = np.array([[1.0, b, a], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-        tyre_h = np.array([[1.0, 0.0, a + b * contact_y], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+        guess, road_h, tyre_h = first
         self._initial_motion = (road_h, tyre_h)
-        return np.column_stack([a + b * y, np.zeros_like(y)])
+        return guess
 
     def _initial_tyre_seed(self, m: Matches, feats: FloatArray, road_seed: npt.NDArray[np.bool_],
                            seed_err: float) -> FloatArray:

@@ -1,0 +1,118 @@
+"""The first pair's motions, before any motion model exists (estimator, step 2).
+
+Motion-compensated tracking needs a predicted motion per surface. For the first pair
+there is none: the road's shift is measured by phase correlation in strips of rows below
+the contact (parallax shears it, so one shift per strip), the tyre is assumed to move like
+the road at the contact row (the paper's no-slip start), and the tyre's actual motion is
+bootstrapped from SIFT matches, which are invariant to its rotation.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from rigd.measure.linefit import fit_line
+from rigd.measure.matches import Matches
+
+FloatArray = npt.NDArray[np.float64]
+Image = npt.NDArray[np.uint8]
+
+
+def strip_shifts(a: npt.NDArray[np.float32], b: npt.NDArray[np.float32], strip: int,
+                 pre_shift: int) -> tuple[FloatArray, FloatArray]:
+    """Horizontal shift of b against a in overlapping strips of rows, by phase
+    correlation (b pre-shifted by `pre_shift` px); strips with a weak peak are dropped."""
+    w = a.shape[1]
+    s = max(-(w - 32), min(w - 32, pre_shift))
+    if s >= 0:
+        a_c, b_c = a[:, : w - s], b[:, s:]
+    else:
+        a_c, b_c = a[:, -s:], b[:, : w + s]
+    win = cv2.createHanningWindow((a_c.shape[1], strip), cv2.CV_32F)
+    centres: list[float] = []
+    shifts: list[float] = []
+    for s0 in range(0, a.shape[0] - strip + 1, max(1, strip // 2)):
+        (dx, _), response = cv2.phaseCorrelate(np.ascontiguousarray(a_c[s0:s0 + strip]),
+                                               np.ascontiguousarray(b_c[s0:s0 + strip]), win)
+        if response > 0.2:
+            centres.append(s0 + 0.5 * strip)
+            shifts.append(dx + s)
+    return np.asarray(centres, np.float64), np.asarray(shifts, np.float64)
+
+
+def road_shear_guess(img0: Image, img1: Image, p: FloatArray, contact_y: float,
+                     road_rows: tuple[float, float], rng: np.random.Generator
+                     ) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+    """(displacement guess per point, road motion, tyre motion) for a pair without a model:
+    the road's shift in strips of rows below the contact by phase correlation of high-passed
+    images (the static shading, vignetting and the tyre's shadow would pull the peak to
+    zero). One shift for the whole region fails at speed: parallax shears it by tens of
+    pixels. Above the contact, the paper's no-slip start: the tyre moves like the road at
+    the contact row. None when the region is too small or nothing correlates."""
+    strip = 24
+    h_img, w_img = img0.shape[:2]
+    x0 = max(0, int(p[:, 0].min()) - 8)
+    x1 = min(w_img, int(p[:, 0].max()) + 8)
+    y_lo = max(0, int(contact_y))
+    y_hi = min(h_img, int(road_rows[1]))
+    if x1 - x0 < 32 or y_hi - y_lo < strip:
+        return None
+    a_img = img0[y_lo:y_hi, x0:x1].astype(np.float32)
+    b_img = img1[y_lo:y_hi, x0:x1].astype(np.float32)
+    a_img -= cv2.GaussianBlur(a_img, (0, 0), 4.0)
+    b_img -= cv2.GaussianBlur(b_img, (0, 0), 4.0)
+    centres, shifts = strip_shifts(a_img, b_img, strip, 0)
+    if shifts.size:
+        # Second pass with frame t+k pre-shifted by the typical shift: at speed the
+        # shift is a good part of the strip's width and the overlap too small.
+        centres, shifts = strip_shifts(a_img, b_img, strip // 2,
+                                       round(float(np.median(shifts))))
+    if not centres.size:
+        return None
+    yc, sh = centres + y_lo, shifts
+    y = np.maximum(p[:, 1], contact_y)
+    a, b = float(np.median(sh)), 0.0
+    if yc.size >= 3:
+        line = fit_line(yc, sh, tol=2.0, iterations=20, rng=rng, min_points=2)
+        if line is not None:
+            a, b = line.intercept, line.slope
+    # As motions for the compensated tracker: the road sheared by its parallax, the
+    # tyre shifted like the road at the contact row.
+    road_h = np.array([[1.0, b, a], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    tyre_h = np.array([[1.0, 0.0, a + b * contact_y], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    return np.column_stack([a + b * y, np.zeros_like(y)]), road_h, tyre_h
+
+
+def sift_tyre_matches(sift: cv2.SIFT, img0: Image, img1: Image, rows: tuple[float, float],
+                      cols: tuple[float, float], max_dy: float, ratio: float) -> Matches:
+    """SIFT matches of the tyre region (rows above the contact), for a first tyre
+    motion; computed only while no tyre motion is known."""
+    h, w = img0.shape[:2]
+    y0, y1 = max(0, int(rows[0])), min(h, int(rows[1]))
+    x0, x1 = max(0, int(cols[0])), min(w, int(cols[1]))
+    if y1 - y0 < 8 or x1 - x0 < 8:
+        return Matches.empty()
+    m0 = np.zeros((h, w), np.uint8)
+    m0[y0:y1, x0:x1] = 255
+    m1 = np.zeros((h, w), np.uint8)
+    m1[max(0, int(y0 - max_dy)):min(h, int(y1 + max_dy)), :] = 255
+    k0, d0 = sift.detectAndCompute(img0, m0)
+    k1, d1 = sift.detectAndCompute(img1, m1)
+    if d0 is None or d1 is None or len(k0) < 2 or len(k1) < 2:
+        return Matches.empty()
+    p0 = np.array([k.pt for k in k0], np.float64)
+    p1 = np.array([k.pt for k in k1], np.float64)
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2)
+    i0: list[int] = []
+    i1: list[int] = []
+    for pair in knn:
+        if len(pair) == 2 and pair[0].distance < ratio * pair[1].distance:
+            i0.append(pair[0].queryIdx)
+            i1.append(pair[0].trainIdx)
+    if not i0:
+        return Matches.empty()
+    a, b = p0[i0], p1[i1]
+    keep = np.abs(b[:, 1] - a[:, 1]) <= max_dy
+    return Matches(a[keep], b[keep])

@@ -63,6 +63,7 @@ from rigd.measure.tracker import CompensatedLk, FrameFeatures, make_tracker
 from rigd.measure.types import Reason, SlipSample
 from rigd.measure.undistort import Calibration, Undistorter
 from rigd.measure.velocity import road_velocity, tyre_velocity
+from rigd.measure.windows import select_keypoints
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -232,24 +233,10 @@ class SlipEstimator:
         # Step 2: keypoints of frame t in the window and the road region, matched in t+k.
         r = contact.y_px
         hh = c.window_half_height_px
-        win = (max(0.0, r - hh), min(float(h_img), r + hh))
-        road = (min(float(h_img) - 1, r + c.road_gap_px),
-                min(float(h_img), r + c.road_gap_px + c.road_height_px))
+        win_sel = select_keypoints(f0.points, r, (h_img, w_img), c)
+        win, road = win_sel.window_rows_px, win_sel.road_rows_px
+        (x_lo, x_hi), select = win_sel.cols_px, win_sel.select
         p = f0.points
-        x_c = c.contact_x_px if c.contact_x_px is not None else w_img / 2
-        x_lo = max(float(c.window_margin_x_px), x_c - c.window_half_width_px)
-        x_hi = min(float(w_img - c.window_margin_x_px), x_c + c.window_half_width_px)
-        in_x = (p[:, 0] >= x_lo) & (p[:, 0] < x_hi)
-        rows = (p[:, 1] >= win[0]) & (p[:, 1] < max(win[1], road[1]))
-        select = np.flatnonzero(in_x & rows)
-        below = p[select, 1] > r
-        if 0 < c.max_road_points < int(below.sum()):
-            # The road below the contact is rich in keypoints, the tyre is not: only the
-            # road's are thinned (evenly in the detector's order, so every part of the
-            # region keeps its share), which bounds the clustering's cost.
-            sel_road = select[below]
-            keep = np.linspace(0, sel_road.size - 1, c.max_road_points).astype(int)
-            select = np.sort(np.concatenate([select[~below], sel_road[keep]]))
         self._initial_motion = None
         guess = self._predict_displacement(f0, f1, p[select], dt, r, road)
         max_dy = c.max_dy_px * k + c.max_dy_ratio * (

@@ -1,0 +1,52 @@
+"""Step 2's regions: which keypoints of frame t are tracked into frame t+k.
+
+The window straddles the contact row (tyre above, road below) and is narrow enough that
+the road seen beside the tyre stays out; the road-only region below it gives the road
+plane (step 4). The road is rich in keypoints, the tyre is not: only the road's are
+thinned, which bounds the tracking's and the clustering's cost.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from rigd.measure.config import MeasureConfig
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class Windows:
+    window_rows_px: tuple[float, float]  # the contact-patch window's rows
+    road_rows_px: tuple[float, float]  # the road-only region's rows (below the window's centre)
+    cols_px: tuple[float, float]  # the window's columns
+    select: npt.NDArray[np.intp]  # indices of the keypoints tracked
+
+
+def select_keypoints(points: FloatArray, contact_y: float, image_hw: tuple[int, int],
+                     c: MeasureConfig) -> Windows:
+    """The regions around the contact row `contact_y` and the keypoints (N, 2) inside."""
+    h_img, w_img = image_hw
+    hh = c.window_half_height_px
+    win = (max(0.0, contact_y - hh), min(float(h_img), contact_y + hh))
+    road = (min(float(h_img) - 1, contact_y + c.road_gap_px),
+            min(float(h_img), contact_y + c.road_gap_px + c.road_height_px))
+    p = points
+    x_c = c.contact_x_px if c.contact_x_px is not None else w_img / 2
+    x_lo = max(float(c.window_margin_x_px), x_c - c.window_half_width_px)
+    x_hi = min(float(w_img - c.window_margin_x_px), x_c + c.window_half_width_px)
+    in_x = (p[:, 0] >= x_lo) & (p[:, 0] < x_hi)
+    rows = (p[:, 1] >= win[0]) & (p[:, 1] < max(win[1], road[1]))
+    select = np.flatnonzero(in_x & rows)
+    below = p[select, 1] > contact_y
+    if 0 < c.max_road_points < int(below.sum()):
+        # The road below the contact is rich in keypoints, the tyre is not: only the
+        # road's are thinned (evenly in the detector's order, so every part of the
+        # region keeps its share), which bounds the clustering's cost.
+        sel_road = select[below]
+        keep = np.linspace(0, sel_road.size - 1, c.max_road_points).astype(int)
+        select = np.sort(np.concatenate([select[~below], sel_road[keep]]))
+    return Windows(win, road, (x_lo, x_hi), select)

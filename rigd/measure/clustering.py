@@ -79,16 +79,20 @@ def cluster(features: FloatArray, road_seed: npt.NDArray[np.bool_], tyre_seed: F
     # For every point, the k smallest distances to each cluster's members (sorted).
     near = {Label.TYRE: np.full((n, k), inf), Label.ROAD: np.full((n, k), inf)}
 
-    def absorb(label: Label, members: FloatArray) -> None:
-        if members.shape[0] == 0:
+    # Every pairwise distance once (N is a few hundred): the road seeds are among the
+    # points, and each join then only looks up its row instead of recomputing it.
+    diff_all = fn[:, None, :] - fn[None, :, :]
+    pair = np.sqrt(np.einsum("ijk,ijk->ij", diff_all, diff_all))
+
+    def absorb(label: Label, d: FloatArray) -> None:
+        if d.shape[1] == 0:
             return
-        diff = fn[:, None, :] - members[None, :, :]
-        d = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
         near[label] = np.sort(np.concatenate([near[label], d], axis=1), axis=1)[:, :k]
 
-    absorb(Label.ROAD, fn[road_seed])
+    absorb(Label.ROAD, pair[:, road_seed])
     if seeds is not None:
-        absorb(Label.TYRE, seeds)
+        diff = fn[:, None, :] - seeds[None, :, :]
+        absorb(Label.TYRE, np.sqrt(np.einsum("ijk,ijk->ij", diff, diff)))
 
     def linkage(label: Label) -> FloatArray:
         m = near[label]
@@ -100,11 +104,8 @@ def cluster(features: FloatArray, road_seed: npt.NDArray[np.bool_], tyre_seed: F
 
     dist = np.column_stack([linkage(Label.TYRE), linkage(Label.ROAD)])
     dist[~free] = inf
-    # Every pairwise distance once (N is a few hundred): each join then only looks up its
-    # row instead of recomputing it, and only the free points whose k nearest change are
-    # updated. The joins (order, labels, stop) are exactly the one-at-a-time rule's.
-    diff_all = fn[:, None, :] - fn[None, :, :]
-    pair = np.sqrt(np.einsum("ijk,ijk->ij", diff_all, diff_all))
+    # Only the free points whose k nearest change are updated after a join. The joins
+    # (order, labels, stop) are exactly the one-at-a-time rule's.
     # members per cluster: from k members on, every point's k nearest are all finite
     # (given finite features)
     finite_all = bool(np.isfinite(fn).all()) and (seeds is None or bool(np.isfinite(seeds).all()))

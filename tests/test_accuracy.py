@@ -241,3 +241,30 @@ def test_corrupt_frames_are_never_valid_and_the_estimator_recovers() -> None:
             assert abs(sample.slip - truth.slip) <= MAX_VALID_ERROR
             recovered += i > 42
     assert recovered >= 10
+
+
+def test_dropped_frames_are_bridged_by_real_timestamps(
+        frames: dict[tuple[str, float], tuple[Scene, list[np.ndarray]]]) -> None:
+    """Half the frames dropped at random (as the daemon's queue does when it falls behind):
+    pairs span 2-5 frame intervals, measured over the true time between their frames."""
+    scene, images = _scene(frames, "braking-ramp", 4.0)
+    rng = np.random.default_rng(7)
+    keep = [i for i in range(len(images)) if i < 3 or rng.random() > 0.5]
+    est = SlipEstimator(MeasureConfig())
+    errors: list[float] = []
+    long_valid = 0
+    n = 0
+    for i in keep:
+        truth = scene.truth(i)
+        sample = est.update(est.extract(images[i]), round(truth.t_s * 1e9), i)
+        if sample.reason is Reason.STARTING:
+            continue
+        n += 1
+        if sample.valid:
+            errors.append(sample.slip - truth.slip)
+            long_valid += sample.dt_s > 0.015
+    e = np.asarray(errors)
+    assert len(e) >= 0.85 * n
+    assert long_valid >= 0.3 * n  # the bridged pairs are measured, not just skipped
+    assert 100 * float(np.sqrt(np.mean(e**2))) <= 0.6
+    assert 100 * float(np.max(np.abs(e))) <= 100 * MAX_VALID_ERROR

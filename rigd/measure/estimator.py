@@ -123,8 +123,20 @@ def _concat(a: Matches, b: Matches) -> Matches:
 
 
 def _scaled(h: FloatArray, factor: float) -> FloatArray:
-    """A homography's motion scaled to another interval (first order: I + f (H - I))."""
+    """A homography's motion scaled to another interval: the matrix power H^f (the same
+    motion continued for f times as long; a turning tyre's rotation grows with it),
+    through the eigen-decomposition; first order (I + f (H - I)) if that fails."""
     hn = h / h[2, 2]
+    if factor == 1.0:
+        return np.asarray(hn)
+    try:
+        w, v = np.linalg.eig(hn)
+        powered = (v * w.astype(np.complex128) ** factor) @ np.linalg.inv(v)
+        if np.all(np.isfinite(powered)) and np.abs(powered.imag).max() < 1e-6:
+            out = powered.real
+            return np.asarray(out / out[2, 2])
+    except np.linalg.LinAlgError:
+        pass
     return np.asarray(np.eye(3) + factor * (hn - np.eye(3)))
 
 
@@ -144,7 +156,9 @@ class SlipEstimator:
         self._v_road_px_s: float | None = None  # last measured, even if not valid
         # previous pair's surface motions (road, tyre) and its interval in frames: they
         # predict the next pair's motion (motion-compensated tracking)
-        self._motion_pred: tuple[SurfaceMotion, SurfaceMotion, int] | None = None
+        # the last pair's surface motions and that pair's interval (s): scaled by time, so
+        # a dropped frame (a longer interval) is predicted as well as a regular one
+        self._motion_pred: tuple[SurfaceMotion, SurfaceMotion, float] | None = None
         self.contact_x_px: float | None = None  # eq. 7-filtered column of the contact
         self._initial_motion: tuple[FloatArray, FloatArray] | None = None  # no model yet
         self._pred_age = 0  # pairs since both surfaces' motions were last measured
@@ -243,9 +257,9 @@ class SlipEstimator:
             float(np.max(np.abs(guess[:, 0]))) if guess is not None and guess.size else w_img / 4)
         compensate = c.compensate_motion and c.tracker == "lk"
         if compensate and self._motion_pred is not None:
-            road_m, tyre_m, k_prev = self._motion_pred
-            m = self._track_compensated(f0, f1, select, r, _scaled(road_m.H, k / k_prev),
-                                        _scaled(tyre_m.H, k / k_prev))
+            road_m, tyre_m, dt_prev = self._motion_pred
+            m = self._track_compensated(f0, f1, select, r, _scaled(road_m.H, dt / dt_prev),
+                                        _scaled(tyre_m.H, dt / dt_prev))
         elif compensate and self._initial_motion is not None:
             # No tyre motion known yet: the road from its parallax shear, the tyre (which
             # may turn by tens of degrees per frame at speed) by SIFT, which is invariant
@@ -299,9 +313,9 @@ class SlipEstimator:
         thr = c.motion_ransac_px * math.sqrt(k)
         road_guess = tyre_guess = None
         if self._motion_pred is not None:
-            pred_road, pred_tyre, k_prev = self._motion_pred
-            road_guess = _scaled(pred_road.H, k / k_prev)
-            tyre_guess = _scaled(pred_tyre.H, k / k_prev)
+            pred_road, pred_tyre, dt_prev = self._motion_pred
+            road_guess = _scaled(pred_road.H, dt / dt_prev)
+            tyre_guess = _scaled(pred_tyre.H, dt / dt_prev)
         road_motion = fit_motion(m.p0[road_mask], m.p1[road_mask], threshold_px=thr,
                                  min_points=c.min_road, guess=road_guess)
         tyre_motion = fit_motion(m.p0[tyre_mask], m.p1[tyre_mask], threshold_px=thr,
@@ -370,7 +384,7 @@ class SlipEstimator:
             self._v_road_px_s = road_v.v_px_s
         if tyre_v is not None:
             self._tyre_line = tyre_v.line
-        self._remember_motion(road_motion, tyre_motion, k)
+        self._remember_motion(road_motion, tyre_motion, dt)
         x_c = self.contact_x_px if self.contact_x_px is not None else 0.5 * (x_lo + x_hi)
         self.last_debug = PairDebug(past.frame, frame, m, clusters.labels, win, road, r_new,
                                     self._road_line, self._tyre_line, x_c, dense)
@@ -555,26 +569,26 @@ class SlipEstimator:
         return x, edge(x)
 
     def _remember_motion(self, road: SurfaceMotion | None, tyre: SurfaceMotion | None,
-                         k: int) -> None:
+                         dt: float) -> None:
         """Motions predicting the next pair; one surface missing keeps its previous motion
         (scaled to this interval) for a few pairs: the motions change slowly."""
         prev = self._motion_pred
         if road is not None and tyre is not None:
-            self._motion_pred = (road, tyre, k)
+            self._motion_pred = (road, tyre, dt)
             self._pred_age = 0
             return
         self._pred_age += 1
         if prev is None or self._pred_age > 3:
             self._motion_pred = None
             return
-        old_road, old_tyre, k_prev = prev
+        old_road, old_tyre, dt_prev = prev
         if road is None:
-            road = SurfaceMotion(_scaled(old_road.H, k / k_prev), old_road.inliers,
+            road = SurfaceMotion(_scaled(old_road.H, dt / dt_prev), old_road.inliers,
                                  old_road.rms_px, old_road.p0, old_road.d)
         if tyre is None:
-            tyre = SurfaceMotion(_scaled(old_tyre.H, k / k_prev), old_tyre.inliers,
+            tyre = SurfaceMotion(_scaled(old_tyre.H, dt / dt_prev), old_tyre.inliers,
                                  old_tyre.rms_px, old_tyre.p0, old_tyre.d)
-        self._motion_pred = (road, tyre, k)
+        self._motion_pred = (road, tyre, dt)
 
     def _refit_off_edge(self, m: Matches, road: npt.NDArray[np.bool_],
                         tyre: npt.NDArray[np.bool_], dense: DenseContact,

@@ -38,6 +38,8 @@ class TimeMap:
         self.nominal_ns_per_tick = nominal_ns_per_tick
         self._samples: collections.deque[tuple[int, int]] = collections.deque(maxlen=window)
         self._rtts: collections.deque[int] = collections.deque(maxlen=window)
+        # the round trip of each kept sample (self._rtts also holds rejected ones)
+        self._sample_rtts: collections.deque[int] = collections.deque(maxlen=window)
         self._max_rtt_factor = max_rtt_factor
         self.fit: ClockFit | None = None
         self.rejected = 0
@@ -46,6 +48,7 @@ class TimeMap:
         """Forget everything (the device rebooted: its clock restarted)."""
         self._samples.clear()
         self._rtts.clear()
+        self._sample_rtts.clear()
         self.fit = None
 
     def add(self, ticks: int, host_before_ns: int, host_after_ns: int) -> bool:
@@ -62,12 +65,20 @@ class TimeMap:
                 return False
         self._rtts.append(rtt)
         self._samples.append((ticks, host_before_ns + rtt // 2))
+        self._sample_rtts.append(rtt)
         self._refit()
         return True
 
     def _refit(self) -> None:
         ticks = np.array([s[0] for s in self._samples], dtype=np.int64)
         host = np.array([s[1] for s in self._samples], dtype=np.int64)
+        # The host time of a latch is known to +-rtt/2: latches whose round trip was much
+        # slower than the quickest in the window would drag the fit (and make the mapped
+        # times step at a refit), so only the quick ones are fitted.
+        rtts = np.array(self._sample_rtts, dtype=np.int64)
+        quick = rtts <= 2 * int(rtts.min()) + 100_000
+        if quick.sum() >= 1:
+            ticks, host = ticks[quick], host[quick]
         t_ref, h_ref = int(ticks[-1]), int(host[-1])
         x = (ticks - t_ref).astype(np.float64)
         y = (host - h_ref).astype(np.float64)

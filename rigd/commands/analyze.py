@@ -79,8 +79,8 @@ def _run(args: argparse.Namespace) -> int:
         print(f"live view: {view.target}")
     write_csv(result.samples, args.output)
 
-    truth = _load_truth(args.truth or args.input.parent / "truth.csv"
-                        if args.input.is_file() else args.truth or args.input / "truth.csv")
+    beside = args.input.parent if args.input.is_file() else args.input
+    truth = _load_truth(args.truth or beside / "truth.csv")
     n = len(result.samples)
     valid = [s for s in result.samples if s.valid]
     line = (f"{args.input}: {result.frames} frames, {n} samples, {len(valid)} valid "
@@ -89,7 +89,7 @@ def _run(args: argparse.Namespace) -> int:
         mean_slip = sum(s.slip for s in valid) / len(valid)
         line += f", mean slip {100 * mean_slip:+.2f} %"
     if truth is not None and valid:
-        errors = [s.slip - truth[s.frame] for s in valid if s.frame in truth]
+        errors = [s.slip - truth[s.frame][1] for s in valid if s.frame in truth]
         if errors:
             rms = math.sqrt(sum(e * e for e in errors) / len(errors))
             worst = max(abs(e) for e in errors)
@@ -101,30 +101,21 @@ def _run(args: argparse.Namespace) -> int:
 
         t_truth = s_truth = None
         if truth is not None:
-            fps = args.fps or 100.0
-            times = _load_truth_times(args)
             keys = sorted(truth)
-            t_truth = [times.get(k, k / fps) for k in keys]
-            s_truth = [truth[k] for k in keys]
+            t_truth = [truth[k][0] for k in keys]
+            s_truth = [truth[k][1] for k in keys]
         plot_analysis(result.samples, args.plot, pair=result.figure3,
                       image=result.figure3_image, truth_t_s=t_truth, truth_slip=s_truth)
         print(f"wrote {args.plot}")
     return 0
 
 
-def _load_truth(path: Path | None) -> dict[int, float] | None:
+def _load_truth(path: Path | None) -> dict[int, tuple[float, float]] | None:
+    """frame -> (t_s, slip) from a simulated scene's truth.csv, if there is one."""
     import csv
 
     if path is None or not path.is_file():
         return None
     with path.open() as fh:
-        return {int(row["frame"]): float(row["slip"]) for row in csv.DictReader(fh)}
-
-
-def _load_truth_times(args: argparse.Namespace) -> dict[int, float]:
-    import csv
-
-    path = args.truth or (args.input.parent / "truth.csv" if args.input.is_file()
-                          else args.input / "truth.csv")
-    with path.open() as fh:
-        return {int(row["frame"]): float(row["t_s"]) for row in csv.DictReader(fh)}
+        return {int(row["frame"]): (float(row["t_s"]), float(row["slip"]))
+                for row in csv.DictReader(fh)}

@@ -23,6 +23,7 @@ Readers never raise into the daemon: port failures and garbage are counted by th
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -50,18 +51,9 @@ Sink = Callable[[str, Any], None]
 
 def reference_config(cfg: Config) -> ReferenceConfig:
     """eq. 1's configuration: `[reference]`, with R_e's offset from the laser's mount."""
-    r = cfg.reference
-    return ReferenceConfig(
-        laser_offset_m=cfg.sensors.laser.mount_offset_m,
-        omega_cutoff_hz=r.omega_cutoff_hz,
-        angle_sign=r.angle_sign,
-        wft_max_age_s=r.wft_max_age_s,
-        laser_max_age_s=r.laser_max_age_s,
-        gps_max_age_s=r.gps_max_age_s,
-        max_wft_gap_s=r.max_wft_gap_s,
-        settle_samples=r.settle_samples,
-        min_speed_m_s=r.min_speed_m_s,
-    )
+    # [reference] holds ReferenceConfig's fields by the same names (a test keeps them so)
+    return ReferenceConfig(laser_offset_m=cfg.sensors.laser.mount_offset_m,
+                           **dataclasses.asdict(cfg.reference))
 
 
 class SensorHub:

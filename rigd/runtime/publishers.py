@@ -31,6 +31,14 @@ log = logging.getLogger(__name__)
 FrameHook = Callable[[can.Message, str], None]
 
 
+def _send(sender: CanSender, msg: can.Message, on_frame: FrameHook | None) -> bool:
+    """Send `msg` (never raises); a frame that went out is shown to `on_frame`."""
+    ok = sender.send(msg)
+    if ok and on_frame is not None:
+        on_frame(msg, "tx")
+    return ok
+
+
 class CanSlipPublisher:
     """RigdSlip for every sample (the E2E counter advances per frame sent)."""
 
@@ -46,11 +54,7 @@ class CanSlipPublisher:
         self._on_frame = on_frame
 
     def send_sample(self, sample: SlipSample) -> bool:
-        msg = self.tx.message(sample)
-        ok = self.sender.send(msg)
-        if ok and self._on_frame is not None:
-            self._on_frame(msg, "tx")
-        return ok
+        return _send(self.sender, self.tx.message(sample), self._on_frame)
 
 
 class StatusPublisher:
@@ -79,11 +83,8 @@ class StatusPublisher:
             latency_p99_ms=s.latency_ms.p99,
             queue_depth=s.queue_depth,
         )
-        msg = self.tx.message(report)
-        ok = self.sender.send(msg)
+        ok = _send(self.sender, self.tx.message(report), self._on_frame)
         self.sent += int(ok)
-        if ok and self._on_frame is not None:
-            self._on_frame(msg, "tx")
         return ok
 
 

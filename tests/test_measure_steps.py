@@ -282,7 +282,7 @@ def test_dense_contact_finds_the_edge_between_two_motions() -> None:
 
 
 def test_edge_shift_profile_measures_what_the_model_misses() -> None:
-    from rigd.measure.motion import edge_shift_profile
+    from rigd.measure.quality import edge_shift_profile
 
     a, b = _two_surfaces(150, 5.3, 9.0)
     h = np.eye(3)

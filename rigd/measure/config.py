@@ -74,7 +74,7 @@ class MeasureConfig:
     velocity_method: str = "homography"
     motion_ransac_px: float = 0.6  # inlier threshold of the surfaces' homographies (k=1)
     # rows just above the edge whose residual motion against the tyre's homography is
-    # measured densely and extrapolated to the contact (0: off); see motion.edge_shift_profile
+    # measured densely and extrapolated to the contact (0: off); see quality.edge_shift_profile
     edge_rows_px: int = 32
     # the bulge changes the tyre's speed at the edge by a small fraction (~1 % on the
     # synthetic tyres); a correction beyond this means the tyre's motion model does not

@@ -8,13 +8,15 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 
 from rigd.measure.contact import DenseContact
-from rigd.measure.motion import SurfaceMotion, edge_shift_profile
+from rigd.measure.motion import SurfaceMotion
 
 Image = npt.NDArray[np.uint8]
+FloatArray = npt.NDArray[np.float64]
 
 
 def contact_sigma(road_motion: SurfaceMotion | None,
@@ -72,3 +74,49 @@ def edge_correction(img0: Image, img1: Image, motion: SurfaceMotion, dense: Dens
     dof = max(y.size - 2, 1)
     cov = np.linalg.pinv((a * sw[:, None]).T @ (a * sw[:, None])) * float(res @ res) / dof
     return float(coef[0]), math.sqrt(max(float(cov[0, 0]), 0.0))
+
+
+def edge_shift_profile(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
+                       h: FloatArray, rows: npt.NDArray[np.int_], cols: tuple[int, int]
+                       ) -> tuple[FloatArray, FloatArray]:
+    """Horizontal residual displacement (px) of each image row against a motion model.
+
+    Frame t+k is sampled at H p for the pixels p of each row; the residual shift d that
+    remains solves I1(H p + d) = I0(p) in least squares over the row (one Gauss-Newton
+    step from zero, then one more from the first estimate). Returns (shift, weight =
+    sum of squared gradients) per row. Used where the model is only approximately right:
+    the sidewall bulges, so its motion is not exactly a homography, and its speed at the
+    contact curves away from what points higher up predict; the rows just above the edge
+    measure it directly, with every pixel."""
+    x0, x1 = cols
+    w = x1 - x0
+    out = np.full(rows.size, np.nan)
+    weight = np.zeros(rows.size)
+    if w < 8 or rows.size == 0:
+        return out, weight
+    y0 = int(rows.min())
+    hgt = int(rows.max()) - y0 + 1
+    if y0 < 1 or y0 + hgt + 1 > img0.shape[0] or x0 < 1 or x1 + 1 > img0.shape[1]:
+        return out, weight
+    a = img0[y0:y0 + hgt, x0:x1].astype(np.float32)
+    # one spare column each side: base column j + 1 is image column x0 + j
+    t = np.array([[1.0, 0.0, x0 - 1], [0.0, 1.0, y0], [0.0, 0.0, 1.0]])
+    shift = np.zeros(hgt)
+    # H, then the current per-row shift: frame t+k warped once, then sampled with a map.
+    base = cv2.warpPerspective(img1, h @ t, (w + 2, hgt),
+                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
+    ys = np.repeat(np.arange(hgt, dtype=np.float32)[:, None], w, axis=1)
+    for _ in range(3):
+        xs = np.arange(w, dtype=np.float32)[None, :] + 1.0 + shift[:, None].astype(np.float32)
+        warped = cv2.remap(base, xs.astype(np.float32), ys, cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+        gx = np.gradient(warped, axis=1)
+        e = warped - a
+        den = (gx * gx).sum(axis=1)
+        step = np.where(den > 0, -(gx * e).sum(axis=1) / np.maximum(den, 1e-9), 0.0)
+        shift = shift + step
+        weight = den
+    idx = rows - y0
+    out = shift[idx]
+    return np.asarray(out, np.float64), np.asarray(weight[idx], np.float64)

@@ -19,15 +19,13 @@ The standard error of a velocity: the homography's residual noise times the leve
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 
-from rigd.measure._homography_lsq import fit_homography_lsq
-from rigd.measure.homography import transfer
+from rigd.measure import _motion_kernels as _kernels
 
 FloatArray = npt.NDArray[np.float64]
 _Generator = tuple[list[float], tuple[float, float]]  # (L row-major, centre px)
@@ -130,37 +128,8 @@ class SurfaceMotion:
         parameter covariance (Gauss-Newton: sigma^2 (J^T J)^-1 over the inliers) carried
         to c. With few points or points far from c, the perspective terms are poorly
         determined and this grows, as it should; an affine leverage would not show it."""
-        n = self.p0.shape[0]
-        if n < 5:
-            return math.inf
-        centre = self.p0.mean(axis=0)
-        scale = max(float(np.abs(self.p0 - centre).max()), 1.0)
-        t = np.array([[1.0 / scale, 0.0, -centre[0] / scale],
-                      [0.0, 1.0 / scale, -centre[1] / scale], [0.0, 0.0, 1.0]])
-        t_inv = np.linalg.inv(t)
-        hn = t @ self.H @ t_inv
-        hn = hn / hn[2, 2]
-        q0 = (self.p0 - centre) / scale
-        qc = (np.array([c_xy], np.float64) - centre) / scale
-        eps = 1e-6
-        # the model and its 8 perturbations (forward differences), applied all at once
-        hs = np.repeat(hn[None], 9, axis=0)
-        hs.reshape(9, 9)[1:, :8] += eps * np.eye(8)
-        pts = np.concatenate([q0, qc])
-        q = np.einsum("nk,jmk->jnm", pts, hs[:, :, :2]) + hs[:, None, :, 2]
-        w = q[:, :, 2:3]
-        moved = q[:, :, :2] / np.where(np.abs(w) < 1e-12, 1e-12, w)  # as `transfer`
-        diff = (moved[1:] - moved[0]) / eps  # (8, n + 1, 2)
-        jac = diff[:, :n].reshape(8, 2 * n).T
-        grad = diff[:, n, 0]
-        try:
-            inv = np.linalg.inv(jac.T @ jac)
-        except np.linalg.LinAlgError:
-            return math.inf
-        # residual noise per coordinate, in normalised units
-        sigma2 = (self.rms_px / scale) ** 2 * n / max(2 * n - 8, 1) * 2 / 2
-        var = sigma2 * float(grad @ inv @ grad)
-        return math.sqrt(max(var, 0.0)) * scale
+        return float(_kernels.displacement_se_px(self.H, self.p0, self.rms_px,
+                                                 float(c_xy[0]), float(c_xy[1])))
 
 
 def recruit(motion: SurfaceMotion, p0: FloatArray, p1: FloatArray,
@@ -171,8 +140,7 @@ def recruit(motion: SurfaceMotion, p0: FloatArray, p1: FloatArray,
     model does not. The motion itself when too few candidates agree."""
     if not candidates.any():
         return motion
-    err = np.linalg.norm(transfer(motion.H, p0) - p1, axis=1)
-    use = candidates & (err < threshold_px)
+    use = candidates & _kernels.inliers_of(motion.H, p0, p1, threshold_px)
     refit = fit_motion(p0[use], p1[use], threshold_px=threshold_px, min_points=min_points,
                        initial=motion.H)
     return refit if refit is not None else motion
@@ -193,7 +161,7 @@ def fit_motion(p0: FloatArray, p1: FloatArray, *, threshold_px: float,
         return None
     guessed = None
     if guess is not None and initial is None:
-        g_inl = np.linalg.norm(transfer(guess, p0) - p1, axis=1) < threshold_px
+        g_inl = _kernels.inliers_of(guess, p0, p1, threshold_px)
         if g_inl.sum() >= max(min_points, guess_fraction * n):
             guessed = g_inl
     if guessed is not None:
@@ -209,25 +177,12 @@ def fit_motion(p0: FloatArray, p1: FloatArray, *, threshold_px: float,
         refits = 2
     else:
         H = initial
-        inl = np.linalg.norm(transfer(initial, p0) - p1, axis=1) < threshold_px
+        inl = _kernels.inliers_of(initial, p0, p1, threshold_px)
         refits = 1
     if inl.sum() < min_points:
         return None
-    # Least-squares refit on the inliers (RANSAC's model rests on four points only), then
-    # the inliers of the refitted model.
-    for _ in range(refits):
-        H2 = fit_homography_lsq(np.ascontiguousarray(p0[inl]), np.ascontiguousarray(p1[inl]))
-        if not np.isfinite(H2).all():
-            break
-        err = np.linalg.norm(transfer(H2, p0) - p1, axis=1)
-        new = err < threshold_px
-        if new.sum() < min_points:
-            break
-        stable = bool(np.array_equal(new, inl))
-        H, inl = H2, new
-        if stable:
-            break  # another refit would fit the same points again: the same model
-    H = np.asarray(H, np.float64)
-    err = np.linalg.norm(transfer(H, p0[inl]) - p1[inl], axis=1)
-    rms = float(np.sqrt(np.mean(err**2)))
+    # Least-squares refits on the inliers (RANSAC's model rests on four points only), each
+    # followed by the inliers of the refitted model.
+    H, inl, rms = _kernels.refine_motion(np.asarray(H, np.float64), inl, p0, p1,
+                                         threshold_px, min_points, refits)
     return SurfaceMotion(H, inl, rms, p0[inl].copy(), (p1[inl] - p0[inl]).copy())

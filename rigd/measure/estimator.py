@@ -52,7 +52,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from rigd.measure import _agglomerate, _homography_lsq
+from rigd.measure import _agglomerate, _homography_lsq, _motion_kernels
 from rigd.measure.bootstrap import road_shear_guess, sift_tyre_matches
 from rigd.measure.clustering import Label, cluster
 from rigd.measure.config import MeasureConfig
@@ -169,6 +169,7 @@ class SlipEstimator:
         self.tracker = make_tracker(self.config)
         _agglomerate.warm_up()  # compiled (or loaded) now, not on the first frame
         _homography_lsq.warm_up()
+        _motion_kernels.warm_up()
         self._rng = np.random.default_rng(seed)
         self._history: deque[_Past] = deque(maxlen=self.config.max_interval_frames)
         self.contact: ContactPoint | None = None
@@ -313,10 +314,14 @@ class SlipEstimator:
         max_dy = c.max_dy_px * k + c.max_dy_ratio * (
             float(np.max(np.abs(guess[:, 0]))) if guess is not None and guess.size else w_img / 4)
         compensate = c.compensate_motion and c.tracker == "lk"
-        if compensate and self._motion_pred is not None:
-            road_m, tyre_m, dt_prev = self._motion_pred
-            m = self._track_compensated(f0, f1, select, r, _scaled(road_m.H, dt / dt_prev),
-                                        _scaled(tyre_m.H, dt / dt_prev))
+        # the previous pair's motions continued over this interval (both surfaces move
+        # steadily over a few frames): they seed the tracking and the motion fits
+        predicted: tuple[FloatArray, FloatArray] | None = None
+        if self._motion_pred is not None:
+            pred_road, pred_tyre, dt_prev = self._motion_pred
+            predicted = (_scaled(pred_road.H, dt / dt_prev), _scaled(pred_tyre.H, dt / dt_prev))
+        if compensate and predicted is not None:
+            m = self._track_compensated(f0, f1, select, r, *predicted)
         elif compensate and self._initial_motion is not None:
             # No tyre motion known yet: the road from its parallax shear, the tyre (which
             # may turn by tens of degrees per frame at speed) by SIFT, which is invariant
@@ -368,11 +373,7 @@ class SlipEstimator:
         # the clusters; they feed the dense contact search, the velocities and the next
         # pair's motion-compensated tracking.
         thr = c.motion_ransac_px * math.sqrt(k)
-        road_guess = tyre_guess = None
-        if self._motion_pred is not None:
-            pred_road, pred_tyre, dt_prev = self._motion_pred
-            road_guess = _scaled(pred_road.H, dt / dt_prev)
-            tyre_guess = _scaled(pred_tyre.H, dt / dt_prev)
+        road_guess, tyre_guess = predicted if predicted is not None else (None, None)
         road_motion = fit_motion(m.p0[road_mask], m.p1[road_mask], threshold_px=thr,
                                  min_points=c.min_road, guess=road_guess)
         tyre_motion = fit_motion(m.p0[tyre_mask], m.p1[tyre_mask], threshold_px=thr,

@@ -44,6 +44,7 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -100,13 +101,34 @@ class PairDebug:
     dense: DenseContact | None = None  # the tyre's lower edge per column block
 
 
+class _Detection:
+    """A frame's keypoint detection on the auxiliary pool, started when the ordered stage
+    has its own OpenCV work done (`start`; the caller's update then runs its Python steps
+    beside it) and at the latest when its result is needed."""
+
+    __slots__ = ("_job", "_run")
+
+    def __init__(self, run: Callable[[], FrameFeatures]) -> None:
+        self._run = run
+        self._job: Future[FrameFeatures] | None = None
+
+    def start(self) -> None:
+        if self._job is None:
+            self._job = _aux_pool().submit(self._run)
+
+    def result(self) -> FrameFeatures:
+        self.start()
+        assert self._job is not None
+        return self._job.result()
+
+
 @dataclass(slots=True)
 class _Past:
     features: FrameFeatures
     t_ns: int
     frame: int
     #: keypoints being detected for the frame's next pair (see SlipEstimator.update)
-    pending: Future[FrameFeatures] | None = None
+    pending: _Detection | None = None
 
 
 _AUX: ThreadPoolExecutor | None = None  # shared by every estimator of the process
@@ -190,7 +212,7 @@ class SlipEstimator:
         self._road_fb_rms_px = math.nan  # forward-backward error of the road's tracks
         self._undistorter: Undistorter | None = None
         # this frame's keypoints being detected beside its update (see `update`)
-        self._incoming: tuple[FrameFeatures, Future[FrameFeatures]] | None = None
+        self._incoming: tuple[FrameFeatures, _Detection] | None = None
         self._sift: cv2.SIFT | None = None  # bootstraps the tyre's motion (LK tracker)
         #: quality figures of the last measured pair (standard errors, residuals)
         self.last_quality: dict[str, float] = {}
@@ -246,14 +268,23 @@ class SlipEstimator:
         if (self.tracker.detects_in_region and self.contact is not None
                 and features.region is None):
             # This frame is the next pair's frame t. Its keypoints are detected around the
-            # contact as it is now, beside this update (OpenCV releases the GIL); the
+            # contact as it is now, beside this update (OpenCV releases the GIL) once its
+            # tracking is done (the two cores track the tyre and the road meanwhile); the
             # contact moves at most `contact_max_step_px` in this update, well inside the
             # region's margin, so the next update finds them in place (else it detects
             # again). The region is a function of the state: the same keypoints as a
             # detection in the next update, whatever the timing.
-            self._incoming = (features, _aux_pool().submit(self._detect_around, features,
-                                                           self.contact.y_px))
-        return self._update(features, t_ns, frame)
+            contact_y = self.contact.y_px
+            self._incoming = (features, _Detection(
+                lambda: self._detect_around(features, contact_y)))
+        try:
+            return self._update(features, t_ns, frame)
+        finally:
+            self._start_incoming()  # if this update returned before tracking
+
+    def _start_incoming(self) -> None:
+        if self._incoming is not None:
+            self._incoming[1].start()
 
     def _past(self, features: FrameFeatures, t_ns: int, frame: int) -> _Past:
         incoming = self._incoming
@@ -335,6 +366,7 @@ class SlipEstimator:
             track = self.tracker.match(f0, f1, select, guess, max_dy)
             m = Matches(f0.points[track.index0], track.p1_raw.astype(np.float64))
         t = times.add("track", t)
+        self._start_incoming()
         if len(m) < c.min_matches:
             return self._sample(frame, t_ns, dt, Reason.TOO_FEW_MATCHES, n_outlier=len(m))
 

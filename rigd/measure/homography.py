@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from rigd.measure._motion_kernels import transfer_errors
 from rigd.measure.matches import Matches
 
 
@@ -51,5 +52,5 @@ def fit_road_plane(matches: Matches, road_region: npt.NDArray[np.bool_], *,
     if n_inliers < min_inliers:
         return None
     H = np.asarray(H, dtype=np.float64)
-    errors = np.linalg.norm(transfer(H, matches.p0) - matches.p1, axis=1)
+    errors = transfer_errors(H, matches.p0, matches.p1)
     return RoadPlane(H, n_inliers, errors)

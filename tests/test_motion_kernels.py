@@ -85,3 +85,27 @@ def test_displacement_se_is_the_numpy_covariance() -> None:
     assert m.displacement_se_px((320.0, -400.0)) > 3 * m.displacement_se_px((320.0, 330.0))
     few = fit_motion(p0[:4], p1[:4], threshold_px=1.0, min_points=4, guess=h)
     assert few is None or math.isinf(few.displacement_se_px((320.0, 300.0)))
+
+
+def test_road_plane_from_a_good_guess_is_ransacs_and_a_bad_guess_is_ignored() -> None:
+    from rigd.measure.homography import fit_road_plane
+    from rigd.measure.matches import Matches
+
+    p0, p1, h = _points(seed=7, n=200)
+    m = Matches(p0, p1)
+    region = p0[:, 1] > 300
+    ransac = fit_road_plane(m, region, ransac_px=1.0)
+    # the previous pair's motion: close to the truth, not equal
+    near = h @ np.array([[1.0, 0.0, 0.3], [0.0, 1.0, -0.2], [0.0, 0.0, 1.0]])
+    guessed = fit_road_plane(m, region, ransac_px=1.0, guess=near)
+    assert ransac is not None and guessed is not None
+    # the same consensus set, and errors that tell the same points apart
+    assert abs(guessed.n_inliers - ransac.n_inliers) <= 2
+    same = (guessed.errors_px < 1.0) == (ransac.errors_px < 1.0)
+    assert same.mean() > 0.98
+    assert np.median(guessed.errors_px[guessed.errors_px < 1.0]) < 0.3  # the noise
+    # a guess far off explains nothing: RANSAC decides
+    far = h @ np.array([[1.0, 0.0, 9.0], [0.0, 1.0, 4.0], [0.0, 0.0, 1.0]])
+    fallback = fit_road_plane(m, region, ransac_px=1.0, guess=far)
+    assert fallback is not None
+    assert abs(fallback.n_inliers - ransac.n_inliers) <= 2

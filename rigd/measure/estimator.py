@@ -380,7 +380,8 @@ class SlipEstimator:
         # Step 4: road-plane homography from the road-only region.
         y_mid = 0.5 * (m.p0[:, 1] + m.p1[:, 1])
         in_road = (m.p0[:, 1] >= road[0]) & (m.p0[:, 1] < road[1])
-        plane = fit_road_plane(m, in_road, ransac_px=c.homography_ransac_px * math.sqrt(k))
+        plane = fit_road_plane(m, in_road, ransac_px=c.homography_ransac_px * math.sqrt(k),
+                               guess=None if predicted is None else predicted[0])
         t = times.add("homography", t)
         if plane is None:
             return self._sample(frame, t_ns, dt, Reason.NO_ROAD_PLANE, n_outlier=len(m))

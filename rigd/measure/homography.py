@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from rigd.measure._motion_kernels import transfer_errors
+from rigd.measure._motion_kernels import inliers_of, refine_motion, transfer_errors
 from rigd.measure.matches import Matches
 
 
@@ -38,19 +38,34 @@ def transfer(H: npt.NDArray[np.float64], p: npt.NDArray[np.float64]) -> npt.NDAr
 
 
 def fit_road_plane(matches: Matches, road_region: npt.NDArray[np.bool_], *,
-                   ransac_px: float, min_inliers: int = 8) -> RoadPlane | None:
-    """RANSAC homography from the matches flagged `road_region`; errors for all matches."""
+                   ransac_px: float, min_inliers: int = 8,
+                   guess: npt.NDArray[np.float64] | None = None,
+                   guess_fraction: float = 0.8) -> RoadPlane | None:
+    """RANSAC homography from the matches flagged `road_region`; errors for all matches.
+
+    A `guess` (the road's motion predicted from the previous pair) that explains
+    `guess_fraction` of the region's matches replaces RANSAC's hypotheses: its inliers are
+    a consensus set as good as RANSAC's; the model is then the least-squares fit to them
+    (RANSAC's final step too), with the inliers of that fit."""
     src = matches.p0[road_region]
     dst = matches.p1[road_region]
     if src.shape[0] < max(min_inliers, 4):
         return None
-    H, mask = cv2.findHomography(src.reshape(-1, 1, 2), dst.reshape(-1, 1, 2), cv2.RANSAC,
-                                 ransac_px, maxIters=500, confidence=0.995)
-    if H is None or mask is None:
-        return None
-    n_inliers = int(mask.sum())
+    H: npt.NDArray[np.float64] | None = None
+    if guess is not None:
+        inl = inliers_of(guess, src, dst, ransac_px)
+        if inl.sum() >= max(min_inliers, guess_fraction * src.shape[0]):
+            H, inl, _ = refine_motion(np.asarray(guess, np.float64), inl, src, dst, ransac_px,
+                                      min_inliers, 1)
+            n_inliers = int(inl.sum())
+    if H is None:
+        H_cv, mask = cv2.findHomography(src.reshape(-1, 1, 2), dst.reshape(-1, 1, 2),
+                                        cv2.RANSAC, ransac_px, maxIters=500, confidence=0.995)
+        if H_cv is None or mask is None:
+            return None
+        n_inliers = int(mask.sum())
+        H = np.asarray(H_cv, dtype=np.float64)
     if n_inliers < min_inliers:
         return None
-    H = np.asarray(H, dtype=np.float64)
     errors = transfer_errors(H, matches.p0, matches.p1)
     return RoadPlane(H, n_inliers, errors)

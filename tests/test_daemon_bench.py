@@ -38,3 +38,21 @@ def test_bench_reports_fps_drops_latency_stages_and_memory(
 def test_bench_rejects_a_bad_worker_count(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["bench", "--duration", "1", "--workers", "0"]) == 2
     assert "--workers" in capsys.readouterr().err
+
+
+def test_bench_measure_reports_throughput_steps_and_cpu(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert cli.main(["bench-measure", "--frames", "12", "--repeat", "1", "--trackers", "lk",
+                     "--process-fps", "0"]) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"12 frames 640x480", out)
+    line = re.search(r"^lk +pipelined +[\d.]+ frames/s \| serial +[\d.]+ frames/s .*$", out,
+                     re.MULTILINE)
+    assert line is not None, out
+    for step in ("track", "homography", "cluster", "contact", "velocity", "slip"):
+        assert re.search(rf"{step} [\d.]+", line[0]), step
+    assert re.search(r"CPU [\d.]+ ms/frame \(all threads\)", line[0])
+    assert re.search(r"first pair \d+ ms", line[0])
+    valid = re.search(r"valid (\d+) %", line[0])
+    assert valid is not None and int(valid[1]) >= 50  # the braking ramp measures from the start

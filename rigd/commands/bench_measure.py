@@ -6,11 +6,12 @@ import argparse
 
 NAME = "bench-measure"
 HELP = "benchmark the measurement offline: frames/s and per-step ms for each tracker"
+_FIRST = 2  # frames before the steady state: the first pair bootstraps the motions
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="braking-ramp", help="simulated scene to measure")
-    p.add_argument("--frames", type=int, default=200, help="frames per run (rendered first)")
+    p.add_argument("--frames", type=int, default=400, help="frames per run (rendered first)")
     p.add_argument("--trackers", default="lk,sift", help="comma-separated trackers")
     p.add_argument("--workers", type=int, default=2, help="threads running extract")
     p.add_argument("--repeat", type=int, default=3, help="runs per tracker; medians printed")
@@ -42,6 +43,8 @@ def run(args: argparse.Namespace) -> int:
     for name in [t.strip() for t in args.trackers.split(",") if t.strip()]:
         fps_serial: list[float] = []
         fps_pipe: list[float] = []
+        cpu_ms: list[float] = []
+        first_ms: list[float] = []
         extract_ms: list[float] = []
         steps: dict[str, list[float]] = {}
         valid: list[float] = []
@@ -50,27 +53,38 @@ def run(args: argparse.Namespace) -> int:
             t0 = time.perf_counter()
             feats = [est.extract(im) for im in images]
             t1 = time.perf_counter()
-            samples = [est.update(f, t, i) for i, (f, t) in enumerate(zip(feats, times_ns,
+            # The first pair bootstraps the motions (SIFT on the tyre, once per run and
+            # after a loss of track): timed apart from the steady state that follows.
+            samples = [est.update(f, t, i) for i, (f, t) in enumerate(zip(feats[:_FIRST],
+                                                                          times_ns[:_FIRST],
                                                                           strict=True))]
-            t2 = time.perf_counter()
+            t2, c2 = time.perf_counter(), time.process_time()
+            samples += [est.update(f, t, i) for i, (f, t) in enumerate(
+                zip(feats[_FIRST:], times_ns[_FIRST:], strict=True), start=_FIRST)]
+            t3, c3 = time.perf_counter(), time.process_time()
             extract_ms.append((t1 - t0) * 1e3 / n)
-            steps.setdefault("update", []).append((t2 - t1) * 1e3 / n)
+            first_ms.append((t2 - t1) * 1e3)
+            steady = n - _FIRST
+            steps.setdefault("update", []).append((t3 - t2) * 1e3 / steady)
             for k, v in est.times.total_ms.items():
                 steps.setdefault(k, []).append(v / max(est.times.count, 1))
-            fps_serial.append(n / (t2 - t0))
+            fps_serial.append(steady / ((t3 - t2) + (t1 - t0) * steady / n))
+            cpu_ms.append((c3 - c2) * 1e3 / steady)  # every thread of the process
             valid.append(sum(s.valid for s in samples) / max(len(samples) - 1, 1))
             # Pipelined as in the daemon: extract in a pool, update in frame order.
             est = SlipEstimator(MeasureConfig(tracker=name))
-            t0 = time.perf_counter()
             with ThreadPoolExecutor(args.workers) as pool:
                 for i, f in enumerate(pool.map(est.extract, images)):
+                    if i == _FIRST:
+                        t0 = time.perf_counter()
                     est.update(f, times_ns[i], i)
-            fps_pipe.append(n / (time.perf_counter() - t0))
+            fps_pipe.append(steady / (time.perf_counter() - t0))
         med = statistics.median
         step_text = ", ".join(f"{k} {med(v):.2f}" for k, v in steps.items() if k != "update")
         print(f"{name:5s} pipelined {med(fps_pipe):7.1f} frames/s | serial {med(fps_serial):6.1f}"
               f" frames/s | extract {med(extract_ms):.2f} ms, update {med(steps['update']):.2f}"
-              f" ms ({step_text}) | valid {100 * med(valid):.0f} %")
+              f" ms ({step_text}) | CPU {med(cpu_ms):.2f} ms/frame (all threads) | first pair"
+              f" {med(first_ms):.0f} ms | valid {100 * med(valid):.0f} %")
     if args.process_fps > 0:
         _bench_process(images, times_ns, args)
     return 0

@@ -19,11 +19,13 @@ over the window on the synthetic scenes) and a bulged sidewall's curvature.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
+from rigd.measure._line_kernels import masked_mean_std, median_abs
 from rigd.measure.linefit import LineFit, fit_line
 
 FloatArray = npt.NDArray[np.float64]
@@ -40,7 +42,8 @@ class VelocityAtContact:
 
 
 def _tolerance(v: FloatArray, rel: float, floor_px_s: float) -> float:
-    return max(rel * float(np.median(np.abs(v))), floor_px_s)
+    # median_abs: np.median(np.abs(v)) compiled (numpy's median is ~10 us of calls)
+    return max(rel * median_abs(np.ascontiguousarray(v, dtype=np.float64)), floor_px_s)
 
 
 def road_velocity(y: FloatArray, v: FloatArray, contact_y: float, *, rel_tol: float,
@@ -54,7 +57,7 @@ def road_velocity(y: FloatArray, v: FloatArray, contact_y: float, *, rel_tol: fl
     if line is None:
         return None
     return VelocityAtContact(line.at(contact_y), line.se_at(contact_y), line.rms, line.slope,
-                             line, int(line.inliers.sum()))
+                             line, int(np.count_nonzero(line.inliers)))
 
 
 def tyre_velocity(y: FloatArray, v: FloatArray, contact_y: float, *, rel_tol: float,
@@ -68,11 +71,9 @@ def tyre_velocity(y: FloatArray, v: FloatArray, contact_y: float, *, rel_tol: fl
                     min_points=min_points)
     if line is None:
         return None
-    n = int(line.inliers.sum())
     if line.t_slope >= gradient_t_min:
         return VelocityAtContact(line.at(contact_y), line.se_at(contact_y), line.rms,
-                                 line.slope, line, n)
-    vi = v[line.inliers]
-    mean = float(vi.mean())
-    sd = float(vi.std(ddof=1)) if n > 1 else float("inf")
-    return VelocityAtContact(mean, sd / np.sqrt(n), sd, 0.0, line, n)
+                                 line.slope, line, int(np.count_nonzero(line.inliers)))
+    # numpy's mean and std(ddof=1) of v[inliers] (inf below two points), compiled
+    mean, sd, n = masked_mean_std(np.ascontiguousarray(v, dtype=np.float64), line.inliers)
+    return VelocityAtContact(mean, sd / math.sqrt(n) if n else math.inf, sd, 0.0, line, n)

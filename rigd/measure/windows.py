@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from rigd.measure._line_kernels import select_in_window
 from rigd.measure.config import MeasureConfig
 
 FloatArray = npt.NDArray[np.float64]
@@ -45,18 +46,13 @@ def select_keypoints(points: FloatArray, contact_y: float, image_hw: tuple[int, 
                      c: MeasureConfig) -> Windows:
     """The regions around the contact row `contact_y` and the keypoints (N, 2) inside."""
     win, road, (x_lo, x_hi) = _regions(contact_y, image_hw, c)
-    p = points
-    in_x = (p[:, 0] >= x_lo) & (p[:, 0] < x_hi)
-    rows = (p[:, 1] >= win[0]) & (p[:, 1] < max(win[1], road[1]))
-    select = np.flatnonzero(in_x & rows)
-    below = p[select, 1] > contact_y
-    if 0 < c.max_road_points < int(below.sum()):
-        # The road below the contact is rich in keypoints, the tyre is not: only the
-        # road's are thinned (evenly in the detector's order, so every part of the
-        # region keeps its share), which bounds the clustering's cost.
-        sel_road = select[below]
-        keep = np.linspace(0, sel_road.size - 1, c.max_road_points).astype(int)
-        select = np.sort(np.concatenate([select[~below], sel_road[keep]]))
+    # The road below the contact is rich in keypoints, the tyre is not: only the road's are
+    # thinned (evenly in the detector's order, so every part of the region keeps its
+    # share), which bounds the clustering's cost. Compiled: one pass over the keypoints
+    # instead of a dozen numpy calls (_line_kernels.select_in_window).
+    select = select_in_window(np.ascontiguousarray(points, dtype=np.float64), x_lo, x_hi,
+                              win[0], max(win[1], road[1]), float(contact_y),
+                              int(c.max_road_points))
     return Windows(win, road, (x_lo, x_hi), select)
 
 

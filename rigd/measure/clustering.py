@@ -18,6 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from rigd.measure._agglomerate import agglomerate_k_nearest
+from rigd.measure._line_kernels import normalise_columns
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -43,11 +44,28 @@ class Clusters:
 def normalise(features: FloatArray, extra: FloatArray | None = None
               ) -> tuple[FloatArray, FloatArray | None]:
     """Zero mean, unit variance per column over `features`; `extra` uses the same scaling."""
+    fn, seeds, _ = _normalise(features, extra)
+    return fn, seeds
+
+
+def _normalise(features: FloatArray, extra: FloatArray | None
+               ) -> tuple[FloatArray, FloatArray | None, bool]:
+    """normalise, and whether every value of both results is finite."""
+    if (features.ndim == 2 and features.shape[0] > 0 and features.dtype == np.float64
+            and features.flags.c_contiguous
+            and (extra is None or (extra.ndim == 2 and extra.shape[1] == features.shape[1]))):
+        # Compiled (numpy's arithmetic and summation order, so the same values): the
+        # dozen numpy calls on ~200 x 3 values cost more than the arithmetic.
+        ex = np.zeros((0, features.shape[1])) if extra is None else extra
+        fn, ex_n, finite = normalise_columns(features, np.ascontiguousarray(ex, np.float64))
+        return fn, (None if extra is None else ex_n), bool(finite)
     mean = features.mean(axis=0)
     std = features.std(axis=0)
     std = np.where(std < 1e-9, 1.0, std)
     out = (features - mean) / std
-    return out, (None if extra is None else (extra - mean) / std)
+    seeds = None if extra is None else (extra - mean) / std
+    finite = bool(np.isfinite(out).all()) and (seeds is None or bool(np.isfinite(seeds).all()))
+    return out, seeds, finite
 
 
 def cluster(features: FloatArray, road_seed: npt.NDArray[np.bool_], tyre_seed: FloatArray,
@@ -70,20 +88,20 @@ def cluster(features: FloatArray, road_seed: npt.NDArray[np.bool_], tyre_seed: F
     labels = np.zeros(n, dtype=np.int8)
     if n == 0:
         return Clusters(labels, 0)
-    fn, seeds = normalise(features, tyre_seed if tyre_seed.size else None)
+    fn, seeds, finite_all = _normalise(features, tyre_seed if tyre_seed.size else None)
+    if linkage_k > 0 and finite_all:
+        # The rule below, compiled (the one-at-a-time joins are ~N^2 scalar steps); it
+        # labels the road seeds itself.
+        seed_arr = np.zeros((0, fn.shape[1])) if seeds is None else np.ascontiguousarray(seeds)
+        joined = agglomerate_k_nearest(np.ascontiguousarray(fn), seed_arr,
+                                       np.ascontiguousarray(road_seed, dtype=np.bool_),
+                                       linkage_k, float(threshold), labels)
+        return Clusters(labels, int(joined))
     labels[road_seed] = Label.ROAD
     free = ~road_seed.copy()
     if linkage_k <= 0:
         return _cluster_centroid(fn, seeds, labels, free, threshold)
     k = linkage_k
-    finite_all = bool(np.isfinite(fn).all()) and (seeds is None or bool(np.isfinite(seeds).all()))
-    if finite_all:
-        # The rule below, compiled (the one-at-a-time joins are ~N^2 scalar steps).
-        seed_arr = np.zeros((0, fn.shape[1])) if seeds is None else np.ascontiguousarray(seeds)
-        joined = agglomerate_k_nearest(np.ascontiguousarray(fn), seed_arr,
-                                       np.ascontiguousarray(road_seed, dtype=np.bool_), k,
-                                       float(threshold), labels)
-        return Clusters(labels, int(joined))
     inf = np.inf
     # Non-finite features (NaN never joins, as numpy's argmin would have it otherwise):
     # vectorised. For every point, the k smallest distances to each cluster's members.

@@ -53,7 +53,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from rigd.measure import _agglomerate, _homography_lsq, _motion_kernels
+from rigd.measure import _agglomerate, _homography_lsq, _line_kernels, _motion_kernels
 from rigd.measure.bootstrap import road_shear_guess, sift_tyre_matches
 from rigd.measure.clustering import Label, cluster
 from rigd.measure.config import MeasureConfig
@@ -190,6 +190,7 @@ class SlipEstimator:
         self.calibration = calibration
         self.tracker = make_tracker(self.config)
         _agglomerate.warm_up()  # compiled (or loaded) now, not on the first frame
+        _line_kernels.warm_up()
         _homography_lsq.warm_up()
         _motion_kernels.warm_up()
         self._rng = np.random.default_rng(seed)

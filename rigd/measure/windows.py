@@ -50,9 +50,10 @@ def select_keypoints(points: FloatArray, contact_y: float, image_hw: tuple[int, 
     # thinned (evenly in the detector's order, so every part of the region keeps its
     # share), which bounds the clustering's cost. Compiled: one pass over the keypoints
     # instead of a dozen numpy calls (_line_kernels.select_in_window).
-    select = select_in_window(np.ascontiguousarray(points, dtype=np.float64), x_lo, x_hi,
-                              win[0], max(win[1], road[1]), float(contact_y),
-                              int(c.max_road_points))
+    # (floats and ints as the warm-up compiled them: no second compilation on a frame)
+    select = select_in_window(np.ascontiguousarray(points, dtype=np.float64), float(x_lo),
+                              float(x_hi), float(win[0]), float(max(win[1], road[1])),
+                              float(contact_y), int(c.max_road_points))
     return Windows(win, road, (x_lo, x_hi), select)
 
 

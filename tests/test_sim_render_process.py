@@ -278,3 +278,17 @@ def test_unknown_option_names_render_process() -> None:
     assert not SimCamera(realtime=False).render_process
     assert SimCamera(realtime=False, render_process=True).render_process
     assert not SimCamera(render_process=False).render_process
+
+
+def test_render_child_runs_at_the_lower_priority_asked_for() -> None:
+    config = get_scenario("constant", width_px=160, height_px=120)
+    server = RenderServer(config, slots=1, nice=4)
+    server.start()
+    try:
+        assert server.wait_ready(60.0) and server.pid is not None
+        mine = os.getpriority(os.PRIO_PROCESS, 0)
+        assert os.getpriority(os.PRIO_PROCESS, server.pid) == min(19, mine + 4)
+        img = server.take(0, 0.0, 30.0)  # and it renders as before
+        assert img is not None and np.array_equal(img, Scene(config).render_at(0.0, noise_key=0))
+    finally:
+        server.stop()

@@ -62,7 +62,14 @@ _RENDER_SLOTS = 4  # shared-memory slots: the frame being read, those ahead, sta
 #: last frame less than a period after the frame arrived: it reads the next one next). A
 #: reader that is behind gets its frames rendered on demand: a frame rendered ahead that
 #: it then skips (overruns) would be a wasted render on a core the daemon needs too.
-_RENDER_AHEAD = 1
+#: Two ahead: the child renders at a lower priority (`_RENDER_NICE`), so it may lose the
+#: CPU for a few milliseconds to the daemon; two periods of frames in hand absorb that.
+_RENDER_AHEAD = 2
+#: The render child's niceness: on the rig the camera costs the computer no CPU, so its
+#: twin renders in the time the daemon and its measurement leave (a frame due is still
+#: rendered first; only when the machine is saturated does it deliver late, not the
+#: measurement run late).
+_RENDER_NICE = 5
 _RENDER_START_S = 60.0  # open(): the child imports numpy/OpenCV and builds its scene
 _RENDER_POLL_S = 0.05  # while the child restarts after a loss
 _VIRTUAL_RENDER_WAIT_S = 30.0  # virtual clock: real seconds a frame's render may take
@@ -210,7 +217,8 @@ class SimCamera(Camera):
         return None if self._renderer is None else self._renderer.pid
 
     def _new_renderer(self) -> RenderServer:
-        server = RenderServer(self.config, slots=_RENDER_SLOTS, name="sim camera")
+        server = RenderServer(self.config, slots=_RENDER_SLOTS, name="sim camera",
+                              nice=_RENDER_NICE)
         self._render_unused = 0
         try:
             server.start()

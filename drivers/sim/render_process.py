@@ -110,13 +110,15 @@ def _views(buf: memoryview | None, slots: int, shape: tuple[int, int]
 
 # -- child -------------------------------------------------------------------------------
 def _serve(config: SceneConfig, shm_name: str, slots: int, shape: tuple[int, int],
-           conn: Connection, cv_threads: int | None) -> None:
+           conn: Connection, cv_threads: int | None, nice: int = 0) -> None:
     """The child's main: build the scene once, then render requests until stopped or EOF."""
     # Ctrl-C (the whole process group) and a service stop (the whole cgroup) are for the
     # parent, which stops this child when done; the pipe's EOF ends it if the parent dies
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
+        if nice > 0:
+            os.nice(nice)
         import cv2
 
         from drivers.sim.scene import Scene
@@ -176,14 +178,17 @@ class RenderServer:
     # cv_threads 1: a render is ~4 ms on one thread (well inside the 10 ms period), and
     # OpenCV's second thread only added CPU (~10 %, sync and small chunks) on this 2-core
     # machine, where the daemon needs the other core. None: OpenCV's default.
+    # nice > 0: the child's scheduling priority is lowered by that much (it then renders
+    # in the CPU time the others leave; requests made ahead absorb the delays).
     def __init__(self, config: SceneConfig, *, slots: int = 4, cv_threads: int | None = 1,
-                 hang_s: float = 5.0, name: str = "sim render") -> None:
+                 hang_s: float = 5.0, name: str = "sim render", nice: int = 0) -> None:
         if slots < 1:
             raise RenderProcessError(f"{name}: slots must be >= 1, got {slots}")
         self.config = config
         self.slots = int(slots)
         self.shape = (int(config.camera.height_px), int(config.camera.width_px))
         self.cv_threads = cv_threads
+        self.nice = max(0, int(nice))
         self.hang_s = float(hang_s)  # no answer this long with work queued: treat as dead
         self.name = name
         self._shm: SharedMemory | None = None
@@ -221,7 +226,7 @@ class RenderServer:
         proc = ctx.Process(
             target=_serve, name=f"{self.name} render", daemon=True,
             args=(self.config, self._shm.name, self.slots, self.shape, child_conn,
-                  self.cv_threads),
+                  self.cv_threads, self.nice),
         )
         try:
             proc.start()

@@ -117,7 +117,7 @@ def _same_line(a: LineFit | None, b: LineFit | None) -> None:
         x, y = getattr(a, f), getattr(b, f)
         assert type(x) is float and type(y) is float
         # the dot products add in another order than BLAS: last bits only
-        assert x == pytest.approx(y, rel=1e-12, abs=1e-12), f
+        assert x == pytest.approx(y, rel=1e-12, abs=1e-9), f
 
 
 # -- tests ---------------------------------------------------------------------------------

@@ -22,6 +22,8 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from rigd.measure import _dense_kernels
+
 FloatArray = npt.NDArray[np.float64]
 
 
@@ -164,13 +166,13 @@ class DenseContact:
 
 
 def _warp(img1: npt.NDArray[np.uint8], h: FloatArray, x0: int, y0: int, w: int,
-          hgt: int) -> npt.NDArray[np.float32]:
+          hgt: int) -> npt.NDArray[np.uint8]:
     """img1 sampled at H p for every pixel p of the region (x0, y0, w, hgt) of frame t."""
     t = np.array([[1.0, 0.0, x0], [0.0, 1.0, y0], [0.0, 0.0, 1.0]])
     out = cv2.warpPerspective(img1, h @ t, (w, hgt),
                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                               borderMode=cv2.BORDER_REPLICATE)
-    return np.asarray(out, np.float32)
+    return np.asarray(out, np.uint8)
 
 
 def dense_contact(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
@@ -192,6 +194,8 @@ def dense_contact(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
     different velocity gradients), so the sign of the residual difference flips at the
     edge.
     """
+    if img0.dtype != np.uint8 or img1.dtype != np.uint8:
+        raise ValueError(f"dense_contact needs 8-bit images, not {img0.dtype}, {img1.dtype}")
     h_img, w_img = img0.shape[:2]
     y0 = max(0, math.floor(rows[0]))
     y1 = min(h_img, math.ceil(rows[1]))
@@ -201,31 +205,16 @@ def dense_contact(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
     x0 = int(max(0.0, cols[0]))
     w = nb * block_px
     hgt = y1 - y0
-    a = img0[y0:y1, x0:x0 + w].astype(np.float32)
-    er = a - _warp(img1, h_road, x0, y0, w, hgt)
-    et = a - _warp(img1, h_tyre, x0, y0, w, hgt)
-    diff = er * er - et * et  # > 0 where the tyre's motion explains the pixel better
-    per_block = diff.reshape(hgt, nb, block_px).sum(axis=2)  # (rows, blocks)
-    above = np.concatenate([np.zeros((1, nb)), np.cumsum(per_block, axis=0)], axis=0)
-    total = above[-1]
-    score = 2.0 * above - total  # sum above the cut minus sum below it, per cut row
-    score[:min_side_px] = -np.inf
-    score[-min_side_px:] = -np.inf
-    cut = np.argmax(score, axis=0)  # first row below the edge
-    idx = np.arange(nb)
-    sum_above = above[cut, idx]
-    sum_below = total - sum_above
-    clear = (sum_above > 0) & (sum_below < 0)
-    block_y = np.where(clear, y0 + cut - 0.5, np.nan)
-    block_x = (x0 + (idx + 0.5) * block_px).astype(np.float64)
-    if clear.sum() < 2:
+    # Per pixel, (road residual)^2 - (tyre residual)^2: > 0 where the tyre's motion explains
+    # it better; per block and cut row, the sum above the cut minus the sum below; the
+    # best cut per block, where the sums' signs say it is clear (_dense_kernels: one pass).
+    block_y = _dense_kernels.contact_blocks(np.ascontiguousarray(img0), y0, x0,
+                                            _warp(img1, h_road, x0, y0, w, hgt),
+                                            _warp(img1, h_tyre, x0, y0, w, hgt),
+                                            block_px, min_side_px)
+    block_x = (x0 + (np.arange(nb) + 0.5) * block_px).astype(np.float64)
+    n_chord, y, x, spread = _dense_kernels.contact_chord(block_x, block_y,
+                                                             float(chord_tol_px))
+    if n_chord == 0:
         return None
-    by = block_y[clear]
-    # Lowest edge, robust to one stray block: the second largest row.
-    peak = float(np.sort(by)[-2]) if by.size >= 3 else float(by.max())
-    chord = clear & (block_y >= peak - chord_tol_px) & (block_y <= peak + chord_tol_px)
-    yc = block_y[chord]
-    y = float(np.median(yc))
-    spread = float(1.4826 * np.median(np.abs(yc - y))) if yc.size > 1 else math.inf
-    return DenseContact(y, float(np.mean(block_x[chord])), spread, int(chord.sum()),
-                        block_x, block_y)
+    return DenseContact(y, x, spread, n_chord, block_x, block_y)

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from rigd.measure import _dense_kernels
 from rigd.measure.contact import DenseContact
 from rigd.measure.motion import SurfaceMotion
 
@@ -66,14 +67,11 @@ def edge_correction(img0: Image, img1: Image, motion: SurfaceMotion, dense: Dens
     good = np.isfinite(shift) & (weight > 0)
     if good.sum() < 4:
         return None
-    y, d, wt = rows[good].astype(np.float64), shift[good], weight[good]
-    a = np.column_stack([np.ones(y.size), y - r])
-    sw = np.sqrt(wt / wt.mean())
-    coef, *_ = np.linalg.lstsq(a * sw[:, None], d * sw, rcond=None)
-    res = (d - a @ coef) * sw
-    dof = max(y.size - 2, 1)
-    cov = np.linalg.pinv((a * sw[:, None]).T @ (a * sw[:, None])) * float(res @ res) / dof
-    return float(coef[0]), math.sqrt(max(float(cov[0, 0]), 0.0))
+    # weighted by the rows' squared gradients; the residual at the edge (y = r) and its
+    # standard error from the fit's residuals
+    c0, se = _dense_kernels.weighted_line_at(rows[good].astype(np.float64), shift[good],
+                                             weight[good], float(r))
+    return float(c0), float(se)
 
 
 def edge_shift_profile(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
@@ -82,8 +80,8 @@ def edge_shift_profile(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
     """Horizontal residual displacement (px) of each image row against a motion model.
 
     Frame t+k is sampled at H p for the pixels p of each row; the residual shift d that
-    remains solves I1(H p + d) = I0(p) in least squares over the row (one Gauss-Newton
-    step from zero, then one more from the first estimate). Returns (shift, weight =
+    remains solves I1(H p + d) = I0(p) in least squares over the row (three Gauss-Newton
+    steps from zero). Returns (shift, weight =
     sum of squared gradients) per row. Used where the model is only approximately right:
     the sidewall bulges, so its motion is not exactly a homography, and its speed at the
     contact curves away from what points higher up predict; the rows just above the edge
@@ -98,25 +96,17 @@ def edge_shift_profile(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
     hgt = int(rows.max()) - y0 + 1
     if y0 < 1 or y0 + hgt + 1 > img0.shape[0] or x0 < 1 or x1 + 1 > img0.shape[1]:
         return out, weight
-    a = img0[y0:y0 + hgt, x0:x1].astype(np.float32)
+    if img0.dtype != np.uint8 or img1.dtype != np.uint8:
+        raise ValueError(f"edge_shift_profile needs 8-bit images, not {img0.dtype}, "
+                         f"{img1.dtype}")
     # one spare column each side: base column j + 1 is image column x0 + j
     t = np.array([[1.0, 0.0, x0 - 1], [0.0, 1.0, y0], [0.0, 0.0, 1.0]])
-    shift = np.zeros(hgt)
-    # H, then the current per-row shift: frame t+k warped once, then sampled with a map.
+    # H, then the current per-row shift: frame t+k warped once, then resampled along each
+    # row (_dense_kernels.edge_shifts: three Gauss-Newton steps, as cv2.remap would).
     base = cv2.warpPerspective(img1, h @ t, (w + 2, hgt),
                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                               borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
-    ys = np.repeat(np.arange(hgt, dtype=np.float32)[:, None], w, axis=1)
-    for _ in range(3):
-        xs = np.arange(w, dtype=np.float32)[None, :] + 1.0 + shift[:, None].astype(np.float32)
-        warped = cv2.remap(base, xs.astype(np.float32), ys, cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_REPLICATE)
-        gx = np.gradient(warped, axis=1)
-        e = warped - a
-        den = (gx * gx).sum(axis=1)
-        step = np.where(den > 0, -(gx * e).sum(axis=1) / np.maximum(den, 1e-9), 0.0)
-        shift = shift + step
-        weight = den
+                               borderMode=cv2.BORDER_REPLICATE)
+    shift, weight = _dense_kernels.edge_shifts(np.ascontiguousarray(img0), y0, x0,
+                                               np.asarray(base, np.uint8), 3)
     idx = rows - y0
-    out = shift[idx]
-    return np.asarray(out, np.float64), np.asarray(weight[idx], np.float64)
+    return shift[idx], weight[idx]

@@ -53,7 +53,13 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from rigd.measure import _agglomerate, _homography_lsq, _line_kernels, _motion_kernels
+from rigd.measure import (
+    _agglomerate,
+    _dense_kernels,
+    _homography_lsq,
+    _line_kernels,
+    _motion_kernels,
+)
 from rigd.measure.bootstrap import road_shear_guess, sift_tyre_matches
 from rigd.measure.clustering import Label, cluster
 from rigd.measure.config import MeasureConfig
@@ -193,6 +199,7 @@ class SlipEstimator:
         _line_kernels.warm_up()
         _homography_lsq.warm_up()
         _motion_kernels.warm_up()
+        _dense_kernels.warm_up()
         self._rng = np.random.default_rng(seed)
         self._history: deque[_Past] = deque(maxlen=self.config.max_interval_frames)
         self.contact: ContactPoint | None = None

@@ -177,7 +177,7 @@ def test_dense_contact_is_the_numpy_rule(calls: dict[str, list[Any]]) -> None:
     a block too wide for the exact integer sums, a narrower band, a shifted band)."""
     found = 0
     for a, k in calls["dense"]:
-        variants = [k, {**k, "block_px": 8, "min_side_px": 2},
+        variants = [k, {**k, "block_px": 8, "min_side_px": 2}, {**k, "min_side_px": 0},
                     {**k, "block_px": 300, "cols": (0.0, 640.0)},
                     {**k, "rows": (k["rows"][0] + 7.3, k["rows"][1] - 9.1)},
                     {**k, "rows": (k["rows"][0] - 30.0, k["rows"][1] - 30.0),

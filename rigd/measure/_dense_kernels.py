@@ -1,23 +1,26 @@
 """The per-pixel arithmetic of the dense steps (contact row, edge correction), compiled.
 
-`contact.dense_contact` and `quality.edge_shift_profile` each made a dozen numpy passes
-over a few thousand to thirty thousand pixels per pair (temporaries, small reductions,
-three `cv2.remap` calls); here each is one pass. The warps by the homographies stay with
-`cv2.warpPerspective` (its values are OpenCV's; replicating them is not worth it: it is
-already vectorised). The results are the same numbers, bit for bit, as the numpy code
-they replace (tests/test_dense_kernels.py keeps that code as the reference):
+`contact.dense_contact` and `quality.edge_shift_profile` made a dozen numpy passes over
+a few thousand to thirty thousand pixels per pair (temporaries, small reductions, three
+`cv2.remap` calls); here each is one pass, and the small statistics after it (the
+chord's median, the edge line's fit) one call. The warps by the homographies stay with
+`cv2.warpPerspective` (OpenCV's values, already vectorised). The results are the numbers
+the numpy code gave, bit for bit (tests/test_dense_kernels.py keeps that code as the
+reference), except the edge line's fit, a closed-form solve instead of LAPACK's SVD
+(equal to rounding, ~1e-15 px):
 
-* `contact_blocks`: every per-pixel value is an integer below 2^24 and so is every block
-  sum of 16 of them (|e_r^2 - e_t^2| <= 255^2), exact in float32 in any order; the
-  column cumulative sum is float32, in row order, as `np.cumsum` does it.
-* `edge_shifts`: the row sums are float32 and follow numpy's pairwise summation exactly
-  (`_pairwise_sum`); the horizontal resampling is what OpenCV 5's `cv2.remap`
-  INTER_LINEAR computes for a float32 image with float32 maps (no 1/32 px table any
-  more: `fma(a, x - floor x, b - a)` in float32, border replicated; with integer rows
-  the vertical weight is 0). The base image holds integers 0..255 and x - floor x is a
-  multiple of 2^-24, so `a + f (b - a)` is exact in float64 and one rounding to float32
-  gives the fused multiply-add's value. (An OpenCV built without FMA rounds twice and
-  would differ in the last bit; the values here do not depend on the CPU.)
+* `contact_blocks`: every per-pixel value is an integer, |e_r^2 - e_t^2| <= 255^2, and a
+  block's sum of up to 258 of them stays below 2^24: exact in float32 in any order; the
+  column cumulative sum is float32 in row order, as `np.cumsum` does it.
+* `contact_chord`: rows and columns are multiples of 0.5, medians and means exact.
+* `edge_shifts`: the row sums are float32 in numpy's pairwise order (`_pairwise_sum`).
+  The resampling along a row is what OpenCV 5.1's `cv2.remap` INTER_LINEAR computes for
+  a float32 image and float32 maps (measured: no 1/32 px weight table any more, but
+  a + f (b - a) rounded once to float32, a fused multiply-add, f = x - floor x; border
+  replicated; integer rows: vertical weight 0). The base image holds integers 0..255 and
+  f is a multiple of 2^-24, so a + f (b - a) is exact in float64 and its one rounding
+  to float32 is the fused multiply-add's. (An OpenCV that rounds twice would differ in
+  the last bit; test_row_resampling_is_cv2_remap says so if OpenCV's arithmetic changes.)
 
 `warm_up()` compiles (or loads, `cache=True`) the signatures the callers use, before
 the first frame. `nogil`: the feature workers keep running meanwhile.
@@ -40,11 +43,11 @@ _U = np.uintp
 @numba.njit(cache=True, nogil=True)
 def contact_blocks(img0: npt.NDArray[np.uint8], y0: int, x0: int,
                    w_road: npt.NDArray[np.uint8], w_tyre: npt.NDArray[np.uint8],
-                   block_px: int, min_side_px: int) -> npt.NDArray[np.float64]:
+                   block_px: int, cut_lo: int, cut_hi: int) -> npt.NDArray[np.float64]:
     """Per column block of the band of frame t at (x0, y0) the size of the warps, the row
-    of the best tyre-above / road-below cut (y0 + cut - 0.5), or NaN where the cut is
-    not clear: `dense_contact`'s per-block search. `w_road` / `w_tyre` are frame t+k
-    sampled at each model's prediction."""
+    of the best tyre-above / road-below cut among cuts cut_lo..cut_hi - 1 (y0 + cut -
+    0.5), or NaN where the cut is not clear: `dense_contact`'s per-block search.
+    `w_road` / `w_tyre` are frame t+k sampled at each model's prediction."""
     hgt, w = w_road.shape
     nb = w // block_px
     # per row and block: sum of (road residual)^2 - (tyre residual)^2, each an integer of
@@ -83,8 +86,8 @@ def contact_blocks(img0: npt.NDArray[np.uint8], y0: int, x0: int,
             above[i + 1] = run
         total = above[hgt]
         best = -math.inf
-        cut = 0  # (argmax over all -inf scores: row 0)
-        for i in range(min_side_px, hgt + 1 - min_side_px):
+        cut = 0  # (no cut allowed: np.argmax over -inf scores, row 0)
+        for i in range(cut_lo, cut_hi):
             score = 2.0 * above[i] - total  # sum above the cut minus sum below it
             if score > best:  # the first of equal maxima, as np.argmax
                 best = score
@@ -321,39 +324,49 @@ def edge_shifts(img0: npt.NDArray[np.uint8], y0: int, x0: int, base: npt.NDArray
 
 
 @numba.njit(cache=True, nogil=True)
-def weighted_line_at(y: npt.NDArray[np.float64], d: npt.NDArray[np.float64],
-                     wt: npt.NDArray[np.float64], r: float) -> tuple[float, float]:
-    """The weighted least-squares line d = c0 + c1 (y - r) (weights wt over their mean,
-    n >= 3 distinct y): (c0, its standard error from the residuals over n - 2 degrees of
-    freedom). Centred normal equations: the same line as an SVD solve, to rounding."""
-    n = y.size
-    mean_w = 0.0
-    for i in range(n):
-        mean_w += wt[i]
-    mean_w /= n
+def edge_line_fit(rows: npt.NDArray[np.int_], d: npt.NDArray[np.float64],
+                  wt: npt.NDArray[np.float64], r: float) -> tuple[int, float, float]:
+    """The weighted least-squares line d = c0 + c1 (row - r) over the rows with a finite
+    d and a positive weight wt (weights over their mean): (rows used, c0, its standard
+    error from the residuals over n - 2 degrees of freedom); NaN for fewer than two
+    distinct rows. Centred normal equations: the line an SVD solve gives, to rounding."""
+    n = 0
+    sum_w = 0.0
+    for i in range(rows.size):
+        if np.isfinite(d[i]) and wt[i] > 0:
+            n += 1
+            sum_w += wt[i]
+    if n == 0:
+        return 0, math.nan, math.nan
+    mean_w = sum_w / n
     s0 = su = sd = 0.0
-    for i in range(n):
-        wi = wt[i] / mean_w
-        s0 += wi
-        su += wi * (y[i] - r)
-        sd += wi * d[i]
+    for i in range(rows.size):
+        if np.isfinite(d[i]) and wt[i] > 0:
+            wi = wt[i] / mean_w
+            s0 += wi
+            su += wi * (rows[i] - r)
+            sd += wi * d[i]
     u_bar = su / s0
     d_bar = sd / s0
     suu = sud = 0.0
-    for i in range(n):
-        wi = wt[i] / mean_w
-        du = y[i] - r - u_bar
-        suu += wi * du * du
-        sud += wi * du * (d[i] - d_bar)
+    for i in range(rows.size):
+        if np.isfinite(d[i]) and wt[i] > 0:
+            wi = wt[i] / mean_w
+            du = rows[i] - r - u_bar
+            suu += wi * du * du
+            sud += wi * du * (d[i] - d_bar)
+    if not suu > 0:
+        return n, math.nan, math.nan
     c1 = sud / suu
     c0 = d_bar - c1 * u_bar
     rss = 0.0
-    for i in range(n):
-        res = d[i] - c0 - c1 * (y[i] - r)
-        rss += wt[i] / mean_w * res * res
+    for i in range(rows.size):
+        if np.isfinite(d[i]) and wt[i] > 0:
+            res = d[i] - c0 - c1 * (rows[i] - r)
+            rss += wt[i] / mean_w * res * res
     var = rss / max(n - 2, 1)
     var0 = (1.0 / s0 + u_bar * u_bar / suu) * var
-    return c0, math.sqrt(max(var0, 0.0))
+    return n, c0, math.sqrt(max(var0, 0.0))
 
 
 def warm_up() -> None:
@@ -365,8 +378,8 @@ def warm_up() -> None:
     frozen.flags.writeable = False
     warp = np.zeros((20, 64), np.uint8)
     for im in (img, frozen):
-        rows = contact_blocks(im, 2, 3, warp, warp, 16, 4)
+        rows = contact_blocks(im, 2, 3, warp, warp, 16, 4, 17)
         edge_shifts(im, 2, 3, np.zeros((20, 66), np.uint8), 3)
     contact_chord(np.arange(rows.size, dtype=np.float64), rows, 3.0)
     v = np.arange(5.0)
-    weighted_line_at(v, v, v + 1.0, 1.0)
+    edge_line_fit(np.arange(5), v, v + 1.0, 1.0)

@@ -208,10 +208,13 @@ def dense_contact(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
     # Per pixel, (road residual)^2 - (tyre residual)^2: > 0 where the tyre's motion explains
     # it better; per block and cut row, the sum above the cut minus the sum below; the
     # best cut per block, where the sums' signs say it is clear (_dense_kernels: one pass).
+    # Cuts 0..hgt; not within min_side_px of either end (as slices count them).
+    cuts = range(hgt + 1)
+    cut_lo, cut_hi = len(cuts[:min_side_px]), hgt + 1 - len(cuts[-min_side_px:])
     block_y = _dense_kernels.contact_blocks(np.ascontiguousarray(img0), y0, x0,
                                             _warp(img1, h_road, x0, y0, w, hgt),
                                             _warp(img1, h_tyre, x0, y0, w, hgt),
-                                            block_px, min_side_px)
+                                            block_px, cut_lo, cut_hi)
     block_x = (x0 + (np.arange(nb) + 0.5) * block_px).astype(np.float64)
     n_chord, y, x, spread = _dense_kernels.contact_chord(block_x, block_y,
                                                              float(chord_tol_px))

@@ -64,13 +64,11 @@ def edge_correction(img0: Image, img1: Image, motion: SurfaceMotion, dense: Dens
     offs = np.arange(gap + 1, gap + 1 + edge_rows_px)
     rows = np.round(r + side * offs).astype(np.int_)
     shift, weight = edge_shift_profile(img0, img1, motion.H, rows, (x0, x1))
-    good = np.isfinite(shift) & (weight > 0)
-    if good.sum() < 4:
+    # over the rows with a shift, weighted by their squared gradients: the residual at the
+    # edge (y = r) and its standard error from the fit's residuals
+    n_rows, c0, se = _dense_kernels.edge_line_fit(rows, shift, weight, float(r))
+    if n_rows < 4:
         return None
-    # weighted by the rows' squared gradients; the residual at the edge (y = r) and its
-    # standard error from the fit's residuals
-    c0, se = _dense_kernels.weighted_line_at(rows[good].astype(np.float64), shift[good],
-                                             weight[good], float(r))
     return float(c0), float(se)
 
 

@@ -18,7 +18,7 @@ import time
 import numpy as np
 import pytest
 
-from drivers.camera.sim import SimCamera
+from drivers.camera.sim import _RENDER_AHEAD, SimCamera
 from drivers.sim.scenarios import SCENARIOS, get_scenario
 from drivers.sim.scene import Scene
 from drivers.sim.world import World
@@ -161,8 +161,8 @@ def test_render_process_camera_builds_no_pictures_and_keeps_truth() -> None:
 def test_a_reader_that_is_behind_wastes_no_renders() -> None:
     # 60 ms between reads: each time the reader comes back the 4-frame device buffer has
     # overrun (40 ms), so it skips frames; once it is seen behind, none of them may have
-    # been rendered. (The first read came in time: the frame after it was rendered ahead
-    # and then skipped; that one transition may cost one render.)
+    # been rendered. (The first read came in time: the frames after it were rendered ahead
+    # and then skipped; that one transition may cost as many renders as are made ahead.)
     cam = SimCamera(scenario="constant", width=320, height=240)
     with cam:
         seqs = []
@@ -173,5 +173,5 @@ def test_a_reader_that_is_behind_wastes_no_renders() -> None:
             time.sleep(0.06)
         c = cam.counters()
     assert c.get("overruns", 0) > 0 and seqs[-1] - seqs[0] > len(seqs)
-    assert unused_after_start <= 1
+    assert unused_after_start <= _RENDER_AHEAD
     assert c.get("render_unused", 0) == unused_after_start

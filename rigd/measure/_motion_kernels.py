@@ -165,6 +165,7 @@ def warm_up() -> None:
     """Compile (or load from the cache) before the first frame."""
     p = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [0.5, 0.3], [0.2, 0.9]])
     h = np.eye(3)
+    transfer_errors(h, p, p + 0.1)  # called from Python too: its own entry point
     inl = inliers_of(h, p, p + 0.1, 1.0)
     refine_motion(h, inl, p, p + 0.1, 1.0, 4, 1)
     displacement_se_px(h, p, 0.1, 0.5, 0.5)

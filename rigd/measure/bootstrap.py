@@ -9,6 +9,8 @@ bootstrapped from SIFT matches, which are invariant to its rotation.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import cv2
 import numpy as np
 import numpy.typing as npt
@@ -88,22 +90,27 @@ def road_shear_guess(img0: Image, img1: Image, p: FloatArray, contact_y: float,
 def sift_tyre_matches(sift: cv2.SIFT, img0: Image, img1: Image, rows: tuple[float, float],
                       cols: tuple[float, float], max_dy: float, ratio: float) -> Matches:
     """SIFT matches of the tyre region (rows above the contact), for a first tyre
-    motion; computed only while no tyre motion is known."""
+    motion; computed only while no tyre motion is known.
+
+    SIFT runs on crops: the region in frame t, its rows (+- max_dy) in frame t+k, each
+    with a margin for the descriptors. A mask alone would still build the scale space of
+    the whole frame: ~100 ms for the pair, ten frame periods the daemon's queue would
+    have to hold (one crop pair is a fraction of that)."""
     h, w = img0.shape[:2]
     y0, y1 = max(0, int(rows[0])), min(h, int(rows[1]))
     x0, x1 = max(0, int(cols[0])), min(w, int(cols[1]))
     if y1 - y0 < 8 or x1 - x0 < 8:
         return Matches.empty()
-    m0 = np.zeros((h, w), np.uint8)
-    m0[y0:y1, x0:x1] = 255
-    m1 = np.zeros((h, w), np.uint8)
-    m1[max(0, int(y0 - max_dy)):min(h, int(y1 + max_dy)), :] = 255
-    k0, d0 = sift.detectAndCompute(img0, m0)
-    k1, d1 = sift.detectAndCompute(img1, m1)
+    m = _SIFT_MARGIN_PX
+    c0 = (max(0, x0 - m), max(0, y0 - m), min(w, x1 + m), min(h, y1 + m))
+    b0, b1 = max(0, int(y0 - max_dy)), min(h, int(y1 + max_dy))
+    c1 = (0, max(0, b0 - m), w, min(h, b1 + m))
+    k0, d0 = _sift_in(sift, img0, c0, (x0, y0, x1, y1))
+    k1, d1 = _sift_in(sift, img1, c1, (0, b0, w, b1))
     if d0 is None or d1 is None or len(k0) < 2 or len(k1) < 2:
         return Matches.empty()
-    p0 = np.array([k.pt for k in k0], np.float64)
-    p1 = np.array([k.pt for k in k1], np.float64)
+    p0 = np.array([k.pt for k in k0], np.float64) + np.array(c0[:2], np.float64)
+    p1 = np.array([k.pt for k in k1], np.float64) + np.array(c1[:2], np.float64)
     knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2)
     i0: list[int] = []
     i1: list[int] = []
@@ -116,3 +123,18 @@ def sift_tyre_matches(sift: cv2.SIFT, img0: Image, img1: Image, rows: tuple[floa
     a, b = p0[i0], p1[i1]
     keep = np.abs(b[:, 1] - a[:, 1]) <= max_dy
     return Matches(a[keep], b[keep])
+
+
+_SIFT_MARGIN_PX = 24  # around a crop: the descriptor windows of keypoints near its edge
+
+
+def _sift_in(sift: cv2.SIFT, image: Image, crop: tuple[int, int, int, int],
+             keep: tuple[int, int, int, int]
+             ) -> tuple[Sequence[cv2.KeyPoint], npt.NDArray[np.float32] | None]:
+    """SIFT on image[crop] (x0, y0, x1, y1), keypoints only inside `keep` (image px)."""
+    cx0, cy0, cx1, cy1 = crop
+    sub = np.ascontiguousarray(image[cy0:cy1, cx0:cx1])
+    mask = np.zeros(sub.shape[:2], np.uint8)
+    mask[keep[1] - cy0:keep[3] - cy0, keep[0] - cx0:keep[2] - cx0] = 255
+    k, d = sift.detectAndCompute(sub, mask)
+    return k, d

@@ -19,6 +19,8 @@ def test_bench_reports_fps_drops_latency_stages_and_memory(
     assert re.search(r"frame-to-CAN latency ms: p50 [\d.]+ p99 [\d.]+ max [\d.]+", out)
     assert "stage ms p50/p99: queue" in out and "update" in out
     assert re.search(r"RSS MiB: start [\d.]+, end [\d.]+", out)
+    cam = re.search(r"^camera: (\d+) frames read", out, re.MULTILINE)
+    assert cam is not None and int(cam[1]) > 0, out
     assert "targets: sustained" in out
     # the simulated GPS and laser lose no readings (every reading reaches the sink)
     sensors = re.findall(r"^(gps|laser): (\d+) readings .*$", out, re.MULTILINE)
@@ -56,3 +58,18 @@ def test_bench_measure_reports_throughput_steps_and_cpu(
     assert re.search(r"first pair \d+ ms", line[0])
     valid = re.search(r"valid (\d+) %", line[0])
     assert valid is not None and int(valid[1]) >= 50  # the braking ramp measures from the start
+
+
+def test_run_summary_says_where_the_camera_lost_frames() -> None:
+    from rigd.runtime.daemon import RunSummary, format_summary
+    from rigd.runtime.health import Percentiles
+
+    def summary(camera: dict[str, int]) -> str:
+        return format_summary(RunSummary(
+            duration_s=1.0, frames=98, samples=98, valid=98, queue_drops=0, seq_gaps=2,
+            stalls=0, disconnects=0, bad_frames=0, can_sent=98, can_failed=0, status_sent=10,
+            latency_ms=Percentiles.of([5.0]), stage_ms={}, recordings=(), camera=camera))
+
+    out = summary({"frames": 98, "seq_gaps": 2, "timeouts": 0, "overruns": 2})
+    assert "camera: 98 frames read (seq_gaps 2, overruns 2)" in out.splitlines()
+    assert "camera: 98 frames read" in summary({"frames": 98, "timeouts": 0}).splitlines()

@@ -107,6 +107,8 @@ class RunSummary:
     error: str | None = None
     #: `SensorHub.counters()` at the end: readings per topic, each reader's garbage counts
     sensors: dict[str, Any] = field(default_factory=dict)
+    #: the camera's own counters at the end (`Camera.counters()`): why frames were missed
+    camera: dict[str, int] = field(default_factory=dict)
 
     @property
     def fps(self) -> float:
@@ -415,6 +417,7 @@ class Daemon:
             rss_end_bytes=rss_bytes(),
             error=self.pipeline.error if self.pipeline is not None else None,
             sensors=self.sensors.counters() if self.sensors is not None else {},
+            camera=self._camera.counters() if self._camera is not None else {},
         )
 
     # -- CAN receive ------------------------------------------------------------------
@@ -548,6 +551,10 @@ def format_summary(s: RunSummary) -> str:
         ),
         f"CAN: {s.can_sent} frames sent, {s.can_failed} failed, {s.status_sent} status",
     ]
+    if s.camera:  # where the missed frames went, in the camera's terms (zeros are not news)
+        cam = ", ".join(f"{k} {v}" for k, v in s.camera.items() if v and k != "frames")
+        lines.append(f"camera: {s.camera.get('frames', 0)} frames read"
+                     + (f" ({cam})" if cam else ""))
     if s.recordings:
         lines.append("recording: " + ", ".join(str(p) for p in s.recordings)
                      + f" ({s.recorder.get('written', 0)} messages, "

@@ -420,9 +420,14 @@ class SlipEstimator:
         tyre_motion = fit_motion(m.p0[tyre_mask], m.p1[tyre_mask], threshold_px=thr,
                                  min_points=c.min_tyre, guess=tyre_guess)
         if tyre_motion is None or tyre_motion.n < c.min_motion_inliers:
-            # The tyre cluster is thin (its seeds were lost): the dominant plane motion of
-            # the matches above the contact row that are not road.
-            cand = ~road_mask & (m.p0[:, 1] < r - 0.5 * c.lk_window_px)
+            # The tyre cluster is thin (its seeds were lost, or the road's cluster took the
+            # tyre's points at a similar speed): the dominant plane motion of the matches
+            # above the contact row that the road's motion does not explain.
+            not_road = ~road_mask
+            if road_motion is not None:
+                not_road = np.ones(len(m), bool)
+                not_road[np.flatnonzero(road_mask)[road_motion.inliers]] = False
+            cand = not_road & (m.p0[:, 1] < r - 0.5 * c.lk_window_px)
             alt = fit_motion(m.p0[cand], m.p1[cand], threshold_px=thr, min_points=c.min_tyre)
             if alt is not None and (tyre_motion is None or alt.n > tyre_motion.n):
                 tyre_motion = alt
@@ -497,12 +502,16 @@ class SlipEstimator:
         if road_v is None or (c.velocity_method == "homography" and road_motion is None):
             reason = Reason.TOO_FEW_ROAD if n_road < c.min_road else Reason.ROAD_FIT_FAILED
             return self._sample(frame, t_ns, dt, reason, **counts)
-        if tyre_v is None or (c.velocity_method == "homography" and tyre_motion is None):
+        # The tyre's speed: its plane motion (homography, the default) or its line. With the
+        # motion, a tyre line that failed (its cluster thin, or not straight in the row)
+        # does not matter: the motion's inliers are the tyre points, and its fit is what
+        # the quality figures below judge.
+        if (tyre_motion is None if c.velocity_method == "homography" else tyre_v is None):
             return self._sample(frame, t_ns, dt, Reason.TOO_FEW_TYRE, **counts,
                                 v_road=road_v.v_px_s, road_rms=road_v.rms_px_s)
         v_road, se_road = road_v.v_px_s, road_v.se_px_s
         edge_fraction = 0.0  # the edge rows' correction of the tyre speed, relative
-        v_tyre, se_tyre = tyre_v.v_px_s, tyre_v.se_px_s
+        v_tyre, se_tyre = (tyre_v.v_px_s, tyre_v.se_px_s) if tyre_v else (math.nan, math.inf)
         if c.velocity_method == "homography":
             assert road_motion is not None and tyre_motion is not None
             at = (x_c, r_new)
@@ -555,7 +564,8 @@ class SlipEstimator:
                 gap = math.inf
             lag = (1.0 - c.contact_gain) * abs(contact.last_innovation_px)
             sigma_r = math.hypot(max(gap, 1.0) / math.sqrt(12.0), lag)
-            sens = abs(tyre_v.line.slope * v_road - road_v.line.slope * v_tyre) / v_road**2
+            sens = (abs(tyre_v.line.slope * v_road - road_v.line.slope * v_tyre) / v_road**2
+                    if tyre_v is not None else math.inf)
         sigma = math.hypot(sigma_v, sens * sigma_r)
         with_motions = road_motion is not None and tyre_motion is not None
         if with_motions and c.velocity_method == "homography":
@@ -595,7 +605,8 @@ class SlipEstimator:
         times.add("slip", t)
         return self._sample(frame, t_ns, dt, reason, slip=slip, v_tyre=v_tyre,
                             v_road=v_road, road_rms=road_v.rms_px_s,
-                            tyre_rms=tyre_v.rms_px_s, gradient=tyre_v.gradient_px_s_per_px,
+                            tyre_rms=tyre_v.rms_px_s if tyre_v else math.nan,
+                            gradient=tyre_v.gradient_px_s_per_px if tyre_v else math.nan,
                             **counts)
 
     # -- helpers ---------------------------------------------------------------------------------

@@ -415,7 +415,14 @@ class SlipEstimator:
         # pair's motion-compensated tracking.
         thr = c.motion_ransac_px * math.sqrt(k)
         road_guess, tyre_guess = predicted if predicted is not None else (None, None)
-        road_motion = fit_motion(m.p0[road_mask], m.p1[road_mask], threshold_px=thr,
+        # The road's motion from its cluster's points below the contact row: near the
+        # contact the tyre moves almost like the road, and at a low slip the road's cluster
+        # can grow into it there; below the row every point is road (beside the tyre,
+        # road seen above the row adds little to a plane fitted over the rows below).
+        road_fit = road_mask & (m.p0[:, 1] > r)
+        if road_fit.sum() < c.min_road:
+            road_fit = road_mask
+        road_motion = fit_motion(m.p0[road_fit], m.p1[road_fit], threshold_px=thr,
                                  min_points=c.min_road, guess=road_guess)
         tyre_motion = fit_motion(m.p0[tyre_mask], m.p1[tyre_mask], threshold_px=thr,
                                  min_points=c.min_tyre, guess=tyre_guess)
@@ -426,7 +433,7 @@ class SlipEstimator:
             not_road = ~road_mask
             if road_motion is not None:
                 not_road = np.ones(len(m), bool)
-                not_road[np.flatnonzero(road_mask)[road_motion.inliers]] = False
+                not_road[np.flatnonzero(road_fit)[road_motion.inliers]] = False
             cand = not_road & (m.p0[:, 1] < r - 0.5 * c.lk_window_px)
             alt = fit_motion(m.p0[cand], m.p1[cand], threshold_px=thr, min_points=c.min_tyre)
             if alt is not None and (tyre_motion is None or alt.n > tyre_motion.n):

@@ -14,7 +14,9 @@ The camera is fixed to the hub, so every pixel's ray is computed once. Per frame
 
 Then shading (vignetting, the tyre's shadow), optional motion blur (sub-frames over the
 exposure), sensor noise (a bank of seeded noise fields) and optional JPEG compression.
-Rendering is deterministic in (seed, frame index / time).
+Rendering is deterministic in (seed, frame index / time). The per-pixel work is compiled
+(drivers/sim/_render_kernels.py: lookups, blend, gains, noise and rounding in one pass
+per part of the frame); this module precomputes what it looks up and where.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from drivers.sim import _render_kernels
 from drivers.sim import geometry as geo
 from drivers.sim.config import SceneConfig
 from drivers.sim.textures import road_texture, tyre_texture
@@ -38,20 +41,10 @@ U8 = npt.NDArray[np.uint8]
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
+I32 = npt.NDArray[np.int32]
 
 _N_NOISE_FIELDS = 8
 _FAR_ROAD_M = 40.0  # cap on the road distance looked up near the horizon
-_LOOKUP_COLS = 1024  # sparse lookups are remapped as (n / 1024, 1024) images (remap's
-#                      maps must be < 32767 rows)
-
-
-def _as_block(values: npt.NDArray[np.float32]) -> F32:
-    """1-D lookup coordinates padded and shaped for cv2.remap."""
-    n = values.size
-    rows = max(1, -(-n // _LOOKUP_COLS))
-    out = np.zeros(rows * _LOOKUP_COLS, np.float32)
-    out[:n] = values
-    return out.reshape(rows, _LOOKUP_COLS)
 
 
 @dataclass(frozen=True, slots=True)
@@ -110,10 +103,13 @@ class Scene:
             binder_grey=tex.road_binder_grey,
             max_stone_mm=tex.road_max_stone_mm,
         )
+        # the kernel's table of the levels (a padded copy: the textures are cached)
+        self._road_pairs = _render_kernels.road_pairs(self._road.levels)
         self._tyre = tyre_texture(
             config.seed, tyre.outer_radius_m, tyre.rim_radius_m, tyre.shoulder_m,
             lettering_contrast=tex.tyre_lettering, dust_amount=tex.tyre_dust,
         )
+        _render_kernels.warm_up()  # compiled (or loaded) now, not in the first frame
         self._build_maps()
         self._build_noise()
         self._built = True
@@ -129,8 +125,8 @@ class Scene:
         disc = hits_plane & (np.hypot(x_sw, z_sw) <= tyre.outer_radius_m)
         self._disc_idx: I64 = np.flatnonzero(disc)
         tex = self._tyre
-        self._tyre_x: F32 = _as_block((x_sw[disc] / tex.texel_m).astype(np.float32))
-        self._tyre_z: F32 = _as_block((z_sw[disc] / tex.texel_m).astype(np.float32))
+        self._tyre_x: F32 = (x_sw[disc] / tex.texel_m).astype(np.float32)
+        self._tyre_z: F32 = (z_sw[disc] / tex.texel_m).astype(np.float32)
         self._tyre_zsw_m: F64 = z_sw[disc]
         # Pre-filter the wheel texture to the pixel footprint on the sidewall (texels per
         # pixel), so the turning texture does not alias and shimmer.
@@ -142,6 +138,7 @@ class Scene:
         if foot > 1.2:
             sigma = 0.45 * math.sqrt(foot * foot - 1.0)
             self._tyre_image = cv2.GaussianBlur(tex.image, (0, 0), sigma)
+        self._tyre_pairs = _render_kernels.tyre_pairs(self._tyre_image)
 
         # Road: the point a ray meets the road scales linearly with the camera height.
         down = dz < -1e-6
@@ -182,8 +179,8 @@ class Scene:
                     _RoadGroup(
                         level=lv,
                         idx=idx,
-                        a=_as_block((a_m[idx] / texel).astype(np.float32)),
-                        b=_as_block((b_m[idx] / texel).astype(np.float32)),
+                        a=(a_m[idx] / texel).astype(np.float32),
+                        b=(b_m[idx] / texel).astype(np.float32),
                         w=frac[idx],
                     )
                 )
@@ -211,81 +208,43 @@ class Scene:
         self._pack()
 
     def _pack(self) -> None:
-        """The per-frame work's layout: every road group in one padded block (one pass per
-        arithmetic step, remaps into row slices, one scatter), pixels ordered by where they
-        meet the road tile (cache locality of the far, wrapping lookups); tyre pixels by
-        decreasing sidewall height, so the pixels above the road are a prefix. Only the
-        order changes: every pixel's arithmetic is the same, so the image is too."""
-        h, w = self.intrinsics.height_px, self.intrinsics.width_px
+        """The per-frame work's layout: every road group's pixels in one set of arrays
+        (the kernel's one pass; `_road_groups_k` the (level, first, end) ranges), ordered
+        within a group by where they meet the road tile (cache locality of the far,
+        wrapping lookups); tyre pixels by decreasing sidewall height, so the pixels above
+        the road are a prefix. Only the order changes: every pixel's arithmetic is the
+        same, so the image is too."""
         tw, th = self._road.size_px
         hc0 = self.config.camera.height_m
-        groups = []
+        groups, gains = [], []
         for g in self._road_groups:
-            n = g.idx.size
-            a, b = g.a.ravel()[:n], g.b.ravel()[:n]
-            order = np.lexsort((np.mod(a * hc0, tw), np.floor(np.mod(b * hc0 / 8, th / 8))))
+            order = np.lexsort((np.mod(g.a * hc0, tw), np.floor(np.mod(g.b * hc0 / 8, th / 8))))
             assert g.gain is not None
+            gains.append(g.gain[order])
             groups.append(dataclasses.replace(
-                g, idx=g.idx[order], a=_as_block(a[order]), b=_as_block(b[order]),
-                w=g.w[order], gain=g.gain[order]))
+                g, idx=g.idx[order], a=g.a[order], b=g.b[order], w=g.w[order], gain=gains[-1]))
         self._road_groups = tuple(groups)
-        n_rows = sum(g.a.shape[0] for g in groups)
-        shape = (n_rows, _LOOKUP_COLS)
-        a_all, b_all = np.zeros(shape, np.float32), np.zeros(shape, np.float32)
-        w_all, gain_all = np.zeros(shape, np.float32), np.zeros(shape, np.float32)
-        # padding lanes write into one spare pixel past the image
-        idx_all = np.full(n_rows * _LOOKUP_COLS, h * w, np.int64)
-        slices = []
-        r0 = 0
-        for g in groups:
-            r1 = r0 + g.a.shape[0]
-            a_all[r0:r1], b_all[r0:r1] = g.a, g.b
-            k0, n = r0 * _LOOKUP_COLS, g.idx.size
-            w_all.ravel()[k0:k0 + n] = g.w
-            assert g.gain is not None
-            gain_all.ravel()[k0:k0 + n] = g.gain
-            idx_all[k0:k0 + n] = g.idx
-            slices.append((g.level, slice(r0, r1)))
-            r0 = r1
-        self._road_a, self._road_b, self._road_w, self._road_gain = a_all, b_all, w_all, gain_all
-        self._road_idx: I64 = idx_all
-        self._road_slices = tuple(slices)
-        # Road Y does not move with the distance travelled, only with the camera height:
-        # the near groups' stays inside the tile at every height of the scene, so only the
-        # rows from the first group whose Y may leave it need wrapping (skipping it is
-        # only slower, never different).
-        t_span = np.linspace(0.0, self.config.duration_s + 2.0, 20001)
-        heights = self.kinematics.height_m(t_span)
-        h_nom = self.config.kinematics.height_nominal_m
-        hc_range = [hc0 + float(np.min(heights)) - h_nom - 0.01,
-                    hc0 + float(np.max(heights)) - h_nom + 0.01]
-        y_off = math.fmod(self._road_y0_m / self._road.texel_m - self._road_y0_texels, th)
-        self._y_wrap_row = n_rows
-        for g, (_, rows) in zip(groups, slices, strict=True):
-            b = g.b.ravel()[: g.idx.size].astype(np.float64)
-            ys = [b * hc + y_off for hc in hc_range]
-            if min(float(y.min()) for y in ys) < 1.0 or max(float(y.max()) for y in ys) > th - 2:
-                self._y_wrap_row = rows.start
-                break
-        self._mx, self._my = np.empty(shape, np.float32), np.empty(shape, np.float32)
-        self._tmp = (np.empty(shape, np.float32), np.empty(shape, np.float32))
-        self._exact = np.empty(shape, np.bool_)
-        self._lo, self._hi = np.empty(shape, np.uint8), np.empty(shape, np.uint8)
-        self._road_val = np.empty(shape, np.float32)
+        self._road_a: F32 = np.concatenate([g.a for g in groups])
+        self._road_b: F32 = np.concatenate([g.b for g in groups])
+        self._road_w: F32 = np.concatenate([g.w for g in groups])
+        self._road_gain: F32 = np.concatenate(gains)
+        self._road_idx: I32 = np.concatenate([g.idx for g in groups]).astype(np.int32)
+        ends = np.cumsum([g.idx.size for g in groups], dtype=np.int64)
+        self._road_groups_k: I64 = np.array(
+            [(g.level, e - g.idx.size, e) for g, e in zip(groups, ends, strict=True)],
+            np.int64).reshape(-1, 3)
 
-        n_disc = self._disc_idx.size
         order = np.argsort(-self._tyre_zsw_m, kind="stable")
         #: -(sidewall height) of tyre pixels, ascending: visible iff <= the wheel height
         self._tyre_depth_m: F64 = -self._tyre_zsw_m[order]
-        self._tyre_x = _as_block(self._tyre_x.ravel()[:n_disc][order])
-        self._tyre_z = _as_block(self._tyre_z.ravel()[:n_disc][order])
-        self._disc_idx = self._disc_idx[order]
-        self._tyre_zsw_m = self._tyre_zsw_m[order]
+        self._tyre_x = self._tyre_x[order]
+        self._tyre_z = self._tyre_z[order]
+        self._tyre_idx: I32 = self._disc_idx[order].astype(np.int32)  # flat pixel indices
         self._gain_tyre = self._gain_tyre[order]
-        self._tyre_buf = tuple(np.empty_like(self._tyre_x) for _ in range(3))
-        self._tyre_val = np.empty(n_disc, np.float32)
-        self._img = np.empty(h * w + 1, np.float32)  # + the padding lanes' spare pixel
+        h, w = self.intrinsics.height_px, self.intrinsics.width_px
+        self._img = np.empty(h * w, np.float32)
         self._acc = np.empty((h, w), np.float32)
+        self._no_noise = np.zeros((0, 0), np.float32)
 
     def _build_noise(self) -> None:
         sigma = self.config.imaging.noise_sigma_dn
@@ -316,6 +275,11 @@ class Scene:
     def _render_locked(self, t_s: float, noise_key: int | None, out: U8 | None) -> U8:
         im = self.config.imaging
         h, w = self.intrinsics.height_px, self.intrinsics.width_px
+        if out is None:
+            out = np.empty((h, w), np.uint8)
+        elif out.shape != (h, w) or out.dtype != np.uint8:
+            raise ValueError(f"Scene.render_at: out must be ({h}, {w}) uint8, "
+                             f"got {out.shape} {out.dtype}")
         n_sub = self._n_subframes(t_s)
         if n_sub <= 1:
             img = self._render_clean(t_s)
@@ -325,24 +289,14 @@ class Scene:
             for j in range(n_sub):
                 tj = t_s + im.exposure_s * ((j + 0.5) / n_sub - 0.5)
                 img += self._render_clean(tj)
-            np.multiply(img, 1.0 / n_sub, out=img)
         key = noise_key if noise_key is not None else round(t_s * 1e6)
+        field, shift = self._no_noise, 0
         if self._noise:
             rng = np.random.default_rng([self.config.seed, 5, key])
             field = self._noise[int(rng.integers(len(self._noise)))]
             shift = int(rng.integers(field.shape[1]))
-            # img + np.roll(field, shift, axis=1), in place and without the rolled copy
-            np.add(img[:, shift:], field[:, : w - shift], out=img[:, shift:])
-            np.add(img[:, :shift], field[:, w - shift:], out=img[:, :shift])
-        # np.clip(img + 0.5, 0, 255).astype(np.uint8), in place
-        np.add(img, 0.5, out=img)
-        np.clip(img, 0, 255, out=img)
-        if out is None:
-            out = np.empty((h, w), np.uint8)
-        elif out.shape != (h, w) or out.dtype != np.uint8:
-            raise ValueError(f"Scene.render_at: out must be ({h}, {w}) uint8, "
-                             f"got {out.shape} {out.dtype}")
-        np.copyto(out, img, casting="unsafe")
+        # clip(img / n_sub + np.roll(field, shift, axis=1) + 0.5, 0, 255) as uint8, one pass
+        _render_kernels.finish(img, 1.0 / n_sub, field, shift, out)
         if im.jpeg_quality:
             ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, im.jpeg_quality])
             if ok:
@@ -363,27 +317,6 @@ class Scene:
         blur_px = max(bottom_px_s, tyre_px_s) * im.exposure_s
         return int(min(im.max_blur_subframes, max(1, math.ceil(blur_px / 2.0))))
 
-    def _wrap_exactly(self, coord: F32, period: int) -> None:
-        """Bring lookup coordinates into [0, period) in place where that is exact.
-
-        remap's BORDER_WRAP takes a slow path for every coordinate outside the tile (and
-        the far road's are far outside). Subtracting a multiple of the period moves a
-        coordinate into the tile without changing what remap samples, but only if the
-        float32 result is exact (a small negative coordinate moved up loses low bits and
-        its interpolation weights would change): exactly then does adding the multiple
-        back give the original coordinate. The others stay as they are (and wrap slowly).
-        """
-        n = coord.shape[0]
-        k, moved = self._tmp[0][:n], self._tmp[1][:n]
-        exact = self._exact[:n]
-        np.multiply(coord, np.float32(1.0 / period), out=k)
-        np.floor(k, out=k)
-        np.multiply(k, np.float32(period), out=k)
-        np.subtract(coord, k, out=moved)
-        np.add(moved, k, out=k)
-        np.equal(k, coord, out=exact)
-        np.copyto(coord, moved, where=exact)
-
     def _render_clean(self, t_s: float) -> F32:
         """The noise-free frame at `t_s`, in a buffer reused by the next call."""
         h, w = self.intrinsics.height_px, self.intrinsics.width_px
@@ -392,59 +325,27 @@ class Scene:
         theta = float(kin.theta_rad(t_s))
         dist = float(kin.road_distance_m(t_s))
         img = self._img
-        np.copyto(img[: h * w], self._background.ravel())
+        np.copyto(img, self._background.ravel())
 
-        # Road: camera height above the road now. Same float32 steps as per pixel
-        # mx = a * hc + x_off, lo/hi = remap(levels k, k+1), (lo + w (hi - lo)) * gain.
+        # Road: camera height above the road now; per pixel (float32) the tile point
+        # (a hc + x_off, b hc + y_off), levels k and k+1 there, (lo + w (hi - lo)) gain.
         hc = self.config.camera.height_m + (height - self.config.kinematics.height_nominal_m)
-        road = self._road
-        tw, th = road.size_px
-        texel = road.texel_m
+        tw, th = self._road.size_px
+        texel = self._road.texel_m
         x_off = math.fmod((dist + self._road_x0_m) / texel, tw)
         y_off = math.fmod((self._road_y0_m) / texel - self._road_y0_texels, th)
-        mx, my = self._mx, self._my
-        np.multiply(self._road_a, hc, out=mx)
-        np.add(mx, x_off, out=mx)
-        np.multiply(self._road_b, hc, out=my)
-        np.add(my, y_off, out=my)
-        self._wrap_exactly(mx, tw)
-        self._wrap_exactly(my[self._y_wrap_row:], th)
-        lo, hi = self._lo, self._hi
-        for level, rows in self._road_slices:
-            cv2.remap(road.levels[level], mx[rows], my[rows], cv2.INTER_LINEAR, dst=lo[rows],
-                      borderMode=cv2.BORDER_WRAP)
-            cv2.remap(road.levels[level + 1], mx[rows], my[rows], cv2.INTER_LINEAR,
-                      dst=hi[rows], borderMode=cv2.BORDER_WRAP)
-        val = self._road_val
-        np.subtract(hi, lo, out=val, dtype=np.float32)
-        np.multiply(self._road_w, val, out=val)
-        np.add(lo, val, out=val, dtype=np.float32)
-        np.multiply(val, self._road_gain, out=val)
-        img[self._road_idx] = val.ravel()
+        _render_kernels.render_road(
+            self._road_a, self._road_b, self._road_w, self._road_gain, self._road_idx,
+            self._road_groups_k, self._road_pairs, th, tw, hc, x_off, y_off, img)
 
         # Tyre: rotate the wheel-fixed texture by theta; visible above the road only
         # (the first n_vis pixels, sorted by sidewall height).
         n_vis = int(np.searchsorted(self._tyre_depth_m, height, side="right"))
-        if n_vis:
-            rows_t = slice(0, -(-n_vis // _LOOKUP_COLS))
-            c, s = math.cos(theta), math.sin(theta)
-            cc = self._tyre.centre_px
-            tx, tz = self._tyre_x[rows_t], self._tyre_z[rows_t]
-            bx, bz, b2 = (b[rows_t] for b in self._tyre_buf)
-            np.multiply(tx, c, out=bx)  # x0 = tx c - tz s; mx = x0 + cc
-            np.multiply(tz, s, out=b2)
-            np.subtract(bx, b2, out=bx)
-            np.add(bx, cc, out=bx)
-            np.multiply(tx, s, out=bz)  # z0 = tx s + tz c; my = cc - z0
-            np.multiply(tz, c, out=b2)
-            np.add(bz, b2, out=bz)
-            np.subtract(cc, bz, out=bz)
-            vals = cv2.remap(self._tyre_image, bx, bz, cv2.INTER_LINEAR,
-                             borderMode=cv2.BORDER_REPLICATE).ravel()[:n_vis]
-            tv = self._tyre_val[:n_vis]
-            np.multiply(vals, self._gain_tyre[:n_vis], out=tv, dtype=np.float32)
-            img[self._disc_idx[:n_vis]] = tv
-        out: F32 = img[: h * w].reshape(h, w)
+        _render_kernels.render_tyre(
+            self._tyre_x, self._tyre_z, self._gain_tyre, self._tyre_idx, n_vis,
+            math.cos(theta), math.sin(theta), self._tyre.centre_px, self._tyre_pairs,
+            self._tyre_image.shape[0], self._tyre_image.shape[1], img)
+        out: F32 = img.reshape(h, w)
         return out
 
     def face_y_at(self, r_m: F64 | float) -> F64:

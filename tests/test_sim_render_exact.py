@@ -1,13 +1,16 @@
-"""The sim renderer's images are bit-identical to the reference renderer's.
+"""The sim renderer's images, pinned bit for bit by checksums.
 
-The checksums are of frames rendered by the renderer as of commit 54e1e26 (before the
-render was made cheaper; tests/test_accuracy.py was tuned on those images), for every
-scenario incl. motion blur, JPEG and strong lens distortion: frames (0, 1, 57, 150, 299)
-of a 3 s scene, then `render_at(1.2345)` (noise keyed by the time) and
-`render_at(0.77, noise_key=12345)`. They hold for this environment's numpy 2.4 and
-OpenCV 5.1 (both round the same way everywhere they run the same code); after an
-upgrade of either, regenerate them from that commit's drivers/sim/scene.py, not from
-the current one.
+The checksums are of frames rendered by the compiled renderer (drivers/sim/_render_kernels.py,
+the render as of the commit that added it), for every scenario incl. motion blur, JPEG
+and strong lens distortion: frames (0, 1, 57, 150, 299) of a 3 s scene, then
+`render_at(1.2345)` (noise keyed by the time) and `render_at(0.77, noise_key=12345)`.
+They are the same values as the cv2.remap renderer's (commit 54e1e26, on whose images
+tests/test_accuracy.py was tuned, and its cheaper successors up to 67cb1f5): in this
+environment (numpy 2.4, numba 0.68, OpenCV 5.1) the kernels reproduce cv2.remap's
+arithmetic exactly. After an upgrade that changes them, first check that
+tests/test_sim_render_kernels.py (the kernels against the cv2.remap renderer, which it
+keeps as the reference: at most one grey level apart) still passes, then regenerate the
+checksums from the current drivers/sim/scene.py.
 """
 
 from __future__ import annotations
@@ -110,7 +113,7 @@ def test_every_scenario_has_a_reference() -> None:
 
 
 @pytest.mark.parametrize("name", sorted(REFERENCE))
-def test_images_identical_to_the_reference_renderer(name: str) -> None:
+def test_images_identical_to_the_pinned_checksums(name: str) -> None:
     scene = Scene(get_scenario(name, duration_s=3.0))
     got = [_digest(scene.render(i)) for i in FRAMES]
     got.append(_digest(scene.render_at(1.2345)))

@@ -60,7 +60,7 @@ _F32 = np.float32
 # Unsigned indices in the inner loops: numba wraps negative signed indices around, a
 # select per access (every index here is in range by construction).
 _U = np.uintp
-_CHUNK = 256  # pixels per chunk: the chunk's buffers (~9 KB) stay in L1
+_CHUNK = 256  # pixels per chunk: its buffers (~6 KB) stay in L1
 
 
 # -- tables (built once per scene) --------------------------------------------------------

@@ -268,3 +268,32 @@ def test_dropped_frames_are_bridged_by_real_timestamps(
     assert long_valid >= 0.3 * n  # the bridged pairs are measured, not just skipped
     assert 100 * float(np.sqrt(np.mean(e**2))) <= 0.6
     assert 100 * float(np.max(np.abs(e))) <= 100 * MAX_VALID_ERROR
+
+
+@pytest.mark.parametrize("seed", [3, 7, 11, 18])
+def test_random_scenes_are_honest(seed: int) -> None:
+    """Scenes drawn at random within the rig's envelope (lens, placement, speed, slip
+    profile, textures, exposure, compression; drivers/sim/scenarios.py "random"), measured
+    with their own lens as calibration: no valid sample more than 5 points off, most
+    valid. Seeds 7 and 11 are recorded failures (a dip of the edge beside the contact
+    patch took the contact column 100 px off, and valid samples 8.5 and 5.5 points off)."""
+    scene = Scene(get_scenario("random", seed=seed))
+    cam = scene.config.camera
+    cal = Calibration(scene.intrinsics.camera_matrix, np.asarray(cam.dist_coeffs, np.float64),
+                      (scene.intrinsics.width_px, scene.intrinsics.height_px), 0.0)
+    est = SlipEstimator(MeasureConfig(), calibration=cal)
+    errors, n = [], 0
+    for i in range(scene.n_frames):
+        truth = scene.truth(i)
+        s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
+        if s.reason is Reason.STARTING:
+            continue
+        n += 1
+        if s.valid:
+            errors.append(s.slip - truth.slip)
+    e = np.abs(np.asarray(errors))
+    print(f"\nrandom seed {seed}: valid {e.size}/{n}, RMS {100 * np.sqrt(np.mean(e**2)):.2f},"
+          f" max {100 * e.max():.2f} points")
+    assert e.size >= 0.6 * n
+    assert e.max() <= MAX_VALID_ERROR
+    assert np.sqrt(np.mean(e**2)) <= 0.012  # RMS 1.2 points (0.5-1.0 measured)

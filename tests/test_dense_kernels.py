@@ -6,7 +6,9 @@ The replaced code is kept here, verbatim, as the reference (`_dense_contact_nump
 `SlipEstimator` run on a rendered scene (the real functions are called; the recorder only
 keeps their arguments), then varied (block sizes, band widths, row counts) so the kernels'
 other paths run too. Equality is exact except for the edge correction's line fit, which
-is a closed-form solve instead of LAPACK's (equal to rounding).
+is a closed-form solve instead of LAPACK's (equal to rounding). The contact chord chosen
+among the blocks is a newer rule than the replaced code's (the best-supported line at the
+bottom, not the lowest rows): it is tested on its own (test_contact_chord_*).
 """
 
 from __future__ import annotations
@@ -43,7 +45,9 @@ def _dense_contact_numpy(img0: np.ndarray, img1: np.ndarray, h_road: np.ndarray,
                          h_tyre: np.ndarray, *, rows: tuple[float, float],
                          cols: tuple[float, float], block_px: int = 16,
                          min_side_px: int = 4, chord_tol_px: float = 3.0
-                         ) -> DenseContact | None:
+                         ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The per-block edge rows of the numpy code the kernel replaced (the chord chosen
+    among them is tested apart: test_contact_chord_*)."""
     h_img, w_img = img0.shape[:2]
     y0 = max(0, math.floor(rows[0]))
     y1 = min(h_img, math.ceil(rows[1]))
@@ -72,14 +76,7 @@ def _dense_contact_numpy(img0: np.ndarray, img1: np.ndarray, h_road: np.ndarray,
     block_x = (x0 + (idx + 0.5) * block_px).astype(np.float64)
     if clear.sum() < 2:
         return None
-    by = block_y[clear]
-    peak = float(np.sort(by)[-2]) if by.size >= 3 else float(by.max())
-    chord = clear & (block_y >= peak - chord_tol_px) & (block_y <= peak + chord_tol_px)
-    yc = block_y[chord]
-    y = float(np.median(yc))
-    spread = float(1.4826 * np.median(np.abs(yc - y))) if yc.size > 1 else math.inf
-    return DenseContact(y, float(np.mean(block_x[chord])), spread, int(chord.sum()),
-                        block_x, block_y)
+    return block_x, block_y
 
 
 def _edge_shift_profile_numpy(img0: np.ndarray, img1: np.ndarray, h: np.ndarray,
@@ -163,18 +160,17 @@ def calls() -> dict[str, list[tuple[tuple[Any, ...], dict[str, Any]]]]:
     return _CALLS
 
 
-def _same_contact(a: DenseContact | None, b: DenseContact | None) -> bool:
+def _same_blocks(a: tuple[np.ndarray, np.ndarray] | None, b: DenseContact | None) -> bool:
     if a is None or b is None:
-        return a is b
-    return (a.y_px == b.y_px and a.x_px == b.x_px and a.spread_px == b.spread_px
-            and a.n_blocks == b.n_blocks
-            and np.array_equal(a.block_x_px, b.block_x_px)
-            and np.array_equal(a.block_y_px, b.block_y_px, equal_nan=True))
+        return a is None and b is None
+    return (np.array_equal(a[0], b.block_x_px)
+            and np.array_equal(a[1], b.block_y_px, equal_nan=True))
 
 
 def test_dense_contact_is_the_numpy_rule(calls: dict[str, list[Any]]) -> None:
-    """Bit for bit, on the estimator's calls and on variants of them (other block sizes,
-    a block too wide for the exact integer sums, a narrower band, a shifted band)."""
+    """The blocks' edge rows bit for bit, on the estimator's calls and on variants of them
+    (other block sizes, a block too wide for the exact integer sums, a narrower band, a
+    shifted band)."""
     found = 0
     for a, k in calls["dense"]:
         variants = [k, {**k, "block_px": 8, "min_side_px": 2}, {**k, "min_side_px": 0},
@@ -185,7 +181,7 @@ def test_dense_contact_is_the_numpy_rule(calls: dict[str, list[Any]]) -> None:
         for kv in variants:
             ref = _dense_contact_numpy(*a, **kv)
             new = dense_contact(*a, **kv)
-            assert _same_contact(ref, new), kv
+            assert _same_blocks(ref, new), kv
             found += new is not None
     assert found >= len(calls["dense"])  # the chord code ran, not only the early exits
 
@@ -211,8 +207,7 @@ def test_edge_shift_profile_is_the_remap_rule(calls: dict[str, list[Any]]) -> No
 def test_edge_correction_is_the_lstsq_fit(calls: dict[str, list[Any]]) -> None:
     """The same residual and standard error as the SVD solve, to rounding."""
     for (img0, img1, motion, dense, r, side), k in calls["edge"]:
-        ok = np.isfinite(dense.block_y_px) & (np.abs(dense.block_y_px - dense.y_px)
-                                              <= k["chord_tol_px"])
+        ok = dense.chord_blocks(k["chord_tol_px"])
         x0 = int(dense.block_x_px[ok].min() - 0.5 * k["block_px"])
         x1 = int(dense.block_x_px[ok].max() + 0.5 * k["block_px"])
         rows = np.round(r + side * np.arange(3, 3 + k["edge_rows_px"])).astype(np.int_)
@@ -273,3 +268,38 @@ def test_the_dense_steps_refuse_other_than_8_bit_images() -> None:
         dense_contact(img, img, np.eye(3), np.eye(3), rows=(50, 120), cols=(20, 280))
     with pytest.raises(ValueError, match="8-bit"):
         edge_shift_profile(img, img, np.eye(3), np.arange(60, 80), (20, 280))
+
+
+def _chord(rows: list[float], tol: float = 3.0) -> tuple[int, float, float, float, np.ndarray]:
+    by = np.array(rows, np.float64)
+    bx = 100.0 + 16.0 * np.arange(by.size)
+    return _dense_kernels.contact_chord(bx, by, tol)
+
+
+def test_contact_chord_is_the_straight_bottom_of_the_silhouette() -> None:
+    # flanks curving up on both sides of a level chord of six blocks, NaN where unclear
+    n, y, x, spread, chord = _chord([np.nan, 214.5, 226.5, 236.5, 241.5, 242.5, 241.5,
+                                     242.5, 241.5, 242.5, 237.5, 228.5, np.nan])
+    assert n == 6 and list(np.flatnonzero(chord)) == [4, 5, 6, 7, 8, 9]
+    assert y == 242.0 and x == 100.0 + 16.0 * 6.5 and spread < 1.0
+
+
+def test_contact_chord_ignores_a_dip_of_a_few_blocks_under_it() -> None:
+    # a recorded failure (a random scene): two blocks 4-5 px lower than the ~100 px long
+    # bottom beside them (the true contact at column 265, row 241.6); the lowest rows (the
+    # old rule) made the chord those two blocks alone, at column 180, and kept the contact
+    # column search there. The chord now spans the bottom and the true contact.
+    rows = [214.5, 225.5, 233.5, 240.5, 245.5, 245.5, 240.5, 240.5, 241.5, 241.5, 240.5,
+            240.5, 238.5, 237.5, 236.5, 230.5, 221.5]
+    n, y, _, _, chord = _chord(rows)
+    cols = 100.0 + 16.0 * np.flatnonzero(chord)
+    assert n >= 6 and cols.min() <= 265.0 - 16 and cols.max() >= 265.0 + 16
+    assert abs(y - 241.0) <= 1.0 and not chord[4] and not chord[5]
+    # one stray block lower still: ignored
+    n1, y1, _, _, chord1 = _chord([236.5, 240.5, 241.5, 250.5, 241.5, 240.5, 236.5])
+    assert not chord1[3] and n1 == 4 and y1 == 241.0
+
+
+def test_contact_chord_needs_two_clear_blocks() -> None:
+    assert _chord([np.nan, 240.5, np.nan])[0] == 0
+    assert _chord([240.5, 241.0])[0] == 2

@@ -110,29 +110,45 @@ def _median(v: npt.NDArray[np.float64]) -> float:
 
 @numba.njit(cache=True, nogil=True)
 def contact_chord(block_x: npt.NDArray[np.float64], block_y: npt.NDArray[np.float64],
-                  chord_tol_px: float) -> tuple[int, float, float, float]:
+                  chord_tol_px: float, min_support: int = 3
+                  ) -> tuple[int, float, float, float, npt.NDArray[np.bool_]]:
     """The flat bottom of the blocks' edge rows (NaN: no clear edge): the blocks within
-    `chord_tol_px` of the lowest edge, robust to one stray block (the second largest
-    row): (their number, median row, mean column, 1.4826 MAD of the rows; inf for one
-    block). 0 blocks: fewer than two clear ones. The rows are multiples of 0.5 and the
-    columns of 0.5 too, so every median, mean and sum here is exact in any order."""
+    `chord_tol_px` of the lowest edge row that `min_support` blocks share (itself
+    included, within the tolerance), so that a dip of a block or two under the chord
+    (texture, a shadow) does not take the chord's place, as the lowest rows alone would
+    let it; with no row that well supported, the second lowest (robust to one stray
+    block). Returns (their number, median row, mean column, 1.4826 MAD of the rows (inf
+    for one block), the blocks on it); 0 blocks: fewer than two clear ones. The rows and
+    columns are multiples of 0.5, so every median, mean and sum here is exact."""
+    nb = block_y.size
+    chord = np.zeros(nb, np.bool_)
     by = block_y[np.isfinite(block_y)]
     if by.size < 2:
-        return 0, math.nan, math.nan, math.nan
-    peak = np.sort(by)[-2] if by.size >= 3 else by.max()
+        return 0, math.nan, math.nan, math.nan, chord
+    order = np.sort(by)[::-1]  # lowest edge (largest row) first
+    peak = order[1] if by.size >= 3 else order[0]
+    for cand in order:
+        support = 0
+        for v in by:
+            if abs(v - cand) <= chord_tol_px:
+                support += 1
+        if support >= min_support:
+            peak = cand
+            break
     n = 0
     sum_x = 0.0
-    yc = np.empty(block_y.size)
-    for b in range(block_y.size):
+    yc = np.empty(nb)
+    for b in range(nb):
         yb = block_y[b]
         if yb >= peak - chord_tol_px and yb <= peak + chord_tol_px:  # (NaN: neither)
+            chord[b] = True
             yc[n] = yb
             sum_x += block_x[b]
             n += 1
     yc = yc[:n]
     y = _median(yc)
     spread = 1.4826 * _median(np.abs(yc - y)) if n > 1 else math.inf
-    return n, y, sum_x / n, spread
+    return n, y, sum_x / n, spread, chord
 
 
 @numba.njit(cache=True, nogil=True)

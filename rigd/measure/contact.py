@@ -163,6 +163,14 @@ class DenseContact:
     n_blocks: int  # blocks on the chord
     block_x_px: FloatArray  # every block's centre column ...
     block_y_px: FloatArray  # ... and its boundary row (NaN: no clear boundary)
+    chord: npt.NDArray[np.bool_] | None = None  # the blocks on the chord (None: as y_px +- tol)
+
+    def chord_blocks(self, tol_px: float) -> npt.NDArray[np.bool_]:
+        """The blocks on the chord (older records without the mask: within tol of y_px)."""
+        if self.chord is not None:
+            return self.chord
+        return np.asarray(np.isfinite(self.block_y_px)
+                          & (np.abs(self.block_y_px - self.y_px) <= tol_px))
 
 
 def _warp(img1: npt.NDArray[np.uint8], h: FloatArray, x0: int, y0: int, w: int,
@@ -186,7 +194,8 @@ def dense_contact(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
     splits "tyre explains better" (above) from "road explains better" (below) is the
     tyre's lower edge in that block. Beside the contact patch the edge curves up (the
     road seen there lies behind the contact line), so the contact chord is the flat bottom
-    of that silhouette: the blocks within `chord_tol_px` of the lowest edge.
+    of that silhouette: the blocks within `chord_tol_px` of the lowest edge row that
+    several blocks share (`_dense_kernels.contact_chord`).
 
     Unlike the clusters' rows this does not depend on where keypoints happen to be, nor
     on the points within a tracking window of the edge (which straddle both surfaces):
@@ -216,8 +225,8 @@ def dense_contact(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
                                             _warp(img1, h_tyre, x0, y0, w, hgt),
                                             block_px, cut_lo, cut_hi)
     block_x = (x0 + (np.arange(nb) + 0.5) * block_px).astype(np.float64)
-    n_chord, y, x, spread = _dense_kernels.contact_chord(block_x, block_y,
-                                                             float(chord_tol_px))
+    n_chord, y, x, spread, chord = _dense_kernels.contact_chord(block_x, block_y,
+                                                                    float(chord_tol_px))
     if n_chord == 0:
         return None
-    return DenseContact(y, x, spread, n_chord, block_x, block_y)
+    return DenseContact(y, x, spread, n_chord, block_x, block_y, chord)

@@ -439,6 +439,7 @@ class SlipEstimator:
             if alt is not None and (tyre_motion is None or alt.n > tyre_motion.n):
                 tyre_motion = alt
         dense: DenseContact | None = None
+        x_sigma_floor = 0.0  # px: the contact column's error when it was not measured
 
         # Step 6: contact point (eq. 7).
         if c.contact_method == "dense":
@@ -458,6 +459,12 @@ class SlipEstimator:
                 below_hub = self._below_hub(road_motion, tyre_motion, dense, dt)
                 if below_hub is not None:
                     x_new, y_new = below_hub
+                else:
+                    # No root near the chord: the contact's column is somewhere beyond the
+                    # span searched (or does not matter: a locked wheel); its error is at
+                    # least that span, and the slip's change along the row says how much
+                    # that matters (sigma_x below).
+                    x_sigma_floor = self._chord_span_px(dense)
             contact.apply(None if dense is None else y_new)
             if dense is not None:
                 x_prev = self.contact_x_px if self.contact_x_px is not None else x_new
@@ -583,7 +590,8 @@ class SlipEstimator:
                 vr = road_motion.velocity_at((x, r_new), dt)[0]
                 return tyre_motion.velocity_at((x, r_new), dt)[0] / vr - 1.0 if vr else math.nan
             sens_x = abs(slip_at(x_c + 5.0) - slip_at(x_c - 5.0)) / 10.0
-            sigma_x = max(1.0, (1.0 - c.contact_gain) * abs(self._x_innovation_px))
+            sigma_x = max(1.0, (1.0 - c.contact_gain) * abs(self._x_innovation_px),
+                          x_sigma_floor)
             sigma = math.hypot(sigma, sens_x * sigma_x) if math.isfinite(sens_x) else math.inf
         self.last_quality = {"sigma_slip": sigma, "sigma_velocity": sigma_v,
                              "sigma_contact_px": sigma_r, "slip_per_px": sens,
@@ -680,8 +688,7 @@ class SlipEstimator:
         knowledge of the camera; None when the root is not bracketed nearby (a locked
         wheel has no tyre velocity: then the column does not matter)."""
         c = self.config
-        ok = np.isfinite(dense.block_y_px) & (np.abs(dense.block_y_px - dense.y_px)
-                                              <= c.dense_chord_tol_px)
+        ok = dense.chord_blocks(c.dense_chord_tol_px)
         if ok.sum() < 2:
             return None
         bx, by = dense.block_x_px[ok], dense.block_y_px[ok]
@@ -695,7 +702,7 @@ class SlipEstimator:
             vr = road.velocity_at((x, edge(x)), dt)
             return vt[0] * vr[1] - vt[1] * vr[0]
 
-        span = max(float(np.ptp(bx)), 2.0 * c.dense_block_px)
+        span = self._chord_span_px(dense)
         x1, x2 = dense.x_px - 0.5 * span, dense.x_px + 0.5 * span
         f1, f2 = cross(x1), cross(x2)
         if not (math.isfinite(f1) and math.isfinite(f2)) or f1 == f2:
@@ -708,6 +715,11 @@ class SlipEstimator:
         if not abs(x - dense.x_px) <= span:
             return None
         return x, edge(x)
+
+    def _chord_span_px(self, dense: DenseContact) -> float:
+        """The columns `_below_hub` searches: the chord's extent, at least two blocks."""
+        bx = dense.block_x_px[dense.chord_blocks(self.config.dense_chord_tol_px)]
+        return max(float(np.ptp(bx)) if bx.size else 0.0, 2.0 * self.config.dense_block_px)
 
     def _remember_motion(self, road: SurfaceMotion | None, tyre: SurfaceMotion | None,
                          dt: float) -> None:

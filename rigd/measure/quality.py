@@ -53,8 +53,7 @@ def edge_correction(img0: Image, img1: Image, motion: SurfaceMotion, dense: Dens
     """The surface's residual displacement at the contact row, measured on the rows
     just above (side -1) or below (+1) the edge in the chord's columns and extrapolated
     linearly to the edge: (residual px, its standard error px)."""
-    ok = np.isfinite(dense.block_y_px) & (np.abs(dense.block_y_px - dense.y_px)
-                                          <= chord_tol_px)
+    ok = dense.chord_blocks(chord_tol_px)
     if not ok.any():
         return None
     half = 0.5 * block_px

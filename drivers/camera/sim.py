@@ -69,7 +69,7 @@ _RENDER_AHEAD = 2
 #: twin renders in the time the daemon and its measurement leave (a frame due is still
 #: rendered first; only when the machine is saturated does it deliver late, not the
 #: measurement run late).
-_RENDER_NICE = 5
+_RENDER_NICE = 10
 _RENDER_START_S = 60.0  # open(): the child imports numpy/OpenCV and builds its scene
 _RENDER_POLL_S = 0.05  # while the child restarts after a loss
 _VIRTUAL_RENDER_WAIT_S = 30.0  # virtual clock: real seconds a frame's render may take

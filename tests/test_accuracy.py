@@ -115,13 +115,13 @@ def _scene_lens(name: str) -> Calibration:
 # Durations keep the file within ~3 minutes on the shared 2-core machine; braking-ramp and
 # lockup run in full (the ramp to -30 %, the lock and the backwards-turning wheel).
 CASES = {
-    "constant": (0.6, None, 0.93, 0.6),
-    "braking-ramp": (4.0, None, 0.95, 0.5),  # the project's targets
-    "lockup": (3.0, None, 0.95, 0.55),
-    "slow-drive": (1.5, None, 0.90, 0.65),
-    "fast-blur": (1.2, "scene", 0.93, 0.75),
-    "distorted": (1.2, "file", 0.88, 0.65),
-    "sine-slip": (1.5, None, 0.95, 0.65),
+    "constant": (0.6, None, 0.97, 0.6),
+    "braking-ramp": (4.0, None, 0.98, 0.5),  # the project's targets: RMS 0.5, 95 % valid
+    "lockup": (3.0, None, 0.98, 0.55),
+    "slow-drive": (1.5, None, 0.97, 0.65),
+    "fast-blur": (1.2, "scene", 0.97, 0.75),
+    "distorted": (1.2, "file", 0.97, 0.65),
+    "sine-slip": (1.5, None, 0.98, 0.65),
 }
 
 

@@ -292,7 +292,9 @@ def test_queue_overflow_is_counted_and_latency_stays_bounded(tmp_path: Path) -> 
     depth, workers = 2, 1
     cfg, channel = _fault_config(
         tmp_path, {}, extra=f"[pipeline]\nqueue_depth = {depth}\nworkers = {workers}\n")
-    cam = _OrderedSim(scenario="braking-ramp", fps=100.0)
+    # frames three times as fast as the rig's: more than the measurement can take (it
+    # keeps up with 100 Hz now, and must shed here)
+    cam = _OrderedSim(scenario="braking-ramp", fps=300.0)
     ahead: list[int] = []
 
     class Watch:
@@ -309,7 +311,7 @@ def test_queue_overflow_is_counted_and_latency_stays_bounded(tmp_path: Path) -> 
         summary = daemon.run(duration_s=2.5)
     finally:
         brake.stop()
-    # the measurement cannot keep up with 100 Hz on one worker here: the queue sheds
+    # the measurement cannot keep up with 300 Hz: the queue sheds
     assert summary.queue_drops > 0
     # every queued item is either published or counted as dropped
     assert summary.samples == (summary.frames + summary.stalls + summary.disconnects

@@ -1,0 +1,96 @@
+"""Accuracy of the slip estimator on scenes drawn at random within the rig's envelope.
+
+    python scripts/accuracy_random.py [--seeds 1-30] [--max-keypoints N]
+
+Each seed is `get_scenario("random", seed=N)` (lens, camera placement and side, speed,
+slip profile, bounce, textures, exposure, JPEG; drivers/sim/scenarios.py), rendered and
+measured frame by frame with the scene's own lens as calibration (what a good
+checkerboard calibration of that camera gives). Prints one line per seed (the scene's
+main parameters, valid fraction, RMS and max error of the valid samples in slip points)
+and a summary: the method is judged on scenes it was not tuned on, and a valid sample
+more than 5 points off would be a defect (the summary counts them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from drivers.sim.scenarios import get_scenario
+from drivers.sim.scene import Scene
+from rigd.measure.config import MeasureConfig
+from rigd.measure.estimator import SlipEstimator
+from rigd.measure.types import Reason
+from rigd.measure.undistort import Calibration
+
+
+def _seeds(text: str) -> list[int]:
+    out: list[int] = []
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        out.extend(range(int(lo), int(hi or lo) + 1))
+    return out
+
+
+def measure(seed: int, config: MeasureConfig) -> tuple[float, float, float, str]:
+    """(valid fraction, RMS points, max points, a description of the scene)."""
+    scene = Scene(get_scenario("random", seed=seed))
+    cfg = scene.config
+    cam = cfg.camera
+    cal = Calibration(scene.intrinsics.camera_matrix, np.asarray(cam.dist_coeffs, np.float64),
+                      (scene.intrinsics.width_px, scene.intrinsics.height_px), 0.0)
+    est = SlipEstimator(config, calibration=cal)
+    errors: list[float] = []
+    n = 0
+    for i in range(scene.n_frames):
+        truth = scene.truth(i)
+        s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
+        if s.reason is Reason.STARTING:
+            continue
+        n += 1
+        if s.valid:
+            errors.append(s.slip - truth.slip)
+    e = np.abs(np.asarray(errors))
+    rms = 100.0 * float(np.sqrt(np.mean(e**2))) if e.size else float("nan")
+    worst = 100.0 * float(e.max()) if e.size else 0.0
+    what = (f"speed {cfg.kinematics.speed_m_s(0.0):5.2f} m/s, side {cam.side:+d}, "
+            f"fx {cam.fx_px:3.0f} px, k1 {cam.dist_coeffs[0]:+.2f}, yaw {cam.yaw_deg:+5.1f} deg, "
+            f"exposure {cfg.imaging.exposure_s * 1e3:.2f} ms, jpeg {cfg.imaging.jpeg_quality:2d}")
+    return e.size / max(n, 1), rms, worst, what
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seeds", default="1-30", help="seeds, e.g. 1-30 or 3,7,11")
+    p.add_argument("--max-keypoints", type=int, default=None,
+                   help="override [measure] max_keypoints (corner density)")
+    args = p.parse_args()
+    try:
+        seeds = _seeds(args.seeds)
+    except ValueError:
+        print(f"accuracy_random: --seeds {args.seeds!r}: expected e.g. 1-30 or 3,7,11",
+              file=sys.stderr)
+        return 2
+    config = MeasureConfig() if args.max_keypoints is None else MeasureConfig(
+        max_keypoints=args.max_keypoints)
+    rows = []
+    for seed in seeds:
+        valid, rms, worst, what = measure(seed, config)
+        rows.append((valid, rms, worst))
+        print(f"seed {seed:3d}: {what}: valid {100 * valid:5.1f} %, RMS {rms:.2f}, "
+              f"max {worst:.2f} points", flush=True)
+    a = np.asarray(rows)
+    print(f"{len(rows)} scenes: median valid {100 * np.median(a[:, 0]):.1f} % (lowest "
+          f"{100 * a[:, 0].min():.1f} %), median RMS {np.nanmedian(a[:, 1]):.2f} points, "
+          f"worst max {np.nanmax(a[:, 2]):.2f} points, scenes with a valid sample more than "
+          f"5 points off: {int((a[:, 2] > 5).sum())}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -131,8 +131,11 @@ def build_estimator(cfg: Config) -> Estimator:
     if cfg.pipeline.measure_process:
         from rigd.runtime.measure_process import MeasureProcess
 
+        # One OpenCV thread: the estimator runs its OpenCV work on its own two threads
+        # beside the ordered one; OpenCV's pool on top only added CPU (~10 % of the
+        # child's, waking its workers for small calls) on the rig's two busy cores.
         return MeasureProcess(measure, calibration, workers=cfg.pipeline.workers,
-                              debug=cfg.view.mode != "off").start()
+                              debug=cfg.view.mode != "off", cv_threads=1).start()
     # imported only here: with the measurement process, this process never loads the
     # estimator's compiled kernels
     from rigd.measure.estimator import SlipEstimator

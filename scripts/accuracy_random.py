@@ -24,9 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from drivers.sim.scenarios import get_scenario
 from drivers.sim.scene import Scene
 from rigd.measure.config import MeasureConfig
-from rigd.measure.estimator import SlipEstimator
-from rigd.measure.types import Reason
-from rigd.measure.undistort import Calibration
+from rigd.sim_accuracy import measure_scene
 
 
 def _seeds(text: str) -> list[int]:
@@ -40,28 +38,12 @@ def _seeds(text: str) -> list[int]:
 def measure(seed: int, config: MeasureConfig) -> tuple[float, float, float, str]:
     """(valid fraction, RMS points, max points, a description of the scene)."""
     scene = Scene(get_scenario("random", seed=seed))
-    cfg = scene.config
-    cam = cfg.camera
-    cal = Calibration(scene.intrinsics.camera_matrix, np.asarray(cam.dist_coeffs, np.float64),
-                      (scene.intrinsics.width_px, scene.intrinsics.height_px), 0.0)
-    est = SlipEstimator(config, calibration=cal)
-    errors: list[float] = []
-    n = 0
-    for i in range(scene.n_frames):
-        truth = scene.truth(i)
-        s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
-        if s.reason is Reason.STARTING:
-            continue
-        n += 1
-        if s.valid:
-            errors.append(s.slip - truth.slip)
-    e = np.abs(np.asarray(errors))
-    rms = 100.0 * float(np.sqrt(np.mean(e**2))) if e.size else float("nan")
-    worst = 100.0 * float(e.max()) if e.size else 0.0
+    cfg, cam = scene.config, scene.config.camera
+    result = measure_scene(scene, config)
     what = (f"speed {cfg.kinematics.speed_m_s(0.0):5.2f} m/s, side {cam.side:+d}, "
             f"fx {cam.fx_px:3.0f} px, k1 {cam.dist_coeffs[0]:+.2f}, yaw {cam.yaw_deg:+5.1f} deg, "
             f"exposure {cfg.imaging.exposure_s * 1e3:.2f} ms, jpeg {cfg.imaging.jpeg_quality:2d}")
-    return e.size / max(n, 1), rms, worst, what
+    return result.valid_fraction, result.rms_points, result.max_points, what
 
 
 def main() -> int:

@@ -24,6 +24,7 @@ from rigd.measure.config import MeasureConfig
 from rigd.measure.estimator import SlipEstimator
 from rigd.measure.types import Reason
 from rigd.measure.undistort import Calibration
+from rigd.sim_accuracy import measure_scene, scene_lens
 
 REPO = Path(__file__).resolve().parents[1]
 MAX_VALID_ERROR = 0.05  # the honesty bound: 5 slip points
@@ -105,10 +106,7 @@ def _run(cache: dict[tuple[str, float], tuple[Scene, list[np.ndarray]]], name: s
 def _scene_lens(name: str) -> Calibration:
     """The scene's own lens as a calibration (what a perfect checkerboard calibration of
     that camera gives)."""
-    scene = Scene(get_scenario(name, duration_s=0.02))
-    k = scene.intrinsics.camera_matrix
-    d = np.asarray(scene.config.camera.dist_coeffs, np.float64)
-    return Calibration(k, d, (scene.intrinsics.width_px, scene.intrinsics.height_px), 0.0)
+    return scene_lens(Scene(get_scenario(name, duration_s=0.02)))
 
 
 # -- per scenario: (duration s, calibration, min valid fraction, max RMS points) ------------
@@ -277,21 +275,9 @@ def test_random_scenes_are_honest(seed: int) -> None:
     with their own lens as calibration: no valid sample more than 5 points off, most
     valid. Seeds 7 and 11 are recorded failures (a dip of the edge beside the contact
     patch took the contact column 100 px off, and valid samples 8.5 and 5.5 points off)."""
-    scene = Scene(get_scenario("random", seed=seed))
-    cam = scene.config.camera
-    cal = Calibration(scene.intrinsics.camera_matrix, np.asarray(cam.dist_coeffs, np.float64),
-                      (scene.intrinsics.width_px, scene.intrinsics.height_px), 0.0)
-    est = SlipEstimator(MeasureConfig(), calibration=cal)
-    errors, n = [], 0
-    for i in range(scene.n_frames):
-        truth = scene.truth(i)
-        s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
-        if s.reason is Reason.STARTING:
-            continue
-        n += 1
-        if s.valid:
-            errors.append(s.slip - truth.slip)
-    e = np.abs(np.asarray(errors))
+    result = measure_scene(Scene(get_scenario("random", seed=seed)))
+    e = np.abs(result.errors)
+    n = result.n
     print(f"\nrandom seed {seed}: valid {e.size}/{n}, RMS {100 * np.sqrt(np.mean(e**2)):.2f},"
           f" max {100 * e.max():.2f} points")
     assert e.size >= 0.6 * n

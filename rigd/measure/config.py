@@ -93,6 +93,9 @@ class MeasureConfig:
     min_road: int = 10
     min_tyre: int = 8
     min_motion_inliers: int = 16  # a homography has 8 parameters: twice that many points
+    # a tyre motion that predicts its own points as the road's does, to within this
+    # fraction of the road's displacement (90 % of them), is road: the tyre was not found
+    min_tyre_road_difference: float = 0.05
     max_slip_sigma: float = 0.01  # standard error of the slip above this: not valid
     slip_range: tuple[float, float] = (-1.6, 0.8)  # physically plausible
 
@@ -105,6 +108,8 @@ class MeasureConfig:
             raise ValueError(f"velocity_method must be one of {VELOCITY_METHODS}")
         if not 0.0 < self.contact_gain <= 1.0:
             raise ValueError("contact_gain (eq. 7's c) must be in (0, 1]")
+        if not 0.0 <= self.min_tyre_road_difference < 1.0:
+            raise ValueError("min_tyre_road_difference must be in [0, 1)")
 
     @classmethod
     def from_mapping(cls, values: dict[str, Any], file: str = "<config>",

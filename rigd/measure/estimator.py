@@ -64,7 +64,7 @@ from rigd.measure.bootstrap import road_shear_guess, sift_tyre_matches
 from rigd.measure.clustering import Label, cluster
 from rigd.measure.config import MeasureConfig
 from rigd.measure.contact import ContactPoint, DenseContact, dense_contact
-from rigd.measure.homography import fit_road_plane
+from rigd.measure.homography import fit_road_plane, transfer
 from rigd.measure.linefit import LineFit
 from rigd.measure.matches import Matches
 from rigd.measure.motion import SurfaceMotion, fit_motion, recruit
@@ -426,18 +426,33 @@ class SlipEstimator:
                                  min_points=c.min_road, guess=road_guess)
         tyre_motion = fit_motion(m.p0[tyre_mask], m.p1[tyre_mask], threshold_px=thr,
                                  min_points=c.min_tyre, guess=tyre_guess)
-        if tyre_motion is None or tyre_motion.n < c.min_motion_inliers:
+        # A "tyre" that moves like the road is road: its cluster grew from seeds on the
+        # road (a wheel slowing faster than the prediction followed, say), and measuring
+        # with it would report no slip, with confidence.
+        tyre_is_road = self._moves_like_road(tyre_motion, road_motion)
+        if tyre_motion is None or tyre_motion.n < c.min_motion_inliers or tyre_is_road:
             # The tyre cluster is thin (its seeds were lost, or the road's cluster took the
-            # tyre's points at a similar speed): the dominant plane motion of the matches
-            # above the contact row that the road's motion does not explain.
+            # tyre's points at a similar speed) or is road: the dominant plane motion of
+            # the matches above the contact row that the road's motion does not explain.
             not_road = ~road_mask
             if road_motion is not None:
                 not_road = np.ones(len(m), bool)
                 not_road[np.flatnonzero(road_fit)[road_motion.inliers]] = False
             cand = not_road & (m.p0[:, 1] < r - 0.5 * c.lk_window_px)
             alt = fit_motion(m.p0[cand], m.p1[cand], threshold_px=thr, min_points=c.min_tyre)
-            if alt is not None and (tyre_motion is None or alt.n > tyre_motion.n):
-                tyre_motion = alt
+            if (alt is not None and not self._moves_like_road(alt, road_motion)
+                    and (tyre_motion is None or tyre_is_road or alt.n > tyre_motion.n)):
+                tyre_motion, tyre_is_road = alt, False
+        if tyre_is_road:
+            # The tyre is not found: its state goes, so that the next pair bootstraps
+            # its motion afresh (SIFT on the tyre region) instead of following the road.
+            self._motion_pred = None
+            self._tyre_seed = np.zeros((0, 3))
+            self._used_seed_px = np.zeros((0, 2))
+            self._tyre_line = None
+            return self._sample(frame, t_ns, dt, Reason.TOO_FEW_TYRE,
+                                n_road=road_motion.n if road_motion is not None else 0,
+                                n_outlier=len(m) - (road_motion.n if road_motion else 0))
         dense: DenseContact | None = None
         x_sigma_floor = 0.0  # px: the contact column's error when it was not measured
 
@@ -715,6 +730,20 @@ class SlipEstimator:
         if not abs(x - dense.x_px) <= span:
             return None
         return x, edge(x)
+
+    def _moves_like_road(self, tyre: SurfaceMotion | None, road: SurfaceMotion | None
+                         ) -> bool:
+        """The tyre's motion predicts its own points where the road's motion does, to
+        within `min_tyre_road_difference` of the road's displacement (90 % of them).
+        The sidewall turns where the road translates, so over the tyre's points the two
+        differ by tens of percent at any slip (their speeds at the contact may agree)."""
+        if tyre is None or road is None or tyre.n == 0:
+            return False
+        p = tyre.p0
+        apart = np.linalg.norm(transfer(tyre.H, p) - transfer(road.H, p), axis=1)
+        moved = float(np.median(np.linalg.norm(transfer(road.H, p) - p, axis=1)))
+        limit = max(0.5, self.config.min_tyre_road_difference * moved)
+        return bool(float(np.percentile(apart, 90)) < limit)
 
     def _chord_span_px(self, dense: DenseContact) -> float:
         """The columns `_below_hub` searches: the chord's extent, at least two blocks."""

@@ -268,15 +268,16 @@ def test_dropped_frames_are_bridged_by_real_timestamps(
     assert 100 * float(np.max(np.abs(e))) <= 100 * MAX_VALID_ERROR
 
 
-@pytest.mark.parametrize("seed", [3, 7, 11, 18, 34])
+@pytest.mark.parametrize("seed", [3, 7, 11, 18, 31, 34])
 def test_random_scenes_are_honest(seed: int) -> None:
     """Scenes drawn at random within the rig's envelope (lens, placement, speed, slip
     profile, textures, exposure, compression; drivers/sim/scenarios.py "random"), measured
     with their own lens as calibration: no valid sample more than 5 points off, at least half
-    valid. Seeds 7, 11 and 34 are recorded failures: a dip of the edge beside the contact
+    valid. Seeds 7, 11, 31 and 34 are recorded failures: a dip of the edge beside the contact
     patch took the contact column 100 px off (valid samples 8.5 and 5.5 points off); a
     wheel locking faster than the prediction left a "tyre" cluster on the road (valid
-    samples of no slip at -100 %)."""
+    samples of no slip at -100 %); and (31, fast and blurred) the corners of the static
+    contact shadow passed for a locked tyre (valid samples 80 points off)."""
     result = measure_scene(Scene(get_scenario("random", seed=seed)))
     e = np.abs(result.errors)
     n = result.n

@@ -96,6 +96,9 @@ class MeasureConfig:
     # a tyre motion that predicts its own points as the road's does, to within this
     # fraction of the road's displacement (90 % of them), is road: the tyre was not found
     min_tyre_road_difference: float = 0.05
+    # a tyre whose points move less than this fraction of the road's displacement stands
+    # still: believed only when the previous pair's tyre nearly did too (see estimator)
+    max_static_fraction: float = 0.08
     max_slip_sigma: float = 0.01  # standard error of the slip above this: not valid
     slip_range: tuple[float, float] = (-1.6, 0.8)  # physically plausible
 

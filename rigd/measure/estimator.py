@@ -443,6 +443,13 @@ class SlipEstimator:
             if (alt is not None and not self._moves_like_road(alt, road_motion)
                     and (tyre_motion is None or tyre_is_road or alt.n > tyre_motion.n)):
                 tyre_motion, tyre_is_road = alt, False
+        if not tyre_is_road and self._stands_still_suddenly(
+                tyre_motion, road_motion, None if predicted is None else predicted[1]):
+            # A "tyre" that stands still in the image while the road moves, where the
+            # previous pair's tyre did not (or there was none): features fixed to the
+            # camera (a shadow, a reflection) taken for a locked wheel. A wheel locks
+            # over several pairs, which the prediction follows.
+            tyre_is_road = True
         if tyre_is_road:
             # The tyre is not found: its state goes, so that the next pair bootstraps
             # its motion afresh (SIFT on the tyre region) instead of following the road.
@@ -744,6 +751,23 @@ class SlipEstimator:
         moved = float(np.median(np.linalg.norm(transfer(road.H, p) - p, axis=1)))
         limit = max(0.5, self.config.min_tyre_road_difference * moved)
         return bool(float(np.percentile(apart, 90)) < limit)
+
+    def _stands_still_suddenly(self, tyre: SurfaceMotion | None, road: SurfaceMotion | None,
+                               tyre_predicted: FloatArray | None) -> bool:
+        """The tyre's points move less than `max_static_fraction` of the road's
+        displacement while the prediction (the previous pair's tyre motion) moved them by
+        more than three times that, or there is no prediction."""
+        if tyre is None or road is None or tyre.n == 0:
+            return False
+        p = tyre.p0
+        road_px = float(np.median(np.linalg.norm(transfer(road.H, p) - p, axis=1)))
+        limit = self.config.max_static_fraction * road_px
+        if road_px < 2.0 or float(np.median(np.linalg.norm(tyre.d, axis=1))) >= limit:
+            return False
+        if tyre_predicted is None:
+            return True
+        before = float(np.median(np.linalg.norm(transfer(tyre_predicted, p) - p, axis=1)))
+        return before > 3.0 * limit
 
     def _chord_span_px(self, dense: DenseContact) -> float:
         """The columns `_below_hub` searches: the chord's extent, at least two blocks."""

@@ -207,7 +207,7 @@ def test_edge_shift_profile_is_the_remap_rule(calls: dict[str, list[Any]]) -> No
 def test_edge_correction_is_the_lstsq_fit(calls: dict[str, list[Any]]) -> None:
     """The same residual and standard error as the SVD solve, to rounding."""
     for (img0, img1, motion, dense, r, side), k in calls["edge"]:
-        ok = dense.chord_blocks(k["chord_tol_px"])
+        ok = dense.chord
         x0 = int(dense.block_x_px[ok].min() - 0.5 * k["block_px"])
         x1 = int(dense.block_x_px[ok].max() + 0.5 * k["block_px"])
         rows = np.round(r + side * np.arange(3, 3 + k["edge_rows_px"])).astype(np.int_)
@@ -272,7 +272,7 @@ def test_the_dense_steps_refuse_other_than_8_bit_images() -> None:
 
 def _chord(rows: list[float], tol: float = 3.0) -> tuple[int, float, float, float, np.ndarray]:
     by = np.array(rows, np.float64)
-    bx = 100.0 + 16.0 * np.arange(by.size)
+    bx = np.asarray(100.0 + 16.0 * np.arange(by.size), np.float64)
     return _dense_kernels.contact_chord(bx, by, tol)
 
 

@@ -163,14 +163,7 @@ class DenseContact:
     n_blocks: int  # blocks on the chord
     block_x_px: FloatArray  # every block's centre column ...
     block_y_px: FloatArray  # ... and its boundary row (NaN: no clear boundary)
-    chord: npt.NDArray[np.bool_] | None = None  # the blocks on the chord (None: as y_px +- tol)
-
-    def chord_blocks(self, tol_px: float) -> npt.NDArray[np.bool_]:
-        """The blocks on the chord (older records without the mask: within tol of y_px)."""
-        if self.chord is not None:
-            return self.chord
-        return np.asarray(np.isfinite(self.block_y_px)
-                          & (np.abs(self.block_y_px - self.y_px) <= tol_px))
+    chord: npt.NDArray[np.bool_]  # the blocks on the chord
 
 
 def _warp(img1: npt.NDArray[np.uint8], h: FloatArray, x0: int, y0: int, w: int,

@@ -171,6 +171,11 @@ def _concat(a: Matches, b: Matches) -> Matches:
     return Matches(np.concatenate([a.p0, b.p0]), np.concatenate([a.p1, b.p1]))
 
 
+def _median_shift_px(h: FloatArray, p: FloatArray) -> float:
+    """Median displacement (px) of the points p under H."""
+    return float(np.median(np.linalg.norm(transfer(h, p) - p, axis=1)))
+
+
 def _scaled(h: FloatArray, factor: float) -> FloatArray:
     """A homography's motion scaled to another interval: the matrix power H^f (the same
     motion continued for f times as long; a turning tyre's rotation grows with it),
@@ -558,7 +563,6 @@ class SlipEstimator:
             if dense is not None and c.edge_rows_px > 0:
                 corr = edge_correction(f0.image, f1.image, tyre_motion, dense, r_new, -1,
                                        block_px=c.dense_block_px,
-                                       chord_tol_px=c.dense_chord_tol_px,
                                        edge_rows_px=c.edge_rows_px)
                 if corr is not None:
                     edge_fraction = abs(corr[0] / dt) / max(abs(v_road), abs(v_tyre), 1e-9)
@@ -709,8 +713,7 @@ class SlipEstimator:
         cross product along the edge (a line through the chord's blocks). Needs no
         knowledge of the camera; None when the root is not bracketed nearby (a locked
         wheel has no tyre velocity: then the column does not matter)."""
-        c = self.config
-        ok = dense.chord_blocks(c.dense_chord_tol_px)
+        ok = dense.chord
         if ok.sum() < 2:
             return None
         bx, by = dense.block_x_px[ok], dense.block_y_px[ok]
@@ -747,8 +750,9 @@ class SlipEstimator:
         if tyre is None or road is None or tyre.n == 0:
             return False
         p = tyre.p0
-        apart = np.linalg.norm(transfer(tyre.H, p) - transfer(road.H, p), axis=1)
-        moved = float(np.median(np.linalg.norm(transfer(road.H, p) - p, axis=1)))
+        by_road = transfer(road.H, p)
+        apart = np.linalg.norm(transfer(tyre.H, p) - by_road, axis=1)
+        moved = float(np.median(np.linalg.norm(by_road - p, axis=1)))
         limit = max(0.5, self.config.min_tyre_road_difference * moved)
         return bool(float(np.percentile(apart, 90)) < limit)
 
@@ -760,18 +764,17 @@ class SlipEstimator:
         if tyre is None or road is None or tyre.n == 0:
             return False
         p = tyre.p0
-        road_px = float(np.median(np.linalg.norm(transfer(road.H, p) - p, axis=1)))
+        road_px = _median_shift_px(road.H, p)
         limit = self.config.max_static_fraction * road_px
         if road_px < 2.0 or float(np.median(np.linalg.norm(tyre.d, axis=1))) >= limit:
             return False
         if tyre_predicted is None:
             return True
-        before = float(np.median(np.linalg.norm(transfer(tyre_predicted, p) - p, axis=1)))
-        return before > 3.0 * limit
+        return _median_shift_px(tyre_predicted, p) > 3.0 * limit
 
     def _chord_span_px(self, dense: DenseContact) -> float:
         """The columns `_below_hub` searches: the chord's extent, at least two blocks."""
-        bx = dense.block_x_px[dense.chord_blocks(self.config.dense_chord_tol_px)]
+        bx = dense.block_x_px[dense.chord]
         return max(float(np.ptp(bx)) if bx.size else 0.0, 2.0 * self.config.dense_block_px)
 
     def _remember_motion(self, road: SurfaceMotion | None, tyre: SurfaceMotion | None,

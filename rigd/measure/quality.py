@@ -48,12 +48,12 @@ def contact_sigma(road_motion: SurfaceMotion | None,
 
 
 def edge_correction(img0: Image, img1: Image, motion: SurfaceMotion, dense: DenseContact,
-                    r: float, side: int, *, block_px: int, chord_tol_px: float,
-                    edge_rows_px: int) -> tuple[float, float] | None:
+                    r: float, side: int, *, block_px: int, edge_rows_px: int
+                    ) -> tuple[float, float] | None:
     """The surface's residual displacement at the contact row, measured on the rows
     just above (side -1) or below (+1) the edge in the chord's columns and extrapolated
     linearly to the edge: (residual px, its standard error px)."""
-    ok = dense.chord_blocks(chord_tol_px)
+    ok = dense.chord
     if not ok.any():
         return None
     half = 0.5 * block_px

@@ -185,20 +185,26 @@ def test_close_leaves_no_process_and_no_shared_memory() -> None:
     assert pids[0] != pids[1]
 
 
-def test_close_from_another_thread_while_reading() -> None:
+@pytest.mark.parametrize("close_after_read_s", [0.0, 0.004, 0.008])
+def test_close_from_another_thread_while_reading(close_after_read_s: float) -> None:
+    # The close lands at a different point of the reader's period each time: while it
+    # waits for the child's answer, while it sleeps until the frame's delivery time...
     cam = SimCamera(scenario="constant", width=320, height=240)
     cam.open()
     pid = cam.render_pid
     assert pid is not None
-    reading = threading.Event()
+    read = threading.Event()
     done = threading.Event()
     failures: list[BaseException] = []
+    frames_read = 0
 
     def reader() -> None:
+        nonlocal frames_read
         while not done.is_set():
             try:
                 cam.read_frame(0.2)
-                reading.set()
+                frames_read += 1
+                read.set()
             except CameraError:
                 time.sleep(0.01)  # closed under us: a camera error, nothing else
             except BaseException as err:
@@ -208,7 +214,12 @@ def test_close_from_another_thread_while_reading() -> None:
     t = threading.Thread(target=reader)
     t.start()
     try:
-        assert reading.wait(30.0)
+        assert read.wait(30.0)
+        while frames_read < 5:  # into the steady period (frames rendered ahead)
+            time.sleep(0.005)
+        read.clear()
+        assert read.wait(5.0)
+        time.sleep(close_after_read_s)
         cam.close()
         time.sleep(0.2)  # the reader keeps trying: it must not start a new child
     finally:

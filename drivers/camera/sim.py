@@ -417,10 +417,13 @@ class SimCamera(Camera):
                 self._next_seq += 1
                 continue
             t_avail = t_trig + self.transfer_latency_s + self._late_s(seq)
-            if self._rendered is None or self._rendered[0] != seq:
+            # A local: a close() from another thread clears `_rendered` while we sleep.
+            rendered = self._rendered
+            if rendered is None or rendered[0] != seq:
                 # Render ahead of the deadline, so the delivery time is the trigger's.
-                self._rendered = (seq, self._image(
+                rendered = (seq, self._image(
                     seq, t_trig, deadline, ahead=now < t_avail + 1.0 / self.fps))
+                self._rendered = rendered
             if t_avail > deadline:
                 self._sleep_until(deadline)
                 raise CameraTimeout(
@@ -429,7 +432,9 @@ class SimCamera(Camera):
             self._sleep_until(t_avail)
             if self._in_window(self.disconnect, self._now_s()):
                 continue  # the device vanished while the frame was in transfer
-            image = self._rendered[1]
+            if not self._opened:
+                raise CameraError("sim camera: closed while reading")
+            image = rendered[1]
             self._rendered = None
             status = FrameStatus.OK
             cut = self._incomplete_row(seq, image.shape[0])

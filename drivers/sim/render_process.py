@@ -313,8 +313,9 @@ class RenderServer:
             raise RenderProcessError(f"{self.name}: frame {seq} requested below the floor "
                                      f"{self._floor} (seqs must not go back)")
         slot = self._free.pop()
-        if self._seqs is not None:
-            self._seqs[slot] = -1  # no stale header may pass for this request's answer
+        seqs = self._seqs  # a local: stop() from another thread may drop the views
+        if seqs is not None:
+            seqs[slot] = -1  # no stale header may pass for this request's answer
         self._send(_Render(slot, int(seq), float(t_s)))
         self._slot_of[seq] = slot
         if self._in_flight == 0:
@@ -383,7 +384,8 @@ class RenderServer:
     # -- internals --------------------------------------------------------------------
     def _header_done(self, seq: int) -> bool:
         slot = self._slot_of.get(seq)
-        return slot is not None and self._seqs is not None and int(self._seqs[slot]) == seq
+        seqs = self._seqs  # a local: stop() from another thread may drop the views
+        return slot is not None and seqs is not None and int(seqs[slot]) == seq
 
     def _evict_done(self) -> None:
         for s in [s for s in self._slot_of if s in self._done]:

@@ -17,7 +17,7 @@ def test_bench_reports_fps_drops_latency_stages_and_memory(
     assert re.search(r"ran \d+\.\d s: \d+ frames \(\d+\.\d fps\)", out)
     assert re.search(r"drops \d+ \(queue \d+, camera seq gaps \d+\)", out)
     assert re.search(r"frame-to-CAN latency ms: p50 [\d.]+ p99 [\d.]+ max [\d.]+", out)
-    assert "stage ms p50/p99: queue" in out and "update" in out
+    assert re.search(r"stage ms p50/p99 \(last \d+ frames\): queue", out) and "update" in out
     assert re.search(r"RSS MiB: start [\d.]+, end [\d.]+", out)
     cam = re.search(r"^camera: (\d+) frames read", out, re.MULTILINE)
     assert cam is not None and int(cam[1]) > 0, out

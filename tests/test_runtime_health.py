@@ -19,7 +19,13 @@ from drivers.camera.errors import CameraTimeout
 from rigd.config import parse_config
 from rigd.measure.types import Reason, SlipSample
 from rigd.runtime.daemon import Daemon
-from rigd.runtime.health import HealthMonitor, Percentiles, SdNotifier, StageTimes
+from rigd.runtime.health import (
+    HealthMonitor,
+    LatencyHistogram,
+    Percentiles,
+    SdNotifier,
+    StageTimes,
+)
 
 
 def _recv_all(sock: socket.socket, timeout_s: float = 0.5) -> list[bytes]:
@@ -96,14 +102,33 @@ def test_percentiles_and_counters() -> None:
     s = h.snapshot()
     assert (s.frames, s.samples, s.valid, s.seq_gaps, s.queue_drops, s.drops) == (
         30, 30, 30, 1, 4, 5)
-    # the window keeps the last 10 latencies only
+    # the window keeps the last 10 latencies only; the run's histogram all of them
     assert s.latency_ms.n == 10 and s.latency_ms.max == 29.0
+    assert s.latency_run_ms.n == 30 and s.latency_run_ms.max == 29.0
+    assert s.latency_run_ms.p50 == pytest.approx(14.0, abs=0.06)
     assert s.fps == 30.0
     assert s.camera_state is CameraState.STREAMING
     # frames arrive but no CAN send succeeded yet: the watchdog must not be fed
     assert not h.healthy(1.0)
     h.can_sent(True)
     assert h.healthy(1.0)
+
+
+def test_latency_histogram_percentiles_match_the_exact_ones_within_a_bin() -> None:
+    rng = np.random.default_rng(5)
+    values = np.concatenate([rng.gamma(4.0, 2.0, 20_000), [250.0, 5000.0]])  # a tail
+    hist = LatencyHistogram(bin_ms=0.05, top_ms=2000.0)
+    for v in values:
+        hist.add(float(v))
+    hist.add(float("nan"))  # not a latency: not counted
+    p = hist.percentiles()
+    ordered = np.sort(values)
+    assert p.n == len(values) and p.max == 5000.0  # beyond the top bin: the max is exact
+    for q, got in ((0.50, p.p50), (0.99, p.p99)):
+        exact = ordered[int(np.ceil(q * len(values))) - 1]  # the order statistic
+        # the upper edge of its bin: never below it, at most a bin above it
+        assert exact <= got <= exact + 0.05 + 1e-9
+    assert LatencyHistogram().percentiles().n == 0
 
 
 # -- the daemon's notifications -------------------------------------------------------

@@ -97,8 +97,8 @@ class RunSummary:
     can_sent: int
     can_failed: int
     status_sent: int
-    latency_ms: Percentiles
-    stage_ms: dict[str, Percentiles]
+    latency_ms: Percentiles  # frame received -> slip sent, every frame of the run
+    stage_ms: dict[str, Percentiles]  # the last frames (the health monitor's window)
     recordings: tuple[Path, ...]
     recorder: dict[str, Any] = field(default_factory=dict)
     rss_start_bytes: int = 0
@@ -412,7 +412,7 @@ class Daemon:
             can_sent=counters.get("sent", 0),
             can_failed=counters.get("failed", 0),
             status_sent=self._status.sent if self._status is not None else 0,
-            latency_ms=s.latency_ms,
+            latency_ms=s.latency_run_ms,
             stage_ms=s.stage_ms,
             recordings=paths,
             recorder=recstats,
@@ -547,8 +547,9 @@ def format_summary(s: RunSummary) -> str:
         f"drops {s.drops} (queue {s.queue_drops}, camera seq gaps {s.seq_gaps}); "
         f"stalls {s.stalls}, disconnects {s.disconnects}, bad frames {s.bad_frames}",
         f"frame-to-CAN latency ms: p50 {_fmt(lat.p50)} p99 {_fmt(lat.p99)} max {_fmt(lat.max)}"
-        f" (last {lat.n} frames)",
-        "stage ms p50/p99: " + ", ".join(
+        f" (all {lat.n} frames)",
+        f"stage ms p50/p99 (last {max((p.n for p in s.stage_ms.values()), default=0)} "
+        "frames): " + ", ".join(
             f"{name.removesuffix('_ms')} {_fmt(p.p50)}/{_fmt(p.p99)}"
             for name, p in s.stage_ms.items()
         ),

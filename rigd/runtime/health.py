@@ -55,6 +55,41 @@ class Percentiles:
         return Percentiles(float(p50), float(p99), float(a.max()), len(values))
 
 
+class LatencyHistogram:
+    """Every latency of a run in fixed bins (constant memory however long the run), for
+    whole-run percentiles: a rolling window shows the present, a target over 60 s needs
+    all of it. Resolution `bin_ms`; values beyond `top_ms` land in the last bin (the exact
+    maximum is kept apart). Not thread-safe: the monitor's lock guards it."""
+
+    def __init__(self, bin_ms: float = 0.05, top_ms: float = 2000.0) -> None:
+        self.bin_ms = float(bin_ms)
+        self._counts = np.zeros(int(np.ceil(top_ms / bin_ms)) + 1, dtype=np.int64)
+        self._max = float("nan")
+        self.n = 0
+
+    def add(self, value_ms: float) -> None:
+        if value_ms != value_ms:  # NaN: not a latency
+            return
+        k = min(len(self._counts) - 1, max(0, int(value_ms / self.bin_ms)))
+        self._counts[k] += 1
+        self.n += 1
+        self._max = value_ms if self.n == 1 else max(self._max, value_ms)
+
+    def percentiles(self) -> Percentiles:
+        """p50 and p99 to the bin's upper edge (never optimistic by more than nothing,
+        pessimistic by at most one bin), the exact max."""
+        if self.n == 0:
+            nan = float("nan")
+            return Percentiles(nan, nan, nan, 0)
+        cum = np.cumsum(self._counts)
+
+        def upper_edge(q: float) -> float:
+            k = int(np.searchsorted(cum, q * self.n, side="left"))
+            return min(self._max, (k + 1) * self.bin_ms)
+
+        return Percentiles(upper_edge(0.50), upper_edge(0.99), self._max, self.n)
+
+
 @dataclass(frozen=True, slots=True)
 class HealthSnapshot:
     camera_state: CameraState
@@ -70,8 +105,9 @@ class HealthSnapshot:
     can_errors: int
     queue_depth: int
     queue_high_water: int
-    latency_ms: Percentiles
+    latency_ms: Percentiles  # the last `window` frames
     stage_ms: dict[str, Percentiles]
+    latency_run_ms: Percentiles  # every frame since the start
     last_slip: float
     last_valid: bool
     last_reason: int
@@ -94,6 +130,7 @@ class HealthMonitor:
         self._lock = threading.Lock()
         self._window = window
         self._latency: collections.deque[float] = collections.deque(maxlen=window)
+        self._latency_run = LatencyHistogram()
         self._stages: dict[str, collections.deque[float]] = {
             s: collections.deque(maxlen=window) for s in _STAGES
         }
@@ -162,6 +199,7 @@ class HealthMonitor:
             self._last_reason = reason
             if times is not None:
                 self._latency.append(times.latency_ms)
+                self._latency_run.add(times.latency_ms)
                 for s in _STAGES:
                     self._stages[s].append(getattr(times, s))
 
@@ -173,6 +211,7 @@ class HealthMonitor:
                 self._arrivals.popleft()
             fps = float(len(self._arrivals))
             latency = list(self._latency)
+            latency_run = self._latency_run.percentiles()
             stages = {s: list(d) for s, d in self._stages.items()}
             since_frame = (
                 float("inf") if self._last_frame_ns is None else (now - self._last_frame_ns) * 1e-9
@@ -218,6 +257,7 @@ class HealthMonitor:
             queue_high_water=hw,
             latency_ms=Percentiles.of(latency),
             stage_ms={s: Percentiles.of(v) for s, v in stages.items()},
+            latency_run_ms=latency_run,
             last_slip=slip,
             last_valid=last_valid,
             last_reason=reason,

@@ -135,3 +135,41 @@ def test_bad_images_are_bad_frames(scene_frames: tuple[list[np.ndarray], list[in
         after = [mp.update(mp.extract(im), t, i)
                  for i, (im, t) in enumerate(zip(images[7:], times[7:], strict=True), start=7)]
         assert sum(s.valid for s in after) >= len(after) - 4
+
+
+def _can_raise_priority() -> bool:
+    """Whether this process may lower a thread's niceness (root, CAP_SYS_NICE or an
+    RLIMIT_NICE allowance): tried on a throwaway thread."""
+    import threading
+
+    result: list[bool] = []
+
+    def attempt() -> None:
+        tid = threading.get_native_id()
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) - 1)
+            result.append(True)
+        except OSError:
+            result.append(False)
+
+    t = threading.Thread(target=attempt)
+    t.start()
+    t.join()
+    return result[0]
+
+
+def test_the_child_runs_at_the_configured_priority_or_says_why_not(
+        caplog: pytest.LogCaptureFixture) -> None:
+    mine = os.getpriority(os.PRIO_PROCESS, 0)
+    with MeasureProcess(nice=3) as mp:  # lowering is always allowed
+        assert mp.pid is not None and mp.child_nice == min(19, mine + 3)
+        assert os.getpriority(os.PRIO_PROCESS, mp.pid) == mp.child_nice
+    with MeasureProcess(nice=-2) as mp:
+        assert mp.pid is not None
+        if _can_raise_priority():
+            assert mp.child_nice == max(-20, mine - 2)
+            assert "not -" not in caplog.text
+        else:  # refused: it runs at the daemon's priority, and the log says what is missing
+            assert mp.child_nice == mine
+            assert "CAP_SYS_NICE" in caplog.text and "measure_nice -2" in caplog.text
+        assert os.getpriority(os.PRIO_PROCESS, mp.pid) == mp.child_nice

@@ -43,6 +43,7 @@ from typing import NoReturn
 import numpy as np
 import numpy.typing as npt
 
+from drivers.priority import change_own_priority
 from drivers.sim.config import SceneConfig
 
 U8 = npt.NDArray[np.uint8]
@@ -117,8 +118,7 @@ def _serve(config: SceneConfig, shm_name: str, slots: int, shape: tuple[int, int
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
-        if nice > 0:
-            os.nice(nice)
+        change_own_priority(nice)  # before its threads (OpenCV's) start: they inherit it
         import cv2
 
         from drivers.sim.scene import Scene

@@ -8,10 +8,6 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Protocol
 
-from drivers.priority import lower_thread_priority
-
-_TWIN_NICE = 10  # the twins' thread's niceness above the daemon's (see _run)
-
 log = logging.getLogger(__name__)
 
 
@@ -53,9 +49,8 @@ class SimSensorRunner:
             self._thread.join(timeout=2.0)
 
     def _run(self) -> None:
-        # the twins stand in for hardware that costs the rig computer nothing: they take
-        # the CPU the daemon leaves (a late reading is late, not lost)
-        lower_thread_priority(_TWIN_NICE)
+        # At the daemon's priority: a niced thread preempted while it holds the GIL
+        # stalls the daemon's threads (drivers/priority.py).
         start = time.monotonic()
         periods = [1.0 / t.rate_hz for t in self.twins]
         due = [start] * len(self.twins)

@@ -58,7 +58,6 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from drivers.camera.base import Frame
-from drivers.priority import lower_thread_priority
 from rigd import __version__
 from rigd.errors import RigdError
 from rigd.record import schemas
@@ -68,7 +67,6 @@ log = logging.getLogger(__name__)
 
 _MiB = 1024 * 1024
 _UINT32 = 0xFFFFFFFF
-_WRITER_NICE = 10  # the writer thread's niceness above the daemon's (see _run)
 COMPRESSIONS = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4}
 
 
@@ -646,9 +644,8 @@ class Recorder:
 
     # -- writer thread ----------------------------------------------------------------
     def _run(self) -> None:
-        # Its queue absorbs a few milliseconds of waiting; the frame's path (camera,
-        # measurement, CAN) should not wait for the disk's thread on a busy machine.
-        lower_thread_priority(_WRITER_NICE)
+        # At the daemon's priority, not below: a niced thread preempted while it holds the
+        # GIL stalls the camera's and the ordered stage's threads (drivers/priority.py).
         next_sync = time.monotonic() + self.fsync_interval_s
         while True:
             self._wake.wait(max(0.0, next_sync - time.monotonic()))

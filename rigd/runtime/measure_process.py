@@ -101,6 +101,7 @@ class _Stop:
 @dataclass(frozen=True, slots=True)
 class _Ready:
     pid: int
+    nice: int  # the child's niceness once it applied `nice` (or failed to)
 
 
 @dataclass(frozen=True, slots=True)
@@ -144,13 +145,19 @@ class _ChildState:
 
 
 def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: bool,
-                cv_threads: int | None, requests: Connection, replies: Connection) -> None:
+                cv_threads: int | None, nice: int, requests: Connection,
+                replies: Connection) -> None:
     """Build the estimator, then serve: extractions in a pool, updates in order."""
     # Ctrl-C and a service stop reach the whole process group / cgroup: they are for the
     # daemon, which drains the pipeline (its last updates still need this process) and
     # then stops it; if the daemon dies instead, the pipe's EOF ends this process.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # Before any thread starts (the pool's, OpenCV's): they inherit this thread's priority.
+    # Refused (no privilege): the daemon logs it from _Ready.nice.
+    from drivers.priority import change_own_priority
+
+    change_own_priority(nice)
     import queue
     from concurrent.futures import ThreadPoolExecutor
 
@@ -221,7 +228,7 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
 
     worker = threading.Thread(target=ordered_loop, name="measure-ordered", daemon=True)
     try:
-        replies.send(_Ready(os.getpid()))
+        replies.send(_Ready(os.getpid(), os.getpriority(os.PRIO_PROCESS, 0)))
         worker.start()
         while True:
             msg = requests.recv()
@@ -280,7 +287,7 @@ class MeasureProcess:
     def __init__(self, config: Any = None, calibration: Any = None, *, seed: int = 0,
                  workers: int = 2, slots: int = 8, debug: bool = False,
                  cv_threads: int | None = None, start_timeout_s: float = 60.0,
-                 hang_s: float = 5.0) -> None:
+                 hang_s: float = 5.0, nice: int = 0) -> None:
         if slots < 2:
             raise MeasureProcessError(f"measurement process: slots must be >= 2, got {slots}")
         self.config = config
@@ -291,6 +298,10 @@ class MeasureProcess:
         self.debug = debug
         #: OpenCV's own threads in the child (None: OpenCV's default)
         self.cv_threads = cv_threads
+        #: the child's niceness relative to the thread that starts it (negative: more
+        #: priority, where permitted; drivers/priority.py), and what it got (`child_nice`)
+        self.nice = int(nice)
+        self.child_nice: int | None = None
         self.start_timeout_s = start_timeout_s
         self.hang_s = hang_s
         self.last_debug: Any = None
@@ -353,7 +364,7 @@ class MeasureProcess:
         rep_r, rep_w = ctx.Pipe(duplex=False)
         proc = ctx.Process(target=_child_main, name="rigd-measure", daemon=True,
                            args=(self.config, self.calibration, self.seed, self.workers,
-                                 self.debug, self.cv_threads, req_r, rep_w))
+                                 self.debug, self.cv_threads, self.nice, req_r, rep_w))
         proc.start()
         req_r.close()  # the child's ends: ours would hide the child's exit (no EOF)
         rep_w.close()
@@ -363,6 +374,13 @@ class MeasureProcess:
         if not isinstance(msg, _Ready):
             self._stop_child_locked()
             raise MeasureProcessError(f"measurement process: unexpected {msg!r} at start")
+        self.child_nice = msg.nice
+        wanted = max(-20, min(19, os.getpriority(os.PRIO_PROCESS, 0) + self.nice))
+        if msg.nice != wanted and self.restarts == 0:
+            log.warning("measurement process runs at nice %d, not %d as configured "
+                        "([pipeline] measure_nice %+d): raising a priority needs root, "
+                        "CAP_SYS_NICE or LimitNICE= in the service", msg.nice, wanted,
+                        self.nice)
         self._release_ring_locked()  # a new child attaches a new ring
 
     def _stop_child_locked(self) -> None:

@@ -82,12 +82,12 @@ class PipelineConfig:
     #: run the measurement in its own process (its own GIL, away from the I/O threads:
     #: rigd/runtime/measure_process.py); false: in the daemon's process
     measure_process: bool = True
-    #: the measurement process's niceness relative to the daemon's: each frame's deadline
-    #: is mostly spent there, so on a busy machine it should get the CPU first. Negative
-    #: needs root, CAP_SYS_NICE or the service's LimitNICE=; refused, it runs at the
-    #: daemon's priority (and says so). Threads inside a process are never reniced:
-    #: drivers/priority.py says why
-    measure_nice: int = field(default=-5, metadata=_range(-20, 19))
+    #: the measurement process's niceness relative to the daemon's (negative: it gets the
+    #: CPU first). Negative needs root, CAP_SYS_NICE or the service's LimitNICE=; refused,
+    #: it runs at the daemon's priority (and says so). 0 by default: on the simulated rig's
+    #: two cores -5 starved the camera's reader and renderer (frames dropped in 2 of 3 A/B
+    #: runs, none at 0). Threads inside a process are never reniced: drivers/priority.py
+    measure_nice: int = field(default=0, metadata=_range(-20, 19))
 
 
 @dataclass(frozen=True, slots=True)

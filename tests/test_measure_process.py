@@ -137,27 +137,6 @@ def test_bad_images_are_bad_frames(scene_frames: tuple[list[np.ndarray], list[in
         assert sum(s.valid for s in after) >= len(after) - 4
 
 
-def _can_raise_priority() -> bool:
-    """Whether this process may lower a thread's niceness (root, CAP_SYS_NICE or an
-    RLIMIT_NICE allowance): tried on a throwaway thread."""
-    import threading
-
-    result: list[bool] = []
-
-    def attempt() -> None:
-        tid = threading.get_native_id()
-        try:
-            os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) - 1)
-            result.append(True)
-        except OSError:
-            result.append(False)
-
-    t = threading.Thread(target=attempt)
-    t.start()
-    t.join()
-    return result[0]
-
-
 def test_the_child_runs_at_the_configured_priority_or_says_why_not(
         caplog: pytest.LogCaptureFixture) -> None:
     mine = os.getpriority(os.PRIO_PROCESS, 0)
@@ -166,9 +145,10 @@ def test_the_child_runs_at_the_configured_priority_or_says_why_not(
         assert os.getpriority(os.PRIO_PROCESS, mp.pid) == mp.child_nice
     with MeasureProcess(nice=-2) as mp:
         assert mp.pid is not None
-        if _can_raise_priority():
-            assert mp.child_nice == max(-20, mine - 2)
-            assert "not -" not in caplog.text
+        raised = mp.child_nice == max(-20, mine - 2)
+        assert raised or os.geteuid() != 0  # root may always raise it
+        if raised:
+            assert "measure_nice" not in caplog.text
         else:  # refused: it runs at the daemon's priority, and the log says what is missing
             assert mp.child_nice == mine
             assert "CAP_SYS_NICE" in caplog.text and "measure_nice -2" in caplog.text

@@ -153,3 +153,52 @@ def test_the_child_runs_at_the_configured_priority_or_says_why_not(
             assert mp.child_nice == mine
             assert "CAP_SYS_NICE" in caplog.text and "measure_nice -2" in caplog.text
         assert os.getpriority(os.PRIO_PROCESS, mp.pid) == mp.child_nice
+
+
+def test_pipelined_requests_give_the_same_samples_in_order(
+        scene_frames: tuple[list[np.ndarray], list[int]]) -> None:
+    images, times = scene_frames
+    n = 16
+    ref = SlipEstimator()
+    want = [ref.update(ref.extract(im), t, i)
+            for i, (im, t) in enumerate(zip(images[:n], times[:n], strict=True))]
+    with MeasureProcess() as mp:
+        tokens = [mp.extract(im) for im in images[:n]]
+        got: list[SlipSample] = []
+        ahead = []
+        for i in range(n):  # two requests out at a time, as the ordered stage keeps them
+            ahead.append(mp.submit_update(tokens[i], times[i], i))
+            if len(ahead) == 2:
+                got.append(mp.collect(ahead.pop(0)))
+        got.extend(mp.collect(t) for t in ahead)
+        assert [s.frame for s in got] == list(range(n))
+        assert all(_same(a, b) for a, b in zip(want, got, strict=True))
+        # a request sent and answered while two others are out: their answers wait for
+        # their tickets (a result is never handed to the wrong request)
+        more = [mp.extract(im) for im in images[n:n + 2]]
+        first = mp.submit_update(more[0], times[n], n)
+        second = mp.submit_update(more[1], times[n + 1], n + 1)
+        gap = mp.invalid(times[n + 1] + 1, n + 2, Reason.CAMERA_STALLED)
+        assert gap.frame == n + 2 and gap.reason is Reason.CAMERA_STALLED and not gap.valid
+        assert mp.collect(first).frame == n and mp.collect(second).frame == n + 1
+
+
+def test_a_ticket_of_a_lost_child_fails_at_once(
+        scene_frames: tuple[list[np.ndarray], list[int]]) -> None:
+    images, times = scene_frames
+    with MeasureProcess(hang_s=2.0) as mp:
+        mp.collect(mp.submit_update(mp.extract(images[0]), times[0], 0))
+        pid = mp.pid
+        assert pid is not None
+        tokens = [mp.extract(im) for im in images[1:3]]
+        time.sleep(0.2)  # extracted: the child holds the features
+        os.kill(pid, signal.SIGSTOP)  # it cannot answer what follows
+        first = mp.submit_update(tokens[0], times[1], 1)
+        second = mp.submit_update(tokens[1], times[2], 2)
+        os.kill(pid, signal.SIGKILL)
+        with pytest.raises(MeasureProcessLost, match="exited"):
+            mp.collect(first)
+        fresh = mp.invalid(times[1], 1, Reason.INCONSISTENT)  # from a new child
+        assert fresh.frame == 1 and not fresh.valid and mp.pid not in (None, pid)
+        with pytest.raises(MeasureProcessLost, match="lost before it answered"):
+            mp.collect(second)  # sent to the old child: fails without reading an answer

@@ -7,12 +7,15 @@ pipeline's threading: queue, pool, reordering, events and counting.
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+import pytest
 
 from drivers.camera.base import Camera, Frame, FrameStatus
 from drivers.camera.errors import CameraDisconnected, CameraTimeout
@@ -66,6 +69,53 @@ class StandInEstimator:
     def invalid(self, t_ns: int, frame: int, reason: Reason) -> SlipSample:
         self._prev = None
         return _sample(frame, t_ns, False, reason, float("nan"))
+
+
+class PipelinedStandIn(StandInEstimator):
+    """The same estimator behind submit/collect, computed in order on a thread of its own
+    (as the measurement process serves its requests): the pipelined ordered stage."""
+
+    def __init__(self, extract_delay_s: dict[int, float] | None = None,
+                 update_s: float = 0.002) -> None:
+        super().__init__(extract_delay_s)
+        self.update_s = update_s
+        self.outstanding = 0
+        self.max_outstanding = 0
+        self._requests: queue.SimpleQueue[tuple[int, Callable[[], SlipSample]]] = (
+            queue.SimpleQueue())
+        self._results: dict[int, SlipSample] = {}
+        self._answered = threading.Condition()
+        self._next = 0
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self) -> None:
+        while True:
+            ticket, call = self._requests.get()
+            time.sleep(self.update_s)
+            sample = call()
+            with self._answered:
+                self._results[ticket] = sample
+                self._answered.notify_all()
+
+    def _submit(self, call: Callable[[], SlipSample]) -> int:
+        ticket, self._next = self._next, self._next + 1
+        with self._answered:
+            self.outstanding += 1
+            self.max_outstanding = max(self.max_outstanding, self.outstanding)
+        self._requests.put((ticket, call))
+        return ticket
+
+    def submit_update(self, features: int, t_ns: int, frame: int) -> int:
+        return self._submit(lambda: self.update(features, t_ns, frame))
+
+    def submit_invalid(self, t_ns: int, frame: int, reason: Reason) -> int:
+        return self._submit(lambda: self.invalid(t_ns, frame, reason))
+
+    def collect(self, ticket: int) -> SlipSample:
+        with self._answered:
+            assert self._answered.wait_for(lambda: ticket in self._results, 10.0)
+            self.outstanding -= 1
+            return self._results.pop(ticket)
 
 
 def _image(seq: int) -> npt.NDArray[np.uint8]:
@@ -162,10 +212,12 @@ def test_reorderer_releases_in_sequence_order() -> None:
     assert r.drained()
 
 
-def test_ordered_stage_keeps_frame_order_when_pool_finishes_out_of_order() -> None:
+@pytest.mark.parametrize("estimator", [StandInEstimator, PipelinedStandIn])
+def test_ordered_stage_keeps_frame_order_when_pool_finishes_out_of_order(
+        estimator: type[StandInEstimator]) -> None:
     # every 4th frame takes much longer to extract, so later frames finish first
     delays = {i: 0.03 for i in range(0, 40, 4)}
-    est = StandInEstimator(delays)
+    est = estimator(delays)
     cam = ScriptCamera(list(range(40)))
     sink = Collect([])
     can = CanStandIn()
@@ -182,11 +234,15 @@ def test_ordered_stage_keeps_frame_order_when_pool_finishes_out_of_order() -> No
     for o in sink.outputs[1:]:
         assert o.sample.slip == o.sample.frame / 1000.0
         assert o.times is not None and o.times.latency_ms >= o.times.extract_ms
+    if isinstance(est, PipelinedStandIn):  # the next request went out before a collect
+        assert est.max_outstanding == 2 and est.outstanding == 0
 
 
-def test_stall_and_disconnect_become_invalid_samples_in_order() -> None:
+@pytest.mark.parametrize("estimator", [StandInEstimator, PipelinedStandIn])
+def test_stall_and_disconnect_become_invalid_samples_in_order(
+        estimator: type[StandInEstimator]) -> None:
     script: list[int | str] = [0, 1, 2, "stall", "stall", 3, 4, "gone", 10, 11, "bad", 12]
-    est = StandInEstimator()
+    est = estimator()
     cam = ScriptCamera(script)
     sink = Collect([])
     can = CanStandIn()

@@ -13,10 +13,17 @@ small. Protocol (two pipes):
 
 * parent -> child, from any thread under one lock: `_Ring(name, slots, slot_bytes)` (the
   ring to attach), `_Extract(token, slot)` (frame `token` is in `slot`: extract its
-  features in the child's worker pool), `_Update(token, t_ns, frame)`, `_Invalid(t_ns,
-  frame, reason)` (in frame order, as the pipeline calls them), `_Stop()`.
-* child -> parent, read by the ordered stage only: `_Ready(pid)`, then one `_Result` per
-  `_Update` / `_Invalid`, in order, or `_Failed(text)` before exiting.
+  features in the child's worker pool), `_Update(token, t_ns, frame, req)`, `_Invalid(t_ns,
+  frame, reason, req)` (in frame order, as the pipeline calls them), `_Stop()`.
+* child -> parent, read by the ordered stage only: `_Ready(pid, nice)`, then one `_Result`
+  per `_Update` / `_Invalid`, in order, carrying its request's `req`, or `_Failed(text)`
+  before exiting.
+
+Updates may be pipelined (`submit_update` / `submit_invalid`, then `collect` each ticket
+in turn): the next frame's request reaches the child while the parent still reads,
+sends and publishes the previous result, so a backlog drains at the child's pace. The
+results carry their request's number: one that arrives before it is collected waits in
+a stash, and a ticket of a child that has since been lost fails at once.
 
 A slot's header holds the token it carries; the parent writes a slot only when its header
 says free (-1) and the child frees it once it has copied the frame out, so a frame is
@@ -84,6 +91,7 @@ class _Update:
     token: int
     t_ns: int
     frame: int
+    req: int
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,6 +99,7 @@ class _Invalid:
     t_ns: int
     frame: int
     reason: int
+    req: int
 
 
 @dataclass(frozen=True, slots=True)
@@ -117,6 +126,7 @@ class _Result:
     extract_ms: float  # the child's feature extraction of this frame (0 for _Invalid)
     update_ms: float  # the child's ordered update
     wait_ms: float  # the update waiting for its frame's features
+    req: int  # the request it answers
 
 
 @dataclass(frozen=True, slots=True)
@@ -125,6 +135,16 @@ class Token:
 
     value: int
     generation: int  # which child it was sent to (a restarted child never saw it)
+
+
+@dataclass(frozen=True, slots=True)
+class Ticket:
+    """An update or invalid request sent to the child, to `collect` its sample."""
+
+    req: int
+    generation: int  # the child it was sent to
+    t_ns: int
+    frame: int
 
 
 def _ring_views(buf: memoryview, slots: int, slot_bytes: int
@@ -224,7 +244,7 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
             update_ms = (time.perf_counter() - t0) * 1e3 - wait_ms
             replies.send(_Result(sample, dict(est.last_quality),
                                  est.last_debug if debug else None, extract_ms, update_ms,
-                                 wait_ms))
+                                 wait_ms, msg.req))
 
     worker = threading.Thread(target=ordered_loop, name="measure-ordered", daemon=True)
     try:
@@ -322,6 +342,11 @@ class MeasureProcess:
         self._data: npt.NDArray[np.uint8] | None = None
         self._slot_bytes = 0
         self._next_token = 0
+        self._next_req = 0
+        #: requests sent to the current child and not collected yet, and the results that
+        #: arrived before their ticket was collected (by request number)
+        self._outstanding: set[int] = set()
+        self._stash: dict[int, _Result] = {}
         self._closed = False
 
     # -- lifetime ---------------------------------------------------------------------
@@ -384,6 +409,9 @@ class MeasureProcess:
         self._release_ring_locked()  # a new child attaches a new ring
 
     def _stop_child_locked(self) -> None:
+        # its requests and answers: their tickets fail (generation) when collected
+        self._outstanding.clear()
+        self._stash.clear()
         proc, self._proc = self._proc, None
         requests, self._requests = self._requests, None
         replies, self._replies = self._replies, None
@@ -451,20 +479,58 @@ class MeasureProcess:
             return Token(token, self._generation)
 
     def update(self, features: Token, t_ns: int, frame: int) -> SlipSample:
+        return self.collect(self.submit_update(features, t_ns, frame))
+
+    def invalid(self, t_ns: int, frame: int, reason: Reason) -> SlipSample:
+        return self.collect(self.submit_invalid(t_ns, frame, reason))
+
+    # -- pipelined updates (the pipeline's ordered stage) ---------------------------------
+    def submit_update(self, features: Token, t_ns: int, frame: int) -> Ticket:
+        """Send frame `frame`'s update (requests are served in the order sent)."""
         with self._lock:
+            req = self._next_req
+            self._next_req += 1
             if features.generation != self._generation or self._proc is None:
                 # extracted by a child that is gone: measured afresh from the next frame
                 self._ensure_started_locked()
-                self._send_locked(_Invalid(t_ns, frame, int(Reason.BAD_FRAME)))
+                self._send_locked(_Invalid(t_ns, frame, int(Reason.BAD_FRAME), req))
             else:
-                self._send_locked(_Update(features.value, t_ns, frame))
-        return self._result()
+                self._send_locked(_Update(features.value, t_ns, frame, req))
+            self._outstanding.add(req)
+            return Ticket(req, self._generation, t_ns, frame)
 
-    def invalid(self, t_ns: int, frame: int, reason: Reason) -> SlipSample:
+    def submit_invalid(self, t_ns: int, frame: int, reason: Reason) -> Ticket:
         with self._lock:
+            req = self._next_req
+            self._next_req += 1
             self._ensure_started_locked()
-            self._send_locked(_Invalid(t_ns, frame, int(reason)))
-        return self._result()
+            self._send_locked(_Invalid(t_ns, frame, int(reason), req))
+            self._outstanding.add(req)
+            return Ticket(req, self._generation, t_ns, frame)
+
+    def collect(self, ticket: Ticket) -> SlipSample:
+        """The sample of a submitted request (only the ordered stage collects, in order).
+        `MeasureProcessLost` if the child it went to has been lost meanwhile."""
+        while True:
+            if ticket.generation != self._generation or self._proc is None:
+                raise MeasureProcessLost(f"measurement process lost before it answered "
+                                         f"for frame {ticket.frame}")
+            msg = self._stash.pop(ticket.req, None)
+            if msg is None:
+                msg = self._result()
+            if msg.req == ticket.req:
+                self._outstanding.discard(ticket.req)
+                break
+            if msg.req not in self._outstanding or len(self._stash) >= _MAX_PENDING:
+                with self._lock:  # answered twice, or for nothing we asked: out of step
+                    raise self._lost(f"answered request {msg.req} while {ticket.req} "
+                                     "was awaited (protocol broken)")
+            self._stash[msg.req] = msg  # another outstanding request's: collected later
+        self.last_quality = msg.quality
+        self.last_debug = msg.debug
+        self.last_times_ms = {"extract": msg.extract_ms, "update": msg.update_ms,
+                              "wait": msg.wait_ms}
+        return msg.sample
 
     # -- internals --------------------------------------------------------------------
     def _ensure_started_locked(self) -> None:
@@ -492,8 +558,8 @@ class MeasureProcess:
         except (OSError, ValueError) as err:
             raise self._lost(f"pipe broke ({err})") from err
 
-    def _result(self) -> SlipSample:
-        """The child's answer to the last update/invalid (only the ordered stage asks)."""
+    def _result(self) -> _Result:
+        """The child's next answer to an update/invalid (only the ordered stage asks)."""
         msg = self._recv(self.hang_s, "update")
         if isinstance(msg, _Failed):
             with self._lock:
@@ -509,11 +575,7 @@ class MeasureProcess:
                     with contextlib.suppress(FileNotFoundError):
                         self._shm.unlink()
                     self._unlink_pending = False
-        self.last_quality = msg.quality
-        self.last_debug = msg.debug
-        self.last_times_ms = {"extract": msg.extract_ms, "update": msg.update_ms,
-                              "wait": msg.wait_ms}
-        return msg.sample
+        return msg
 
     def _recv(self, timeout_s: float, what: str) -> object:
         replies, proc = self._replies, self._proc
@@ -532,4 +594,4 @@ class MeasureProcess:
             raise self._lost(f"exited ({what})")
 
 
-__all__ = ["MeasureProcess", "MeasureProcessError", "MeasureProcessLost", "Token"]
+__all__ = ["MeasureProcess", "MeasureProcessError", "MeasureProcessLost", "Ticket", "Token"]

@@ -15,7 +15,9 @@
     ordered stage thread    `estimator.update` / `estimator.invalid` in frame order, then
                             the slip goes to CAN first (latency-critical), then the other
                             publishers (recorder, live view) get the sample, the image and
-                            the stage times
+                            the stage times. With the measurement process the requests are
+                            pipelined (two out at most): the next frame's update is sent
+                            before the previous sample is collected and published
 
 The acquisition thread also hands every frame to `on_frame` (the recorder's non-blocking
 `log_image`) before queueing it, so the recording has the frames the queue dropped.
@@ -26,6 +28,7 @@ go into `HealthMonitor`.
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import enum
 import itertools
@@ -34,7 +37,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -56,6 +59,18 @@ class Estimator(Protocol):
     def update(self, features: Any, t_ns: int, frame: int) -> SlipSample: ...
 
     def invalid(self, t_ns: int, frame: int, reason: Reason) -> SlipSample: ...
+
+
+class PipelinedEstimator(Estimator, Protocol):
+    """An estimator in another process (`rigd.runtime.measure_process.MeasureProcess`):
+    requests are sent, then collected in the order sent, so the next frame's update can
+    start while the ordered stage publishes the previous one."""
+
+    def submit_update(self, features: Any, t_ns: int, frame: int) -> Any: ...
+
+    def submit_invalid(self, t_ns: int, frame: int, reason: Reason) -> Any: ...
+
+    def collect(self, ticket: Any) -> SlipSample: ...
 
 
 class SlipSender(Protocol):
@@ -105,6 +120,20 @@ class _Done:
     error: BaseException | None
     t_start_ns: int
     t_end_ns: int
+
+
+@dataclass(slots=True)
+class _Begun:
+    """An item the ordered stage has taken: its sample, or the ticket to collect it by."""
+
+    done: _Done
+    t_ordered_ns: int
+    t_ns: int  # the sample's time and frame (for the fallback if the request fails)
+    seq: int
+    reason: Reason | None  # why it is invalid before measuring (None: a frame to measure)
+    sample: SlipSample | None = None
+    ticket: Any = None
+    error: Exception | None = None  # submitting failed
 
 
 class Reorderer:
@@ -405,45 +434,88 @@ class Pipeline:
 
     # -- ordered stage and publishers -------------------------------------------------
     def _ordered_loop(self) -> None:
+        # With an estimator in another process, up to two requests are out: the next
+        # item's is sent as soon as it is ready, before the previous item's sample is
+        # collected, sent and published, so the child never waits for this thread (a
+        # backlog drains at the child's pace). In-process, one at a time: an update run
+        # ahead would hold back the previous sample's CAN frame.
+        pipelined = all(hasattr(self.estimator, m)
+                        for m in ("submit_update", "submit_invalid", "collect"))
+        ahead = 2 if pipelined else 1
+        begun: collections.deque[tuple[int, _Begun]] = collections.deque()
         try:
             while True:
-                got = self._reorder.get(timeout_s=0.5)
-                if got is None:
+                while len(begun) < ahead:
+                    got = self._reorder.get(timeout_s=0.0 if begun else 0.5)
+                    if got is None:
+                        break
+                    index, done = got
+                    self._in_flight.release()
+                    begun.append((index, self._begin(done, pipelined)))
+                if not begun:
                     if self._reorder.drained():
                         break
                     continue
-                index, done = got
-                self._in_flight.release()
-                self._process(index, done)
+                index, b = begun.popleft()
+                self._finish(index, b)
         finally:
             self.done.set()
 
-    def _process(self, index: int, done: _Done) -> None:
+    def _begin(self, done: _Done, pipelined: bool) -> _Begun:
+        """The item's estimator call: made now (in-process), or its request sent."""
         item = done.item
-        est = self.estimator
-        t_ordered = time.monotonic_ns()
         frame = item.frame
-        times: StageTimes | None = None
+        t_ordered = time.monotonic_ns()
+        reason: Reason | None = None
         if item.kind is EventKind.STALL:
-            sample = est.invalid(item.t_recv_ns, item.seq, Reason.CAMERA_STALLED)
+            reason = Reason.CAMERA_STALLED
         elif item.kind is EventKind.DISCONNECT:
-            sample = est.invalid(item.t_recv_ns, item.seq, Reason.CAMERA_DISCONNECTED)
+            reason = Reason.CAMERA_DISCONNECTED
         elif frame is None:
             # the worker future itself failed; nothing to pair with
             self._extract_errors(done.error or RuntimeError("lost frame"))
             self.health.bad_frame()
-            sample = est.invalid(item.t_recv_ns, item.seq, Reason.BAD_FRAME)
+            reason = Reason.BAD_FRAME
         elif frame.status is not FrameStatus.OK or done.error is not None:
             if done.error is not None:
                 self._extract_errors(done.error)
             self.health.bad_frame()
-            sample = est.invalid(frame.t_ns, frame.seq, Reason.BAD_FRAME)
-        else:
+            reason = Reason.BAD_FRAME
+        t_ns, seq = (item.t_recv_ns, item.seq) if frame is None else (frame.t_ns, frame.seq)
+        b = _Begun(done, t_ordered, t_ns, seq, reason)
+        est = self.estimator
+        try:
+            if pipelined:
+                p = cast(PipelinedEstimator, est)
+                b.ticket = (p.submit_update(done.features, t_ns, seq) if reason is None
+                            else p.submit_invalid(t_ns, seq, reason))
+            elif reason is None:
+                b.sample = est.update(done.features, t_ns, seq)
+            else:
+                b.sample = est.invalid(t_ns, seq, reason)
+        except Exception as err:
+            if reason is not None:
+                raise  # as before pipelining: an invalid() that fails is a pipeline bug
+            b.error = err
+        return b
+
+    def _finish(self, index: int, b: _Begun) -> None:
+        """Collect the sample, send it on CAN, publish it with the stage times."""
+        done = b.done
+        item = done.item
+        est = self.estimator
+        frame = item.frame
+        t_ordered = b.t_ordered_ns
+        times: StageTimes | None = None
+        sample = b.sample
+        if sample is None and b.error is None:
             try:
-                sample = est.update(done.features, frame.t_ns, frame.seq)
+                sample = cast(PipelinedEstimator, est).collect(b.ticket)
             except Exception as err:
-                self._update_errors(err)
-                sample = est.invalid(frame.t_ns, frame.seq, Reason.INCONSISTENT)
+                b.error = err
+        if sample is None:  # the request failed (a lost measurement process): say why here
+            self._update_errors(b.error or RuntimeError("no sample"))
+            sample = est.invalid(b.t_ns, b.seq, b.reason or Reason.INCONSISTENT)
         t_updated = time.monotonic_ns()
         can_ok = self._send_can(sample)
         t_sent = time.monotonic_ns()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import pytest
 
@@ -35,6 +36,18 @@ def test_bench_reports_fps_drops_latency_stages_and_memory(
     assert line is not None, out
     assert re.search(r"daemon process \d+", line[1]) and re.search(r"measure process \d+", line[1])
     assert re.search(r"render process \d+", line[1]) and "whole rig" in line[1]
+
+
+def test_bench_records_where_it_is_told_and_cleans_up(
+        capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    assert cli.main(["bench", "--duration", "1", "--record-dir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    rec = re.search(r"^recording: (\S+\.mcap)", out, re.MULTILINE)
+    assert rec is not None and Path(rec[1]).parent.parent == tmp_path, out
+    assert list(tmp_path.iterdir()) == []  # the run's recording is gone afterwards
+    assert cli.main(["bench", "--duration", "1", "--record-dir",
+                     str(tmp_path / "missing")]) == 2
+    assert "missing: not a directory" in capsys.readouterr().err
 
 
 def test_bench_rejects_a_bad_worker_count(capsys: pytest.CaptureFixture[str]) -> None:

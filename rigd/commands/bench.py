@@ -26,6 +26,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-record", action="store_true",
                         help="without the MCAP recorder (default: record to a temp dir)")
     parser.add_argument("--workers", type=int, default=None, help="override pipeline.workers")
+    parser.add_argument("--record-dir", metavar="DIR", default=None,
+                        help="where the run's recording goes (deleted afterwards; default: "
+                             "the system's temp directory). /dev/shm keeps the disk out of "
+                             "the figures: on a VM its writes can stall the rig")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -55,11 +59,14 @@ def run(args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(cfg, recording=dataclasses.replace(cfg.recording,
                                                                      enabled=False))
     cfg = with_sim_duration(cfg, args.duration)
+    if args.record_dir is not None and not os.path.isdir(args.record_dir):
+        print(f"rigd bench: --record-dir {args.record_dir}: not a directory", file=sys.stderr)
+        return 2
     rss: list[int] = []
     stop = threading.Event()
     cpu = _CpuWindow()
 
-    with tempfile.TemporaryDirectory(prefix="rigd-bench-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="rigd-bench-", dir=args.record_dir) as tmp:
         daemon = Daemon(cfg, record_dir=tmp, readout=None)
 
         def sample() -> None:

@@ -28,8 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=None, help="override pipeline.workers")
     parser.add_argument("--record-dir", metavar="DIR", default=None,
                         help="where the run's recording goes (deleted afterwards; default: "
-                             "the system's temp directory). /dev/shm keeps the disk out of "
-                             "the figures: on a VM its writes can stall the rig")
+                             "the system's temp directory; /dev/shm: memory, no disk I/O)")
 
 
 def run(args: argparse.Namespace) -> int:

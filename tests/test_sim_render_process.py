@@ -251,6 +251,37 @@ def test_render_server_discards_skipped_frames_and_checks_the_slot() -> None:
     assert server.pid is not None and _gone(server.pid)
 
 
+def test_a_child_stopped_between_header_and_answer_makes_the_frame_late() -> None:
+    # The child writes a slot's header, then sends its answer; stopped in between (a
+    # paused process, a busy machine), the reader must time out, not block for ever.
+    config = get_scenario("constant", width_px=320, height_px=240)
+    server = RenderServer(config, slots=2)
+    server.start()
+    try:
+        assert server.wait_ready(60.0)
+        assert server.pid is not None
+        os.kill(server.pid, signal.SIGSTOP)
+        try:
+            assert server.request(3, 0.03)
+            slot = server._slot_of[3]
+            assert server._seqs is not None
+            server._seqs[slot] = 3  # the header written, the answer not yet sent
+            got: list[object] = []
+            reader = threading.Thread(target=lambda: got.append(server.take(3, 0.03, 0.1)),
+                                      daemon=True)
+            reader.start()
+            reader.join(10.0)
+            assert not reader.is_alive(), "take() blocked on a child that cannot answer"
+            assert got == [None]  # late: no frame within the timeout, and no wrong one
+        finally:
+            os.kill(server.pid, signal.SIGCONT)
+        img = server.take(3, 0.03, 30.0)  # the answer comes once the child runs again
+        assert img is not None and np.array_equal(img, Scene(config).render_at(0.03,
+                                                                               noise_key=3))
+    finally:
+        server.stop()
+
+
 def test_child_exits_when_the_parent_is_killed(tmp_path: Path) -> None:
     script = tmp_path / "holder.py"
     script.write_text(

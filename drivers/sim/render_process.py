@@ -352,10 +352,15 @@ class RenderServer:
                 continue
             # Answers that came while we were away first: they are progress, not a hang.
             # A slot whose header already shows the frame has its answer sent or about to
-            # be: receive it without polling first (each system call lets other threads
-            # take the GIL, for up to a switch interval). Only the answer makes the image
-            # ours: the header alone is no memory barrier.
-            while seq not in self._done and (self._header_done(seq) or self._readable_now()):
+            # be: wait for it (up to the deadline: a child stopped between the header and
+            # the answer must make the frame late, not block a recv for ever). Only the
+            # answer makes the image ours: the header alone is no memory barrier.
+            while seq not in self._done:
+                if self._header_done(seq):
+                    if not self._wait_readable(max(0.0, deadline - time.monotonic())):
+                        break
+                elif not self._readable_now():
+                    break
                 self._handle(self._recv())
             if seq in self._done:
                 break

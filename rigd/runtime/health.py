@@ -75,6 +75,13 @@ class LatencyHistogram:
         self.n += 1
         self._max = value_ms if self.n == 1 else max(self._max, value_ms)
 
+    def copy(self) -> LatencyHistogram:
+        """A snapshot (to compute percentiles from outside the monitor's lock)."""
+        twin = LatencyHistogram.__new__(LatencyHistogram)
+        twin.bin_ms, twin._counts, twin._max, twin.n = (
+            self.bin_ms, self._counts.copy(), self._max, self.n)
+        return twin
+
     def percentiles(self) -> Percentiles:
         """p50 and p99 to the bin's upper edge (never optimistic by more than nothing,
         pessimistic by at most one bin), the exact max."""
@@ -211,7 +218,7 @@ class HealthMonitor:
                 self._arrivals.popleft()
             fps = float(len(self._arrivals))
             latency = list(self._latency)
-            latency_run = self._latency_run.percentiles()
+            latency_run = self._latency_run.copy()
             stages = {s: list(d) for s, d in self._stages.items()}
             since_frame = (
                 float("inf") if self._last_frame_ns is None else (now - self._last_frame_ns) * 1e-9
@@ -257,7 +264,7 @@ class HealthMonitor:
             queue_high_water=hw,
             latency_ms=Percentiles.of(latency),
             stage_ms={s: Percentiles.of(v) for s, v in stages.items()},
-            latency_run_ms=latency_run,
+            latency_run_ms=latency_run.percentiles(),
             last_slip=slip,
             last_valid=last_valid,
             last_reason=reason,

@@ -45,6 +45,7 @@ import signal
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from multiprocessing.connection import Connection, wait
@@ -143,7 +144,6 @@ class Ticket:
 
     req: int
     generation: int  # the child it was sent to
-    t_ns: int
     frame: int
 
 
@@ -488,25 +488,27 @@ class MeasureProcess:
     def submit_update(self, features: Token, t_ns: int, frame: int) -> Ticket:
         """Send frame `frame`'s update (requests are served in the order sent)."""
         with self._lock:
-            req = self._next_req
-            self._next_req += 1
             if features.generation != self._generation or self._proc is None:
                 # extracted by a child that is gone: measured afresh from the next frame
                 self._ensure_started_locked()
-                self._send_locked(_Invalid(t_ns, frame, int(Reason.BAD_FRAME), req))
-            else:
-                self._send_locked(_Update(features.value, t_ns, frame, req))
-            self._outstanding.add(req)
-            return Ticket(req, self._generation, t_ns, frame)
+                return self._submit_locked(
+                    frame, lambda req: _Invalid(t_ns, frame, int(Reason.BAD_FRAME), req))
+            return self._submit_locked(
+                frame, lambda req: _Update(features.value, t_ns, frame, req))
 
     def submit_invalid(self, t_ns: int, frame: int, reason: Reason) -> Ticket:
         with self._lock:
-            req = self._next_req
-            self._next_req += 1
             self._ensure_started_locked()
-            self._send_locked(_Invalid(t_ns, frame, int(reason), req))
-            self._outstanding.add(req)
-            return Ticket(req, self._generation, t_ns, frame)
+            return self._submit_locked(
+                frame, lambda req: _Invalid(t_ns, frame, int(reason), req))
+
+    def _submit_locked(self, frame: int, message: Callable[[int], object]) -> Ticket:
+        """Number the request, send it, and hand out the ticket to collect it by."""
+        req = self._next_req
+        self._next_req += 1
+        self._send_locked(message(req))
+        self._outstanding.add(req)
+        return Ticket(req, self._generation, frame)
 
     def collect(self, ticket: Ticket) -> SlipSample:
         """The sample of a submitted request (only the ordered stage collects, in order).

@@ -37,7 +37,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol, cast
+from typing import Any, Protocol, cast, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -61,6 +61,7 @@ class Estimator(Protocol):
     def invalid(self, t_ns: int, frame: int, reason: Reason) -> SlipSample: ...
 
 
+@runtime_checkable
 class PipelinedEstimator(Estimator, Protocol):
     """An estimator in another process (`rigd.runtime.measure_process.MeasureProcess`):
     requests are sent, then collected in the order sent, so the next frame's update can
@@ -128,12 +129,17 @@ class _Begun:
 
     done: _Done
     t_ordered_ns: int
-    t_ns: int  # the sample's time and frame (for the fallback if the request fails)
-    seq: int
     reason: Reason | None  # why it is invalid before measuring (None: a frame to measure)
     sample: SlipSample | None = None
     ticket: Any = None
     error: Exception | None = None  # submitting failed
+
+
+def _sample_time(item: Item) -> tuple[int, int]:
+    """(t_ns, frame) of an item's sample: the frame's, or the event's receive time and seq."""
+    if item.frame is None:
+        return item.t_recv_ns, item.seq
+    return item.frame.t_ns, item.frame.seq
 
 
 class Reorderer:
@@ -439,8 +445,7 @@ class Pipeline:
         # collected, sent and published, so the child never waits for this thread (a
         # backlog drains at the child's pace). In-process, one at a time: an update run
         # ahead would hold back the previous sample's CAN frame.
-        pipelined = all(hasattr(self.estimator, m)
-                        for m in ("submit_update", "submit_invalid", "collect"))
+        pipelined = isinstance(self.estimator, PipelinedEstimator)
         ahead = 2 if pipelined else 1
         begun: collections.deque[tuple[int, _Begun]] = collections.deque()
         try:
@@ -481,8 +486,8 @@ class Pipeline:
                 self._extract_errors(done.error)
             self.health.bad_frame()
             reason = Reason.BAD_FRAME
-        t_ns, seq = (item.t_recv_ns, item.seq) if frame is None else (frame.t_ns, frame.seq)
-        b = _Begun(done, t_ordered, t_ns, seq, reason)
+        t_ns, seq = _sample_time(item)
+        b = _Begun(done, t_ordered, reason)
         est = self.estimator
         try:
             if pipelined:
@@ -515,7 +520,7 @@ class Pipeline:
                 b.error = err
         if sample is None:  # the request failed (a lost measurement process): say why here
             self._update_errors(b.error or RuntimeError("no sample"))
-            sample = est.invalid(b.t_ns, b.seq, b.reason or Reason.INCONSISTENT)
+            sample = est.invalid(*_sample_time(item), b.reason or Reason.INCONSISTENT)
         t_updated = time.monotonic_ns()
         can_ok = self._send_can(sample)
         t_sent = time.monotonic_ns()

@@ -1,6 +1,7 @@
 """The daemon under faults a real rig produces: the laser/reference configuration reaching
-the sensors, garbage on the serial lines of GPS and laser (real pty devices), and a
-kill -9 in the middle of a run (the recording must be readable and recoverable).
+the sensors, a bad camera option (named by file and key), garbage on the serial lines of
+GPS and laser (real pty devices), and a kill -9 in the middle of a run (the recording
+must be readable and recoverable).
 """
 
 from __future__ import annotations
@@ -217,6 +218,37 @@ def test_bad_laser_and_reference_values_name_file_and_key(text: str, key: str) -
         parse_config(text, "/etc/rigd/rig.toml")
     assert info.value.key == key
     assert str(info.value).startswith(f"/etc/rigd/rig.toml: {key}: ")
+
+
+
+@pytest.mark.parametrize(
+    ("table", "key", "says"),
+    [
+        ('[camera]\nbackend = "sim"\n[camera.options]\nscenaro = "lockup"\n',
+         "camera.options", "scenaro"),
+        ('[camera]\nbackend = "sim"\n[camera.options]\nscenario = "no-such-scene"\n',
+         "camera.options", "no-such-scene"),
+        ('[camera]\nbackend = "sim"\n[camera.options]\nbuffer_frames = 0\n',
+         "camera.options", "buffer_frames"),
+        ('[camera]\nbackend = "u3v"\n[camera.options]\nexposure_us = -5\n',
+         "camera.options", "exposure_us"),
+        ('[camera]\nbackend = "v4l2"\n[camera.options]\ndevise = "/dev/video0"\n',
+         "camera.options", "devise"),
+    ],
+)
+def test_rigd_run_names_the_file_and_key_of_a_bad_camera_option(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], table: str, key: str,
+        says: str) -> None:
+    """The options are the backend's keyword arguments, checked by the backend when the
+    camera is created: its refusal (whatever the backend raises) is a configuration error
+    of `rigd run`, with exit code 2, before the measurement process or the bus starts."""
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text(table + f'[can]\ninterface = "virtual"\nchannel = "bad-{uuid.uuid4().hex}"\n'
+                   f'[recording]\ndirectory = "{tmp_path}"\n')
+    assert cli.main(["run", "--config", str(cfg), "--duration", "1"]) == 2
+    err = capsys.readouterr().err
+    assert f"{cfg}: {key}: " in err and says in err, err
+    assert "Traceback" not in err and not list(tmp_path.glob("*.mcap"))
 
 
 # -- 2. garbage on the serial lines ----------------------------------------------------

@@ -32,7 +32,7 @@ import can
 
 from drivers.camera import open_camera
 from drivers.camera.base import Camera
-from drivers.camera.errors import CameraError
+from drivers.camera.errors import BackendUnavailable, CameraError
 from rigd.config import Config, to_dict
 from rigd.errors import ConfigError, RigdError
 from rigd.runtime.health import (
@@ -174,10 +174,15 @@ def with_sim_duration(cfg: Config, duration_s: float | None) -> Config:
 
 
 def build_camera(cfg: Config) -> Camera:
+    """The configured camera, created (not opened). Creating one only checks its options
+    (no device is touched yet), so any refusal is a configuration error: it names the
+    file and the key instead of ending in a traceback."""
     try:
         return open_camera(cfg.camera.backend, **cfg.camera.options)
-    except TypeError as err:
-        # a misspelt or unsupported backend option
+    except BackendUnavailable as err:
+        raise ConfigError(cfg.source, "camera.backend", str(err)) from err
+    except (TypeError, ValueError, KeyError, CameraError) as err:
+        # a misspelt or unsupported option (TypeError, a backend's own check), a bad value
         raise ConfigError(cfg.source, "camera.options", str(err)) from err
 
 
@@ -247,11 +252,12 @@ class Daemon:
             StatusPublisher,
         )
 
+        # the camera first: a bad option is reported before the measurement process starts
+        camera = self._camera or build_camera(cfg)
         estimator = self._estimator or build_estimator(cfg)
         close_estimator = getattr(estimator, "close", None)
         if self._estimator is None and close_estimator is not None:
             self._closers.append(("measurement process", close_estimator))
-        camera = self._camera or build_camera(cfg)
         db = load_dbc(cfg.can.dbc or None)
 
         publishers: list[Publisher] = []

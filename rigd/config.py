@@ -101,6 +101,10 @@ class CanConfig:
     slip_id: int = field(default=0x120, metadata=_range(0, 0x7FF))
     status_id: int = field(default=0x121, metadata=_range(0, 0x7FF))
     status_hz: float = field(default=10.0, metadata=_range(0.1, 100.0))
+    #: a slip sample whose frame arrived longer ago than this when it is sent goes out
+    #: with SlipValid=0 and reason STALE: a value that late (a host stall, a backlog) is
+    #: no longer the wheel's state. 0.1 s: ten frame periods, as camera.stall_timeout_s
+    max_sample_age_s: float = field(default=0.1, metadata=_range(0.001, 10.0))
     #: python-can log of every frame sent and received (.asc/.blf); empty: none
     log_file: str = ""
 

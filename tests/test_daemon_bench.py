@@ -80,7 +80,8 @@ def test_run_summary_says_where_the_camera_lost_frames() -> None:
     def summary(camera: dict[str, int]) -> str:
         return format_summary(RunSummary(
             duration_s=1.0, frames=98, samples=98, valid=98, queue_drops=0, seq_gaps=2,
-            stalls=0, disconnects=0, bad_frames=0, can_sent=98, can_failed=0, status_sent=10,
+            stalls=0, disconnects=0, bad_frames=0, stale=0, can_sent=98, can_failed=0,
+            status_sent=10,
             latency_ms=Percentiles.of([5.0]), stage_ms={}, recordings=(), camera=camera))
 
     out = summary({"frames": 98, "seq_gaps": 2, "timeouts": 0, "overruns": 2})

@@ -8,9 +8,11 @@ RigdStatus with configs/rigd.dbc and checks CRC and alive counter with the E2E r
 from __future__ import annotations
 
 import errno
+import itertools
 import math
 import os
 import signal
+import statistics
 import sys
 import threading
 import time
@@ -106,10 +108,15 @@ class BrakeController:
                 out.append(dict(values))
         return out
 
-    def e2e(self, frame_id: int, data_id: int) -> list[E2eStatus]:
-        rx = E2eReceiver(data_id, timeout_ns=10 * 10**9)
+    def e2e(self, frame_id: int, data_id: int, timeout_s: float = 10.0) -> list[E2eStatus]:
+        rx = E2eReceiver(data_id, timeout_ns=round(timeout_s * 1e9))
         return [rx.check(h.msg.data, h.t_ns).status
                 for h in self.heard if h.msg.arbitration_id == frame_id]
+
+    def median_interval_s(self, frame_id: int) -> float:
+        t = [h.t_ns for h in self.heard if h.msg.arbitration_id == frame_id]
+        assert len(t) > 10, f"too few frames 0x{frame_id:X} to time"
+        return float(statistics.median(b - a for a, b in itertools.pairwise(t))) * 1e-9
 
 
 def _slips(path: Path) -> list[dict[str, Any]]:
@@ -160,6 +167,12 @@ def test_rigd_run_brake_controller_sees_every_sample_and_the_recording_has_them(
     statuses = brake.e2e(SLIP_ID, SLIP_DATA_ID)
     assert statuses[0] is E2eStatus.INITIAL
     assert set(statuses[1:]) == {E2eStatus.OK}
+    # the rates the brake controller relies on: one RigdSlip per frame (25 Hz here), the
+    # status at 10 Hz; and no silence longer than a receiver's freshness limit of 0.5 s
+    assert 0.032 < brake.median_interval_s(SLIP_ID) < 0.048
+    assert 0.085 < brake.median_interval_s(STATUS_ID) < 0.115
+    strict = brake.e2e(SLIP_ID, SLIP_DATA_ID, timeout_s=0.5)
+    assert strict[0] is E2eStatus.INITIAL and set(strict[1:]) == {E2eStatus.OK}
     for f, s in zip(slip_frames, samples, strict=True):
         assert f["SlipFrameSeq"] == s["frame"] % 256
         # a sample is sent as valid exactly when it is valid, and with its reason

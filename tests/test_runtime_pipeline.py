@@ -304,6 +304,55 @@ def test_overflow_drops_oldest_counts_and_bounds_latency() -> None:
     assert ahead and max(ahead) <= depth + (workers + 1) + 2
 
 
+
+class _SlowUpdate(StandInEstimator):
+    """One update takes `hold_s` (a host stall, a long bootstrap): the frames behind it
+    wait in the queue."""
+
+    def __init__(self, slow_frame: int, hold_s: float) -> None:
+        super().__init__()
+        self.slow_frame, self.hold_s = slow_frame, hold_s
+
+    def update(self, features: int, t_ns: int, frame: int) -> SlipSample:
+        if frame == self.slow_frame:
+            time.sleep(self.hold_s)
+        return super().update(features, t_ns, frame)
+
+
+@pytest.mark.parametrize("mode", ["live", "lossless", "no limit"])
+def test_a_late_valid_sample_goes_out_invalid_as_stale(mode: str) -> None:
+    """A valid measurement of a frame that arrived more than `max_sample_age_s` before
+    its CAN send is sent with valid=False, reason STALE (its figures kept), and counted;
+    the fresh ones after the backlog are valid again. Lossless replay and no limit leave
+    every sample as the estimator made it."""
+    n, limit_s = 60, 0.1
+    est = _SlowUpdate(slow_frame=10, hold_s=0.3)
+    cam = ScriptCamera(list(range(n)), period_s=0.01)
+    sink = Collect([])
+    can = CanStandIn()
+    opts = PipelineOptions(queue_depth=64, workers=1, lossless=mode == "lossless",
+                           max_sample_age_s=None if mode == "no limit" else limit_s)
+    health = _run(cam, est, opts, sink, can)
+    frames = [o for o in sink.outputs if o.times is not None]
+    assert len(frames) == n and [s.frame for s in can.sent] == list(range(n))
+    assert [s.valid for s in can.sent] == [o.sample.valid for o in sink.outputs]
+    stale = [o for o in frames if o.sample.reason is Reason.STALE]
+    assert health.snapshot().stale == len(stale)
+    if mode != "live":
+        assert not stale and all(o.sample.valid for o in frames[1:])
+        assert max(o.times.latency_ms for o in frames if o.times) > 200  # late, yet valid
+        return
+    # the slow frame and those queued behind it were late: none of them presented valid
+    assert len(stale) >= 10
+    for o in stale:
+        assert o.times is not None and o.times.latency_ms > 1e3 * limit_s
+        assert not o.sample.valid and o.sample.slip == o.sample.frame / 1000.0
+    for o in frames[1:]:
+        assert o.times is not None
+        if o.times.latency_ms > 2e3 * limit_s:
+            assert o.sample.reason is Reason.STALE
+    assert all(o.sample.valid for o in frames[-5:])  # the backlog drained: fresh again
+
 class _BrokenInvalid(StandInEstimator):
     def invalid(self, t_ns: int, frame: int, reason: Reason) -> SlipSample:
         raise RuntimeError("bug in the estimator")

@@ -94,6 +94,7 @@ class RunSummary:
     stalls: int
     disconnects: int
     bad_frames: int
+    stale: int  # valid samples sent invalid (STALE): older than can.max_sample_age_s
     can_sent: int
     can_failed: int
     status_sent: int
@@ -316,6 +317,7 @@ class Daemon:
             stall_timeout_s=cfg.camera.stall_timeout_s,
             reconnect_interval_s=cfg.camera.reconnect_interval_s,
             lossless=self._lossless,
+            max_sample_age_s=cfg.can.max_sample_age_s,
         )
         self.pipeline = Pipeline(
             camera, estimator, can=slip, publishers=publishers, health=self.health,
@@ -416,6 +418,7 @@ class Daemon:
             stalls=s.stalls,
             disconnects=s.disconnects,
             bad_frames=s.bad_frames,
+            stale=s.stale,
             can_sent=counters.get("sent", 0),
             can_failed=counters.get("failed", 0),
             status_sent=self._status.sent if self._status is not None else 0,
@@ -550,7 +553,7 @@ def format_summary(s: RunSummary) -> str:
     lat = s.latency_ms
     lines = [
         f"ran {s.duration_s:.1f} s: {s.frames} frames ({s.fps:.1f} fps), "
-        f"{s.samples} samples ({s.valid} valid)",
+        f"{s.samples} samples ({s.valid} valid, {s.stale} sent as stale)",
         f"drops {s.drops} (queue {s.queue_drops}, camera seq gaps {s.seq_gaps}); "
         f"stalls {s.stalls}, disconnects {s.disconnects}, bad frames {s.bad_frames}",
         f"frame-to-CAN latency ms: p50 {_fmt(lat.p50)} p99 {_fmt(lat.p99)} max {_fmt(lat.max)}"

@@ -109,6 +109,7 @@ class HealthSnapshot:
     stalls: int
     disconnects: int
     bad_frames: int
+    stale: int  # valid samples sent as invalid (STALE): they were too late
     can_errors: int
     queue_depth: int
     queue_high_water: int
@@ -152,6 +153,7 @@ class HealthMonitor:
         self._stalls = 0
         self._disconnects = 0
         self._bad_frames = 0
+        self._stale = 0
         self._can_errors = 0
         self._queue_depth = 0
         self._queue_high_water = 0
@@ -183,6 +185,10 @@ class HealthMonitor:
     def bad_frame(self) -> None:
         with self._lock:
             self._bad_frames += 1
+
+    def stale_sample(self) -> None:
+        with self._lock:
+            self._stale += 1
 
     def queue(self, depth: int, high_water: int, dropped: int) -> None:
         with self._lock:
@@ -238,6 +244,7 @@ class HealthMonitor:
                 self._stalls,
                 self._disconnects,
                 self._bad_frames,
+                self._stale,
                 self._can_errors,
                 self._queue_depth,
                 self._queue_high_water,
@@ -246,8 +253,8 @@ class HealthMonitor:
                 self._last_reason,
             )
         # percentiles outside the lock: the pipeline threads must not wait for numpy
-        (state, frames, samples, valid, qd, gaps, stalls, disc, bad, canerr, depth, hw,
-         slip, last_valid, reason) = snap_counts
+        (state, frames, samples, valid, qd, gaps, stalls, disc, bad, stale, canerr, depth,
+         hw, slip, last_valid, reason) = snap_counts
         return HealthSnapshot(
             camera_state=state,
             fps=fps,
@@ -259,6 +266,7 @@ class HealthMonitor:
             stalls=stalls,
             disconnects=disc,
             bad_frames=bad,
+            stale=stale,
             can_errors=canerr,
             queue_depth=depth,
             queue_high_water=hw,

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import dataclasses
 import enum
 import itertools
 import logging
@@ -216,6 +217,10 @@ class PipelineOptions:
     reconnect_interval_s: float = 0.5
     #: replay --fast: the frame queue blocks instead of dropping (deterministic output)
     lossless: bool = False
+    #: a valid sample older than this (its frame's receive time -> now, just before the
+    #: CAN send) is sent invalid, reason STALE; None: never (lossless replay ignores it
+    #: too: there, how long a frame waits depends on the machine, the output must not)
+    max_sample_age_s: float | None = 0.1
 
 
 class Pipeline:
@@ -522,6 +527,7 @@ class Pipeline:
             self._update_errors(b.error or RuntimeError("no sample"))
             sample = est.invalid(*_sample_time(item), b.reason or Reason.INCONSISTENT)
         t_updated = time.monotonic_ns()
+        sample = self._fresh_or_stale(sample, item, t_updated)
         can_ok = self._send_can(sample)
         t_sent = time.monotonic_ns()
         if item.kind is EventKind.FRAME and frame is not None:
@@ -541,6 +547,19 @@ class Pipeline:
             except Exception as err:
                 self._publish_errors(err)
         self.outputs += 1
+
+    def _fresh_or_stale(self, sample: SlipSample, item: Item, now_ns: int) -> SlipSample:
+        """The sample as it may go out: a valid value measured on a frame that arrived
+        more than `max_sample_age_s` ago is presented as invalid (STALE), never as valid.
+        Its measured figures stay (the recording shows what was late, and by how much)."""
+        limit = self.options.max_sample_age_s
+        if (limit is None or self.options.lossless or not sample.valid
+                or item.kind is not EventKind.FRAME):
+            return sample
+        if (now_ns - item.t_recv_ns) * 1e-9 <= limit:
+            return sample
+        self.health.stale_sample()
+        return dataclasses.replace(sample, valid=False, reason=Reason.STALE)
 
     def _send_can(self, sample: SlipSample) -> bool:
         if self.can is None:

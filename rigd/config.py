@@ -116,7 +116,8 @@ class SensorConfig:
     #: serial port or pyserial URL (e.g. /dev/ttyUSB0, loop://)
     url: str = ""
     baud: int = field(default=115_200, metadata=_range(300, 4_000_000))
-    #: wire protocol: gps "nmea" | "ubx"; laser "ascii" | "ild"; wft "dbc"; empty: the first
+    #: wire protocol: laser "ascii" | "ild"; wft "dbc"; gps "nmea" | "ubx" is what its twin
+    #: sends (a serial GPS reader takes both, as receivers mix them); empty: the first
     protocol: str = ""
 
 

@@ -162,8 +162,8 @@ def with_sim_duration(cfg: Config, duration_s: float | None) -> Config:
     """For a run of known length on the simulated camera, make the scene that long.
 
     drivers.sim precomputes the wheel's kinematics over the scene's duration; past it each
-    query integrates from the end of the table, so the cost grows with time (truth_at:
-    0.1 ms at 1 s, 21 ms at 60 s; rendering 9 -> 32 ms), which starves a long run. The
+    query integrates on from its last answer (constant cost, kinematics/_integral). A
+    scene as long as the run keeps every query in the table, the cheaper path; the
     scenario's profiles hold their last values either way, so only the speed changes.
     An explicit `duration_s` in [camera.options] is kept.
     """

@@ -200,7 +200,10 @@ def test_rigd_run_brake_controller_sees_every_sample_and_the_recording_has_them(
     assert counts.get("/can", 0) >= len(slip_frames) + len(st)
 
 
-def test_sigterm_mid_run_leaves_a_clean_finished_file(tmp_path: Path) -> None:
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_sigterm_mid_run_leaves_a_clean_finished_file(tmp_path: Path,
+                                                      signum: signal.Signals) -> None:
+    """systemd's stop (SIGTERM) and Ctrl-C (SIGINT) alike: the run drains and finishes."""
     cfg, channel = _write_config(tmp_path, {"scenario": "slow-drive", "fps": 25.0},
                                  sensors="off")
     rec_dir = tmp_path / "rec"
@@ -214,7 +217,7 @@ def test_sigterm_mid_run_leaves_a_clean_finished_file(tmp_path: Path) -> None:
         ):
             time.sleep(0.05)
         time.sleep(1.0)
-        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), signum)
 
     killer = threading.Thread(target=terminate)
     killer.start()
@@ -225,7 +228,7 @@ def test_sigterm_mid_run_leaves_a_clean_finished_file(tmp_path: Path) -> None:
         killer.join()
         brake.stop()
     assert status == 0
-    assert time.monotonic() - t0 < 120, "SIGTERM did not stop the run"
+    assert time.monotonic() - t0 < 120, f"{signum.name} did not stop the run"
     rec = _only_recording(rec_dir)
     recording = open_recording(rec)
     assert recording.finished and recording.indexed

@@ -1,5 +1,6 @@
 """The daemon under faults a real rig produces: the laser/reference configuration reaching
-the sensors, a bad camera option (named by file and key), garbage on the serial lines of
+the sensors, GPS and laser on CAN, a bad camera option (named by file and key), garbage
+on the serial lines of
 GPS and laser (real pty devices), and a kill -9 in the middle of a run (the recording
 must be readable and recoverable).
 """
@@ -192,6 +193,63 @@ def test_simulated_rig_reports_its_mount_offset_and_range_consistently(tmp_path:
     for m in refs:
         assert 0.29 < m["r_e_m"] < 0.31, m
 
+
+
+def test_gps_and_laser_on_can_reach_the_recording_and_the_reference(tmp_path: Path) -> None:
+    """`source = "can"`: a GNSS speed sensor and a laser behind a CAN interface, next to
+    the (simulated) WFT. Their frames, put on the daemon's bus by a test node and
+    decoded through the DBC, become /gps and /laser readings and feed eq. 1's speed
+    and rolling radius."""
+    import can
+
+    from drivers.can_sensors.encode import gnss_frame, laser_frame
+
+    text = _base_config(tmp_path / "rec", sensors=(
+        "[sensors.gps]\nsource = \"can\"\n[sensors.laser]\nsource = \"can\"\n"
+        "mount_offset_m = 0.01\n[sensors.wft]\nsource = \"sim\"\n"))
+    cfg = parse_config(text, "can-sensors.toml")
+    db = load_dbc()
+    speed_m_s, distance_m = 7.25, 0.287
+    stop = threading.Event()
+
+    def node() -> None:  # the sensors' CAN outputs: GNSS at 20 Hz, laser at 100 Hz
+        bus = can.Bus(interface="virtual", channel=cfg.can.channel)
+        try:
+            k = 0
+            while not stop.wait(0.01):
+                bus.send(laser_frame(db, distance_m, k))
+                if k % 5 == 0:
+                    bus.send(gnss_frame(db, speed_m_s, 4, True, k // 5))
+                k += 1
+        finally:
+            bus.shutdown()
+
+    sender = threading.Thread(target=node, daemon=True)
+    sender.start()
+    try:
+        summary = Daemon(cfg).run(duration_s=2.0)
+    finally:
+        stop.set()
+        sender.join(5)
+    assert summary.error is None
+    rec = _only_recording(tmp_path / "rec")
+    gps = _messages(rec, "/gps")
+    lasers = _messages(rec, "/laser")
+    assert len(gps) > 10 and len(lasers) > 50
+    assert all(abs(m["speed_m_s"] - speed_m_s) < 1e-3 and m["fix_quality"] == 4 for m in gps)
+    assert all(m["valid"] and abs(m["distance_m"] - distance_m) < 1e-5 for m in lasers)
+    refs = [m for m in _messages(rec, "/slip/reference")
+            if m["r_e_m"] is not None and math.isfinite(m["r_e_m"])]
+    assert len(refs) > 20
+    for m in refs:  # R_e = laser distance + mount offset; V from the GNSS
+        assert abs(m["r_e_m"] - (distance_m + 0.01)) < 1e-5
+        assert abs(m["speed_m_s"] - speed_m_s) < 1e-3
+    # every GNSS and laser frame heard became a reading: none malformed or out of range
+    counts = summary.sensors["can"]
+    for sensor in ("gnss", "laser"):
+        assert counts[f"{sensor}_readings"] == counts[f"{sensor}_frames"] > 0, counts
+        for problem in ("bad_dlc", "bad_frame", "decode_errors", "out_of_range"):
+            assert counts[f"{sensor}_{problem}"] == 0, counts
 
 @pytest.mark.parametrize(
     ("text", "key"),

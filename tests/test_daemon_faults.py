@@ -1,8 +1,7 @@
 """The daemon under faults a real rig produces: the laser/reference configuration reaching
 the sensors, GPS and laser on CAN, a bad camera option (named by file and key), garbage
-on the serial lines of
-GPS and laser (real pty devices), and a kill -9 in the middle of a run (the recording
-must be readable and recoverable).
+on the serial lines of GPS and laser (real pty devices), and a kill -9 in the middle of a
+run (the recording must be readable and recoverable).
 """
 
 from __future__ import annotations

@@ -366,6 +366,47 @@ def test_replay_fast_twice_gives_identical_slip(tmp_path: Path) -> None:
     assert counts.get("/gps", 0) > 0 and counts.get("/wft", 0) > 0
 
 
+
+def test_replay_recomputes_the_reference_slip_from_the_recorded_readings(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Replay sends the recorded GPS, laser and WFT readings through the SensorHub as live
+    ones: they are recorded again unchanged, and eq. 1 runs on them again (not a copy of
+    the recorded reference: a different laser mount in the replay's configuration moves
+    every R_e by exactly the difference)."""
+    cfg, _ = _write_config(tmp_path, {"scenario": "slow-drive", "fps": 25.0})
+    assert cli.main(["run", "--config", str(cfg), "--duration", "2"]) == 0
+    original = _only_recording(tmp_path / "rec")
+    moved = tmp_path / "moved.toml"
+    assert "[sensors.laser]\n" in cfg.read_text()
+    moved.write_text(cfg.read_text().replace("[sensors.laser]\n",
+                                             "[sensors.laser]\nmount_offset_m = 0.05\n"))
+    outs = []
+    for name, conf in (("same", cfg), ("moved", moved)):
+        capsys.readouterr()
+        assert cli.main(["replay", str(original), "--fast", "--config", str(conf),
+                         "-o", str(tmp_path / name)]) == 0
+        assert "0 malformed messages skipped" in capsys.readouterr().out
+        outs.append(_only_recording(tmp_path / name))
+    same, shifted = outs
+
+    def topic(path: Path, name: str) -> list[dict[str, Any]]:
+        return [_nan_safe(dict(o)) for _, _, _, o in open_recording(path).iter([name])]
+
+    for name in ("/gps", "/laser", "/wft"):  # the readings, field for field
+        recorded = topic(original, name)
+        assert recorded and topic(same, name) == recorded, name
+    ref0, ref1, ref2 = (topic(p, "/slip/reference") for p in (original, same, shifted))
+    # one reference sample per WFT reading, as live
+    assert len(ref0) == len(ref1) == len(ref2) == len(topic(original, "/wft"))
+    # the same readings in (in recorded order) give eq. 1's live output again (live, a
+    # reading stamped just before another can reach the hub just after it: not quite all)
+    agree = sum(a == b for a, b in zip(ref0, ref1, strict=True))
+    assert agree >= 0.95 * len(ref0), (agree, len(ref0))
+    finite = [(a, b) for a, b in zip(ref1, ref2, strict=True) if a["r_e_m"] != "nan"]
+    assert len(finite) > 20
+    for a, b in finite:
+        assert abs(b["r_e_m"] - a["r_e_m"] - 0.05) < 1e-9
+
 def _nan_safe(d: dict[str, Any]) -> dict[str, Any]:
     return {k: ("nan" if isinstance(v, float) and math.isnan(v) else v) for k, v in d.items()}
 

@@ -39,10 +39,8 @@ def run(args: argparse.Namespace) -> int:
     holder: list[Daemon] = []
 
     def forward(topic: str, log_ns: int, pub_ns: int, obj: object) -> None:
-        import time
-
         if holder:
-            holder[0].sensor_message(topic, obj, time.monotonic_ns(), pub_ns)
+            holder[0].replay_message(topic, obj)
 
     try:
         cfg = load_config(args.config)
@@ -71,6 +69,9 @@ def run(args: argparse.Namespace) -> int:
     print(format_summary(summary))
     if summary.error:
         return 1  # a pipeline thread died: systemd's Restart=on-failure must see it
-    print(f"replayed {camera.frames_read} frames and {camera.messages_forwarded} sensor "
-          f"messages from {path}")
+    n = daemon.replay_counts
+    print(f"replayed {camera.frames_read} frames and {n['readings']} sensor readings from "
+          f"{path} (reference slip recomputed: {daemon.sensors.references} samples; "
+          f"{n['recorded_references']} recorded ones left out; {n['malformed']} malformed "
+          "messages skipped)")
     return 0

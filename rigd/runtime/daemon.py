@@ -43,6 +43,7 @@ from rigd.runtime.health import (
     status_text,
 )
 from rigd.runtime.pipeline import Estimator, Pipeline, PipelineOptions, Publisher
+from rigd.runtime.replay import reading_from_record
 
 log = logging.getLogger(__name__)
 status_log = logging.getLogger("rigd.status")
@@ -213,6 +214,10 @@ class Daemon:
         self._record_dir = record_dir
         self._record_prefix = record_prefix
         self._lossless = lossless
+        #: rigd replay's sensor messages: readings replayed, malformed ones skipped, and
+        #: the recorded reference samples left out (eq. 1 recomputes them)
+        self.replay_counts: dict[str, int] = {"readings": 0, "malformed": 0,
+                                              "recorded_references": 0}
         self._readout = readout
         self.notifier = notifier if notifier is not None else SdNotifier()
         self._extra = list(extra_publishers or [])
@@ -328,7 +333,25 @@ class Daemon:
         return self.pipeline
 
     def _sensor_reading(self, topic: str, reading: Any) -> None:
-        self.sensor_message(topic, reading, reading.t_ns)
+        # live: logged at its receive time; replayed: at the replay's clock, as the frames
+        # are, with the recorded time kept as the message's publish time
+        log_ns = time.monotonic_ns() if self.replay_counts["readings"] else reading.t_ns
+        self.sensor_message(topic, reading, log_ns, reading.t_ns)
+
+    def replay_message(self, topic: str, message: Any) -> None:
+        """A recorded sensor message (rigd replay), in recorded order: back into its
+        reading and through the SensorHub as a live one (recorded, and into eq. 1). The
+        recorded reference slip is left out: eq. 1 computes it again from the readings.
+        A message that is not a reading is counted and skipped."""
+        if topic == "/slip/reference":
+            self.replay_counts["recorded_references"] += 1
+            return
+        reading = reading_from_record(topic, message)
+        if reading is None:
+            self.replay_counts["malformed"] += 1
+            return
+        self.replay_counts["readings"] += 1
+        self.sensors.replayed(reading)
 
     def sensor_message(self, topic: str, obj: Any, log_time_ns: int,
                        publish_time_ns: int | None = None) -> None:

@@ -7,22 +7,28 @@ a stall, as it was live); `fast` mode reads as fast as the pipeline takes frames
 frame queue blocks instead of dropping, and there are no timeouts, so the same file gives
 the same slip samples every time.
 
-Sensor messages (GPS, laser, WFT, reference slip) are passed to `on_message` in recorded
-order as the frames around them are read, and the daemon writes them into the new
-recording.
+Sensor messages (GPS, laser, WFT, and the recorded reference slip) are passed to
+`on_message` in recorded order as the frames around them are read. The daemon turns the
+GPS, laser and WFT messages back into readings (`reading_from_record`) and sends them
+through its SensorHub as live readings go: into the new recording and into eq. 1, whose
+reference slip is computed again, not copied (the recorded one is left out).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 from drivers.camera.base import Camera, Frame, FrameStatus
 from drivers.camera.errors import CameraTimeout, EndOfStream
+from drivers.can_sensors.types import WftReading
+from drivers.gps.types import FixQuality, GpsReading, GpsSource
+from drivers.laser.types import LaserReading
 from rigd.errors import InputError
 from rigd.record.reader import Recording, open_recording
 from rigd.record.schemas import IMAGE_TOPIC, RecordedImage
@@ -33,6 +39,34 @@ log = logging.getLogger(__name__)
 SENSOR_TOPICS = ("/gps", "/laser", "/wft", "/slip/reference")
 
 MessageHook = Callable[[str, int, int, Any], None]
+
+Reading = GpsReading | LaserReading | WftReading
+_READING_OF: dict[str, type[Reading]] = {
+    "/gps": GpsReading, "/laser": LaserReading, "/wft": WftReading}
+#: recorded integers that are enums in the reading
+_ENUMS: dict[str, Callable[[int], Any]] = {"fix_quality": FixQuality, "source": GpsSource}
+
+
+def reading_from_record(topic: str, message: Any) -> Reading | None:
+    """The reading a recorded /gps, /laser or /wft message was written from (its fields,
+    by name; the `*_name` companions of enums are ignored). None for another topic or a
+    message that lacks a field or has a wrong value: the caller counts and skips it."""
+    cls = _READING_OF.get(topic)
+    if cls is None or not isinstance(message, Mapping):
+        return None
+    kwargs: dict[str, Any] = {}
+    try:
+        for f in dataclasses.fields(cls):
+            if f.name not in message:
+                continue  # a field with a default may be absent from older recordings
+            value = message[f.name]
+            kwargs[f.name] = _ENUMS[f.name](int(value)) if f.name in _ENUMS else value
+        reading = cls(**kwargs)
+    except (TypeError, ValueError):  # a missing field, an unknown enum value
+        return None
+    if not isinstance(reading.t_ns, int):
+        return None
+    return reading
 
 
 class ReplayCamera(Camera):

@@ -224,6 +224,11 @@ class SensorHub:
         if reading is not None:
             self._deliver(reading)
 
+    def replayed(self, reading: GpsReading | LaserReading | WftReading) -> None:
+        """A reading from a recording (rigd replay): counted, recorded and fed to eq. 1
+        exactly as a live one."""
+        self._deliver(reading)
+
     def _deliver(self, reading: Any) -> None:
         topic = TOPIC_OF.get(type(reading))
         if topic is None:

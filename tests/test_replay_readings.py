@@ -1,0 +1,56 @@
+"""Recorded sensor messages back into readings (rigd replay feeds them to eq. 1 again)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from drivers.can_sensors.types import WftReading
+from drivers.gps.types import FixQuality, GpsReading, GpsSource
+from drivers.laser.types import LaserReading
+from rigd.record.reader import open_recording
+from rigd.record.writer import Recorder
+from rigd.runtime.replay import reading_from_record
+
+READINGS = [
+    ("/gps", GpsReading(t_ns=10, speed_m_s=4.25, fix_quality=FixQuality.RTK_FIXED, valid=True,
+                        source=GpsSource.UBX_NAV_PVT, seq=7, utc_tod_s=3600.5,
+                        course_deg=90.0)),
+    ("/laser", LaserReading(t_ns=11, distance_m=0.2875, valid=True)),
+    ("/laser", LaserReading(t_ns=12, distance_m=math.nan, valid=False)),
+    ("/wft", WftReading(t_ns=13, fx_n=1.5, fy_n=-2.0, fz_n=3471.0, mx_nm=0.1, my_nm=-0.2,
+                        mz_nm=0.3, wheel_angle_rad=12.5, seq=200, device_time_us=65000)),
+]
+
+
+def test_every_reading_comes_back_from_its_recording_unchanged(tmp_path: Path) -> None:
+    """Written by the real recorder, read by the real reader: the same reading, enums
+    included (NaN compared as NaN)."""
+    with Recorder(tmp_path, prefix="readings") as rec:
+        for topic, reading in READINGS:
+            assert rec.log(topic, reading, reading.t_ns)
+    path = next(tmp_path.glob("*.mcap"))
+    back = [reading_from_record(topic, obj)
+            for topic, _, _, obj in open_recording(path).iter(["/gps", "/laser", "/wft"])]
+    assert len(back) == len(READINGS)
+    for got, (_, want) in zip(back, READINGS, strict=True):
+        assert type(got) is type(want)
+        assert repr(got) == repr(want)  # nan == nan in repr
+    gps = back[0]
+    assert isinstance(gps, GpsReading) and gps.fix_quality is FixQuality.RTK_FIXED
+
+
+@pytest.mark.parametrize("topic, message", [
+    ("/laser", {"t_ns": 1, "valid": True}),  # no distance
+    ("/gps", {"t_ns": 1, "speed_m_s": 3.0, "fix_quality": 99, "valid": True, "source": 1,
+              "seq": 0}),  # no such fix quality
+    ("/gps", {"t_ns": 1, "speed_m_s": 3.0, "fix_quality": 4, "valid": True, "source": "x",
+              "seq": 0}),
+    ("/laser", {"t_ns": "soon", "distance_m": 0.3, "valid": True}),
+    ("/laser", [1, 2, 3]),
+    ("/slip/reference", {"t_ns": 1}),  # not a reading: recomputed, never replayed
+])
+def test_a_message_that_is_not_a_reading_gives_none(topic: str, message: object) -> None:
+    assert reading_from_record(topic, message) is None

@@ -407,6 +407,25 @@ def test_replay_recomputes_the_reference_slip_from_the_recorded_readings(
     for a, b in finite:
         assert abs(b["r_e_m"] - a["r_e_m"] - 0.05) < 1e-9
 
+
+def test_paced_replay_takes_the_recorded_time(tmp_path: Path) -> None:
+    """Without --fast, replay keeps the recorded pace (frames at their recorded host
+    times, as the live camera delivered them): it lasts as long as the recording's
+    frames span, and measures them as live (at 25 Hz nothing is dropped)."""
+    cfg, _ = _write_config(tmp_path, {"scenario": "slow-drive", "fps": 25.0}, sensors="off")
+    assert cli.main(["run", "--config", str(cfg), "--duration", "2"]) == 0
+    original = _only_recording(tmp_path / "rec")
+    times = [log_ns for _, log_ns, _, _ in open_recording(original).iter(["/camera/image"])]
+    span_s = (times[-1] - times[0]) * 1e-9
+    assert span_s > 1.5
+    assert cli.main(["replay", str(original), "--config", str(cfg),
+                     "-o", str(tmp_path / "paced")]) == 0
+    paced = _only_recording(tmp_path / "paced")
+    # the new recording's frames span the same time (a --fast replay takes a fraction)
+    new = [log_ns for _, log_ns, _, _ in open_recording(paced).iter(["/camera/image"])]
+    assert len(new) == len(times) and abs((new[-1] - new[0]) * 1e-9 - span_s) < 0.1 * span_s
+    assert len(_slips(paced)) == len(times)
+
 def _nan_safe(d: dict[str, Any]) -> dict[str, Any]:
     return {k: ("nan" if isinstance(v, float) and math.isnan(v) else v) for k, v in d.items()}
 

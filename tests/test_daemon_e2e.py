@@ -33,7 +33,7 @@ from rigd.canbus.e2e import SLIP_DATA_ID, STATUS_DATA_ID, E2eReceiver, E2eStatus
 from rigd.config import Config, parse_config
 from rigd.measure.types import Reason
 from rigd.record.reader import open_recording
-from rigd.runtime.daemon import Daemon
+from rigd.runtime.daemon import Daemon, format_summary
 from rigd.runtime.pipeline import EventKind, Output
 
 DB = load_dbc()
@@ -504,13 +504,20 @@ def test_unknown_and_malformed_can_frames_are_counted_and_skipped(tmp_path: Path
     ]
     daemon = Daemon(cfg)
     stop = threading.Event()
+    rounds: list[int] = []
 
     def inject() -> None:
+        # once the daemon is on the bus (slip frames heard), for one second: every frame
+        # sent reaches its receive queue, and it has time to read them all before it stops
         bus = can.Bus(interface="virtual", channel=channel)
         try:
-            while not stop.wait(0.05):
+            while not stop.wait(0.02) and not brake.decoded(SLIP_ID):
+                pass
+            t_end = time.monotonic() + 1.0
+            while not stop.wait(0.05) and time.monotonic() < t_end:
                 for m in garbage:
                     bus.send(m)
+                rounds.append(1)
         finally:
             bus.shutdown()
 
@@ -518,7 +525,7 @@ def test_unknown_and_malformed_can_frames_are_counted_and_skipped(tmp_path: Path
     t = threading.Thread(target=inject)
     t.start()
     try:
-        summary = daemon.run(duration_s=2.5)
+        summary = daemon.run(duration_s=4.0)
     finally:
         stop.set()
         t.join()
@@ -530,6 +537,10 @@ def test_unknown_and_malformed_can_frames_are_counted_and_skipped(tmp_path: Path
     # the real transducer frames still decoded, and slip kept flowing
     assert daemon.sensors.readings["/wft"] > 0
     assert len(brake.decoded(SLIP_ID)) == summary.samples > 0
+    # the bus's own account: every error frame put on it was heard and counted
+    assert summary.can_rx["error_frames"] == len(rounds) > 0
+    assert summary.can_rx["frames"] > 4 * len(rounds) and summary.can_rx["failures"] == 0
+    assert f"({len(rounds)} error frames)" in format_summary(summary)
 
 
 # -- live view ------------------------------------------------------------------------

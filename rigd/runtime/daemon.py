@@ -111,6 +111,8 @@ class RunSummary:
     sensors: dict[str, Any] = field(default_factory=dict)
     #: the camera's own counters at the end (`Camera.counters()`): why frames were missed
     camera: dict[str, int] = field(default_factory=dict)
+    #: the bus's receive side (`Daemon.can_rx`): frames, error frames, receive failures
+    can_rx: dict[str, int] = field(default_factory=dict)
 
     @property
     def fps(self) -> float:
@@ -241,6 +243,9 @@ class Daemon:
         self._bus: can.BusABC | None = None
         self.sensors: Any = None
         self.can_rx_errors = 0
+        #: the receive side of the bus: frames heard, error frames among them (bus
+        #: trouble the controller reported), receive calls that failed (bus-off, link down)
+        self.can_rx: dict[str, int] = {"frames": 0, "error_frames": 0, "failures": 0}
 
     # -- control ----------------------------------------------------------------------
     def request_stop(self) -> None:
@@ -454,6 +459,7 @@ class Daemon:
             error=self.pipeline.error if self.pipeline is not None else None,
             sensors=self.sensors.counters() if self.sensors is not None else {},
             camera=self._camera.counters() if self._camera is not None else {},
+            can_rx=dict(self.can_rx),
         )
 
     # -- CAN receive ------------------------------------------------------------------
@@ -478,7 +484,10 @@ class Daemon:
                 msg = sender.bus.recv(timeout=0.1)
             except (can.CanError, OSError) as err:
                 # bus-off or the interface went down: the sender reopens; keep listening
-                log.debug("CAN receive failed: %s", err)
+                self.can_rx["failures"] += 1
+                if self.can_rx["failures"] in (1, 10, 100) or self.can_rx["failures"] % 1000 == 0:
+                    log.warning("CAN receive failed (%d times so far): %s",
+                                self.can_rx["failures"], err)
                 self._stop.wait(0.1)
                 continue
             except Exception:  # the bus was shut down under us during stop
@@ -487,6 +496,9 @@ class Daemon:
                 raise
             if msg is None:
                 continue
+            self.can_rx["frames"] += 1
+            if msg.is_error_frame:
+                self.can_rx["error_frames"] += 1
             try:
                 if self._can_log is not None:
                     self._can_log.write(msg, rx=True)
@@ -586,7 +598,9 @@ def format_summary(s: RunSummary) -> str:
             f"{name.removesuffix('_ms')} {_fmt(p.p50)}/{_fmt(p.p99)}"
             for name, p in s.stage_ms.items()
         ),
-        f"CAN: {s.can_sent} frames sent, {s.can_failed} failed, {s.status_sent} status",
+        f"CAN: {s.can_sent} frames sent, {s.can_failed} failed, {s.status_sent} status"
+        + (f"; received {s.can_rx.get('frames', 0)} ({s.can_rx.get('error_frames', 0)} error "
+           f"frames), {s.can_rx.get('failures', 0)} receive failures" if s.can_rx else ""),
     ]
     if s.camera:  # where the missed frames went, in the camera's terms (zeros are not news)
         cam = ", ".join(f"{k} {v}" for k, v in s.camera.items() if v and k != "frames")

@@ -11,8 +11,10 @@ import errno
 import itertools
 import math
 import os
+import re
 import signal
 import statistics
+import subprocess
 import sys
 import threading
 import time
@@ -199,6 +201,44 @@ def test_rigd_run_brake_controller_sees_every_sample_and_the_recording_has_them(
     # and the recording keeps them on /can too
     assert counts.get("/can", 0) >= len(slip_frames) + len(st)
 
+
+
+def test_rigd_run_with_no_arguments_is_the_simulated_rig_with_a_live_readout(
+        tmp_path: Path) -> None:
+    """The README's main job, as typed in a terminal: `rigd run` with no configuration
+    runs the embedded simulated rig, refreshes one readout line on the terminal (slip,
+    validity, fps, drops, latency) and records under ./recordings."""
+    import pty
+
+    rigd = Path(sys.executable).with_name("rigd")
+    assert rigd.exists(), f"no rigd entry point beside {sys.executable}"
+    master, slave = pty.openpty()
+    log_path = tmp_path / "stderr.log"
+    with log_path.open("wb") as err:
+        proc = subprocess.Popen([str(rigd), "run", "--duration", "4"], cwd=tmp_path,
+                                stdin=subprocess.DEVNULL, stdout=slave, stderr=err)
+    os.close(slave)
+    chunks: list[bytes] = []
+    while True:
+        try:
+            data = os.read(master, 65536)
+        except OSError:  # EIO: the child closed the terminal
+            break
+        if not data:
+            break
+        chunks.append(data)
+    os.close(master)
+    assert proc.wait(60) == 0, log_path.read_text(errors="replace")
+    out = b"".join(chunks).decode(errors="replace")
+    # refreshed in place: carriage return, erase line, the readout
+    lines = [seg for seg in out.split("\r\x1b[2K") if seg.startswith("slip ")]
+    assert len(lines) >= 2, out
+    for key in ("fps", "drops", "latency p99", "camera"):
+        assert key in lines[-1], lines[-1]
+    assert re.search(r"slip [ +-]\d\.\d{3} valid", out), out  # the sim measures: valid slip
+    assert re.search(r"ran \d\.\d s: \d+ frames", out), out  # and the summary at the end
+    recordings = list((tmp_path / "recordings").glob("*.mcap"))
+    assert len(recordings) == 1 and open_recording(recordings[0]).finished
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_sigterm_mid_run_leaves_a_clean_finished_file(tmp_path: Path,

@@ -26,6 +26,7 @@ from typing import IO, Any, cast
 
 import can
 import pytest
+from test_record_writer import doctor  # sibling module (rootdir-less import)
 
 from drivers.camera.base import Frame
 from drivers.camera.sim import SimCamera
@@ -200,6 +201,27 @@ def test_rigd_run_brake_controller_sees_every_sample_and_the_recording_has_them(
     assert any(m.is_rx for m in logged)
     # and the recording keeps them on /can too
     assert counts.get("/can", 0) >= len(slip_frames) + len(st)
+    # /diagnostics: every frame's stage times, and once a second the health summary (the
+    # camera's rate, the counters, the window's p99 latency)
+    diags = [dict(o) for _, _, _, o in recording.iter(["/diagnostics"])]
+    per_frame = [d for d in diags if "fps" not in d]
+    assert len(per_frame) == counts["/slip"] and all(
+        d["frame_to_can_latency_ms"] > 0 and set(d["stage_ms"]) == {
+            "queue", "extract", "reorder", "update", "can"} for d in per_frame)
+    health = [d for d in diags if "fps" in d]
+    assert len(health) >= 2 and 20.0 < health[-1]["fps"] <= 30.0
+    assert {"queue", "seq_gaps", "stale", "can_errors"} <= set(health[-1]["drops"])
+    assert health[-1]["camera_state_name"] == "STREAMING"
+    # the daemon's own file (every topic: images, sensors, /can, /diagnostics) passes the
+    # Foxglove-side checks, not only files the recorder wrote alone
+    result = doctor(rec)
+    assert result.returncode == 0, result.stdout + result.stderr
+    rerun = Path(sys.executable).with_name("rerun")
+    if rerun.exists():
+        conv = subprocess.run([str(rerun), "mcap", "convert", str(rec), "-o",
+                               str(tmp_path / "run.rrd")], capture_output=True, text=True,
+                              timeout=120)
+        assert conv.returncode == 0, conv.stderr
 
 
 

@@ -1,12 +1,13 @@
 """The daemon under faults a real rig produces: the laser/reference configuration reaching
 the sensors, GPS and laser on CAN, a bad camera option (named by file and key), garbage
-on the serial lines of GPS and laser (real pty devices), and a kill -9 in the middle of a
-run (the recording must be readable and recoverable).
+on the serial lines of GPS and laser (real pty devices), a kill -9 in the middle of a
+run (the recording must be readable and recoverable) and a stall of the whole host.
 """
 
 from __future__ import annotations
 
 import contextlib
+import itertools
 import math
 import os
 import random
@@ -30,6 +31,7 @@ from rigd import cli
 from rigd.canbus.dbc import load_dbc
 from rigd.config import ReferenceSection, parse_config
 from rigd.errors import ConfigError
+from rigd.measure.types import Reason
 from rigd.record.reader import open_recording
 from rigd.reference import ReferenceConfig
 from rigd.runtime.daemon import Daemon
@@ -475,6 +477,71 @@ def test_kill_9_leaves_a_file_readable_up_to_about_a_second_and_recoverable(
     counts = recovered.message_counts()
     assert counts.get("/camera/image", 0) > 0 and counts.get("/slip", 0) > 0
 
+
+
+def test_a_host_stall_loses_only_counted_frames_and_never_sends_a_late_value_as_valid(
+    tmp_path: Path,
+) -> None:
+    """The whole rig stops for 0.4 s (SIGSTOP of the daemon's process group: the daemon,
+    the measurement and the render child, as when the machine itself stalls) while the
+    camera's trigger runs on. The camera keeps what its buffer holds; every frame beyond
+    is counted as a sequence gap (and as a camera overrun); no sample whose frame waited
+    more than can.max_sample_age_s goes out valid; and valid samples resume."""
+    rec_dir = tmp_path / "rec"
+    cfg = tmp_path / "stall.toml"
+    off = "".join(f"[sensors.{n}]\nsource = \"off\"\n" for n in ("gps", "laser", "wft"))
+    cfg.write_text(_base_config(rec_dir, sensors=off))
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
+    log_path = tmp_path / "child.log"
+    with open(log_path, "wb") as child_log:
+        child = subprocess.Popen(
+            [sys.executable, "-m", "rigd.cli", "run", "--config", str(cfg),
+             "--duration", "7"],
+            cwd=REPO, env=env, stdout=child_log, stderr=subprocess.STDOUT,
+            start_new_session=True,  # its own process group, children included
+        )
+        try:
+            _wait_for_growing_recording(rec_dir, child, log_path)
+            t_stop_ns = time.monotonic_ns()
+            os.killpg(child.pid, signal.SIGSTOP)
+            time.sleep(0.4)
+            os.killpg(child.pid, signal.SIGCONT)
+            t_cont_ns = time.monotonic_ns()
+            assert child.wait(60.0) == 0, log_path.read_text()[-3000:]
+        finally:
+            if child.poll() is None:
+                os.killpg(child.pid, signal.SIGCONT)
+                child.kill()
+                child.wait(10.0)
+    out = log_path.read_text()
+    m = re.search(r"^drops (\d+) \(queue (\d+), camera seq gaps (\d+)\)", out, re.M)
+    assert m, out[-3000:]
+    drops, queue_drops, gaps = (int(g) for g in m.groups())
+    print(f"host stall 0.4 s: drops {drops} (queue {queue_drops}, camera seq gaps {gaps})")
+    # 0.4 s at 25 Hz is 10 triggers; the camera holds 4: about 6 lost, each counted
+    assert gaps >= 3 and drops == queue_drops + gaps
+    cam = re.search(r"^camera: \d+ frames read \((.*)\)$", out, re.M)
+    assert cam and f"overruns {gaps}" in cam.group(1), out[-3000:]
+    recording = open_recording(_only_recording(rec_dir))
+    assert recording.finished
+    seqs = [int(dict(o)["seq"]) for _, _, _, o in recording.iter(["/camera/frame_info"])]
+    assert sum(b - a - 1 for a, b in itertools.pairwise(seqs)) == gaps  # the same frames
+    # each sample with the stage times logged beside it (same log time)
+    latency_at = {t: dict(o) for _, t, _, o in recording.iter(["/diagnostics"])
+                  if "fps" not in o}
+    samples = [(t, dict(o)) for _, t, _, o in recording.iter(["/slip"])]
+    assert len(samples) == len(latency_at)
+    for t, sample in samples:
+        d = latency_at[t]
+        if sample["valid"]:  # valid only if fresh when sent (can: 0.1 s)
+            assert d["frame_to_can_latency_ms"] <= 100.0 + d["stage_ms"]["can"] + 1.0, d
+        elif d["frame_to_can_latency_ms"] > 101.0 + d["stage_ms"]["can"]:
+            assert sample["reason"] in (int(Reason.STALE), int(Reason.FRAME_GAP),
+                                        int(Reason.STARTING)), sample
+    after = [s for t, s in samples if t > t_cont_ns + 500_000_000]
+    assert after and sum(s["valid"] for s in after) > 0.8 * len(after)
+    assert any(t < t_stop_ns and s["valid"] for t, s in samples)
 
 def _wait_for_growing_recording(rec_dir: Path, child: subprocess.Popen[bytes],
                                 log_path: Path) -> Path:

@@ -19,6 +19,7 @@ import threading
 import time
 import tty
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -437,28 +438,11 @@ def test_garbage_on_real_serial_ports_gives_only_the_valid_readings(
 def test_kill_9_leaves_a_file_readable_up_to_about_a_second_and_recoverable(
     tmp_path: Path,
 ) -> None:
-    rec_dir = tmp_path / "rec"
-    cfg = tmp_path / "kill.toml"
-    off = "".join(f"[sensors.{n}]\nsource = \"off\"\n" for n in ("gps", "laser", "wft"))
-    cfg.write_text(_base_config(rec_dir, sensors=off))
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
-    log_path = tmp_path / "child.log"
-    with open(log_path, "wb") as child_log:
-        child = subprocess.Popen(
-            [sys.executable, "-m", "rigd.cli", "run", "--config", str(cfg),
-             "--duration", "60"],
-            cwd=REPO, env=env, stdout=child_log, stderr=subprocess.STDOUT,
-        )
-        try:
-            path = _wait_for_growing_recording(rec_dir, child, log_path)
-            t_kill_ns = time.monotonic_ns()
-            child.send_signal(signal.SIGKILL)
-            assert child.wait(10.0) == -signal.SIGKILL
-        finally:
-            if child.poll() is None:
-                child.kill()
-                child.wait(10.0)
+    with _rigd_run_child(tmp_path, duration_s=60) as (child, rec_dir, log_path):
+        path = _wait_for_growing_recording(rec_dir, child, log_path)
+        t_kill_ns = time.monotonic_ns()
+        child.send_signal(signal.SIGKILL)  # the daemon's process only: a crash
+        assert child.wait(10.0) == -signal.SIGKILL
     recording = open_recording(path)
     assert not recording.finished
     last: dict[str, int] = {}
@@ -478,7 +462,6 @@ def test_kill_9_leaves_a_file_readable_up_to_about_a_second_and_recoverable(
     assert counts.get("/camera/image", 0) > 0 and counts.get("/slip", 0) > 0
 
 
-
 def test_a_host_stall_loses_only_counted_frames_and_never_sends_a_late_value_as_valid(
     tmp_path: Path,
 ) -> None:
@@ -487,33 +470,14 @@ def test_a_host_stall_loses_only_counted_frames_and_never_sends_a_late_value_as_
     camera's trigger runs on. The camera keeps what its buffer holds; every frame beyond
     is counted as a sequence gap (and as a camera overrun); no sample whose frame waited
     more than can.max_sample_age_s goes out valid; and valid samples resume."""
-    rec_dir = tmp_path / "rec"
-    cfg = tmp_path / "stall.toml"
-    off = "".join(f"[sensors.{n}]\nsource = \"off\"\n" for n in ("gps", "laser", "wft"))
-    cfg.write_text(_base_config(rec_dir, sensors=off))
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
-    log_path = tmp_path / "child.log"
-    with open(log_path, "wb") as child_log:
-        child = subprocess.Popen(
-            [sys.executable, "-m", "rigd.cli", "run", "--config", str(cfg),
-             "--duration", "7"],
-            cwd=REPO, env=env, stdout=child_log, stderr=subprocess.STDOUT,
-            start_new_session=True,  # its own process group, children included
-        )
-        try:
-            _wait_for_growing_recording(rec_dir, child, log_path)
-            t_stop_ns = time.monotonic_ns()
-            os.killpg(child.pid, signal.SIGSTOP)
-            time.sleep(0.4)
-            os.killpg(child.pid, signal.SIGCONT)
-            t_cont_ns = time.monotonic_ns()
-            assert child.wait(60.0) == 0, log_path.read_text()[-3000:]
-        finally:
-            if child.poll() is None:
-                os.killpg(child.pid, signal.SIGCONT)
-                child.kill()
-                child.wait(10.0)
+    with _rigd_run_child(tmp_path, duration_s=7) as (child, rec_dir, log_path):
+        _wait_for_growing_recording(rec_dir, child, log_path)
+        t_stop_ns = time.monotonic_ns()
+        os.killpg(child.pid, signal.SIGSTOP)
+        time.sleep(0.4)
+        os.killpg(child.pid, signal.SIGCONT)
+        t_cont_ns = time.monotonic_ns()
+        assert child.wait(60.0) == 0, log_path.read_text()[-3000:]
     out = log_path.read_text()
     m = re.search(r"^drops (\d+) \(queue (\d+), camera seq gaps (\d+)\)", out, re.M)
     assert m, out[-3000:]
@@ -542,6 +506,35 @@ def test_a_host_stall_loses_only_counted_frames_and_never_sends_a_late_value_as_
     after = [s for t, s in samples if t > t_cont_ns + 500_000_000]
     assert after and sum(s["valid"] for s in after) > 0.8 * len(after)
     assert any(t < t_stop_ns and s["valid"] for t, s in samples)
+
+
+@contextlib.contextmanager
+def _rigd_run_child(tmp_path: Path, duration_s: float
+                    ) -> Iterator[tuple[subprocess.Popen[bytes], Path, Path]]:
+    """`rigd run` on the simulated camera (sensors off) in a child process heading its
+    own process group (its measurement and render children are in it too): yields the
+    child, its recording directory and its log; whatever is left is killed on the way
+    out (SIGKILL ends stopped processes as well)."""
+    rec_dir = tmp_path / "rec"
+    cfg = tmp_path / "child.toml"
+    off = "".join(f"[sensors.{n}]\nsource = \"off\"\n" for n in ("gps", "laser", "wft"))
+    cfg.write_text(_base_config(rec_dir, sensors=off))
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
+    log_path = tmp_path / "child.log"
+    with open(log_path, "wb") as child_log:
+        child = subprocess.Popen(
+            [sys.executable, "-m", "rigd.cli", "run", "--config", str(cfg),
+             "--duration", str(duration_s)],
+            cwd=REPO, env=env, stdout=child_log, stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+        try:
+            yield child, rec_dir, log_path
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(child.pid, signal.SIGKILL)
+            child.wait(10.0)
 
 def _wait_for_growing_recording(rec_dir: Path, child: subprocess.Popen[bytes],
                                 log_path: Path) -> Path:

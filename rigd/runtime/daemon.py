@@ -220,6 +220,7 @@ class Daemon:
         #: the recorded reference samples left out (eq. 1 recomputes them)
         self.replay_counts: dict[str, int] = {"readings": 0, "malformed": 0,
                                               "recorded_references": 0}
+        self._replaying = False  # set by the first replayed message
         self._readout = readout
         self.notifier = notifier if notifier is not None else SdNotifier()
         self._extra = list(extra_publishers or [])
@@ -340,7 +341,7 @@ class Daemon:
     def _sensor_reading(self, topic: str, reading: Any) -> None:
         # live: logged at its receive time; replayed: at the replay's clock, as the frames
         # are, with the recorded time kept as the message's publish time
-        log_ns = time.monotonic_ns() if self.replay_counts["readings"] else reading.t_ns
+        log_ns = time.monotonic_ns() if self._replaying else reading.t_ns
         self.sensor_message(topic, reading, log_ns, reading.t_ns)
 
     def replay_message(self, topic: str, message: Any) -> None:
@@ -348,6 +349,7 @@ class Daemon:
         reading and through the SensorHub as a live one (recorded, and into eq. 1). The
         recorded reference slip is left out: eq. 1 computes it again from the readings.
         A message that is not a reading is counted and skipped."""
+        self._replaying = True
         if topic == "/slip/reference":
             self.replay_counts["recorded_references"] += 1
             return

@@ -485,7 +485,8 @@ def test_paced_replay_takes_the_recorded_time(tmp_path: Path) -> None:
     paced = _only_recording(tmp_path / "paced")
     # the new recording's frames span the same time (a --fast replay takes a fraction)
     new = [log_ns for _, log_ns, _, _ in open_recording(paced).iter(["/camera/image"])]
-    assert len(new) == len(times) and abs((new[-1] - new[0]) * 1e-9 - span_s) < 0.1 * span_s
+    new_span_s = (new[-1] - new[0]) * 1e-9
+    assert len(new) == len(times) and 0.95 * span_s < new_span_s < span_s + 1.0
     assert len(_slips(paced)) == len(times)
 
 def _nan_safe(d: dict[str, Any]) -> dict[str, Any]:

@@ -88,6 +88,12 @@ class PipelineConfig:
     #: two cores -5 starved the camera's reader and renderer (frames dropped in 2 of 3 A/B
     #: runs, none at 0). Threads inside a process are never reniced: drivers/priority.py
     measure_nice: int = field(default=0, metadata=_range(-20, 19))
+    #: the measurement process's estimator overlaps its tyre and road tracking and the next
+    #: pair's keypoint detection on two threads (true) or runs them in turn (false: the
+    #: same results). Off by default: on the simulated rig's two busy cores the threads
+    #: cost 0.4-0.8 ms more CPU per frame than they saved (whole rig 6 of 7 A/B runs lower
+    #: without them); offline, with a core free, they save 0.3-1 ms of wall time per update
+    measure_overlap: bool = False
 
 
 @dataclass(frozen=True, slots=True)

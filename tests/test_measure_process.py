@@ -44,12 +44,16 @@ def _in_dev_shm(name: str | None) -> bool:
     return (Path("/dev/shm") / name.lstrip("/")).exists()
 
 
-def test_same_samples_as_in_process(scene_frames: tuple[list[np.ndarray], list[int]]) -> None:
+@pytest.mark.parametrize("overlap", [True, False], ids=["overlap", "in-turn"])
+def test_same_samples_as_in_process(scene_frames: tuple[list[np.ndarray], list[int]],
+                                    overlap: bool) -> None:
+    """The child's samples are the in-process estimator's (which overlaps its steps),
+    whether the child overlaps them on two threads or runs them in turn."""
     images, times = scene_frames
     ref = SlipEstimator()
     want = [ref.update(ref.extract(im), t, i)
             for i, (im, t) in enumerate(zip(images, times, strict=True))]
-    with MeasureProcess(debug=True) as mp:
+    with MeasureProcess(debug=True, overlap=overlap) as mp:
         # as the pipeline does: extraction from a pool, updates in frame order
         with ThreadPoolExecutor(2) as pool:
             got = []
@@ -71,6 +75,26 @@ def test_same_samples_as_in_process(scene_frames: tuple[list[np.ndarray], list[i
         os.kill(pid, 0)
     assert mp.ring_name is None and not _in_dev_shm(ring)
 
+
+
+def test_overlap_off_runs_the_steps_inline_on_the_calling_thread() -> None:
+    """With overlap off, what the estimator would hand to its auxiliary threads runs at
+    once on the caller's thread (a failure kept in the future, as a pool's would be)."""
+    import threading
+
+    from rigd.measure import estimator
+
+    estimator.set_step_overlap(False)
+    try:
+        pool = estimator._aux_pool()
+        done = pool.submit(threading.get_ident)
+        assert done.done() and done.result() == threading.get_ident()
+        failed = pool.submit(int, "not a number")
+        assert failed.done() and isinstance(failed.exception(), ValueError)
+    finally:
+        estimator.set_step_overlap(True)
+    on = estimator._aux_pool().submit(threading.get_ident)
+    assert on.result(5) != threading.get_ident()  # back on the auxiliary threads
 
 def test_killed_child_costs_invalid_samples_then_recovers(
         scene_frames: tuple[list[np.ndarray], list[int]]) -> None:

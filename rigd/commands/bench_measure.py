@@ -103,13 +103,17 @@ def _bench_process(images: list, times_ns: list[int], args: argparse.Namespace) 
     def cpu_s(pid: int) -> float:
         return proc_cpu_s(f"/proc/{pid}/stat") or 0.0
 
+    from rigd.config import PipelineConfig
+
     period = 1.0 / args.process_fps
+    overlap = PipelineConfig().measure_overlap  # as the daemon runs it
     cpu_ms: list[float] = []
     p50: list[float] = []
     p99: list[float] = []
     rates: list[float] = []
     for _ in range(args.repeat):
-        with MeasureProcess(workers=args.workers) as mp, ThreadPoolExecutor(2) as pool:
+        with MeasureProcess(workers=args.workers, overlap=overlap) as mp, \
+                ThreadPoolExecutor(2) as pool:
             assert mp.pid is not None
             lat: list[float] = []
             c0, t0 = cpu_s(mp.pid), time.monotonic()

@@ -45,9 +45,9 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol, TypeVar
 
 import cv2
 import numpy as np
@@ -137,14 +137,44 @@ class _Past:
     pending: _Detection | None = None
 
 
+_T = TypeVar("_T")
 _AUX: ThreadPoolExecutor | None = None  # shared by every estimator of the process
 _AUX_LOCK = threading.Lock()
+_OVERLAP = True
 
 
-def _aux_pool() -> ThreadPoolExecutor:
+class _InlineExecutor(Executor):
+    """Runs what is submitted at once, on the submitting thread (overlap off)."""
+
+    def submit(self, fn: Callable[..., _T], /, *args: Any, **kwargs: Any) -> Future[_T]:
+        done: Future[_T] = Future()
+        try:
+            done.set_result(fn(*args, **kwargs))
+        except BaseException as err:  # as a pool's future would hold it
+            done.set_exception(err)
+        return done
+
+
+_INLINE = _InlineExecutor()
+
+
+def set_step_overlap(enabled: bool) -> None:
+    """Whether the ordered stage's OpenCV work that can overlap runs on two auxiliary
+    threads (the default: less wall time per update while a core is free) or inline on
+    the calling thread, in the same order and with the same results. On the simulated
+    rig's two busy cores the threads cost more CPU than they save time (rigd.config
+    PipelineConfig.measure_overlap), so the daemon's measurement process turns them off."""
+    global _OVERLAP
+    _OVERLAP = bool(enabled)
+
+
+def _aux_pool() -> Executor:
     """Two threads for the ordered stage's OpenCV work that can overlap (OpenCV releases
-    the GIL): the next pair's keypoint detection, the tyre's tracking beside the road's."""
+    the GIL): the next pair's keypoint detection, the tyre's tracking beside the road's.
+    With overlap off (`set_step_overlap`), an executor that runs it inline."""
     global _AUX
+    if not _OVERLAP:
+        return _INLINE
     with _AUX_LOCK:
         if _AUX is None:
             _AUX = ThreadPoolExecutor(max_workers=2, thread_name_prefix="measure-aux")

@@ -140,7 +140,8 @@ def build_estimator(cfg: Config) -> Estimator:
         # child's, waking its workers for small calls) on the rig's two busy cores.
         return MeasureProcess(measure, calibration, workers=cfg.pipeline.workers,
                               debug=cfg.view.mode != "off", cv_threads=1,
-                              nice=cfg.pipeline.measure_nice).start()
+                              nice=cfg.pipeline.measure_nice,
+                              overlap=cfg.pipeline.measure_overlap).start()
     # imported only here: with the measurement process, this process never loads the
     # estimator's compiled kernels
     from rigd.measure.estimator import SlipEstimator

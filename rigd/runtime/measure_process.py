@@ -165,7 +165,7 @@ class _ChildState:
 
 
 def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: bool,
-                cv_threads: int | None, nice: int, requests: Connection,
+                cv_threads: int | None, nice: int, overlap: bool, requests: Connection,
                 replies: Connection) -> None:
     """Build the estimator, then serve: extractions in a pool, updates in order."""
     # Ctrl-C and a service stop reach the whole process group / cgroup: they are for the
@@ -184,10 +184,11 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
     try:
         import cv2
 
-        from rigd.measure.estimator import SlipEstimator
+        from rigd.measure.estimator import SlipEstimator, set_step_overlap
 
         if cv_threads is not None:
             cv2.setNumThreads(cv_threads)
+        set_step_overlap(overlap)
 
         est = SlipEstimator(config, calibration, seed=seed)
     except BaseException as err:
@@ -307,7 +308,7 @@ class MeasureProcess:
     def __init__(self, config: Any = None, calibration: Any = None, *, seed: int = 0,
                  workers: int = 2, slots: int = 8, debug: bool = False,
                  cv_threads: int | None = None, start_timeout_s: float = 60.0,
-                 hang_s: float = 5.0, nice: int = 0) -> None:
+                 hang_s: float = 5.0, nice: int = 0, overlap: bool = True) -> None:
         if slots < 2:
             raise MeasureProcessError(f"measurement process: slots must be >= 2, got {slots}")
         self.config = config
@@ -322,6 +323,9 @@ class MeasureProcess:
         #: priority, where permitted; drivers/priority.py), and what it got (`child_nice`)
         self.nice = int(nice)
         self.child_nice: int | None = None
+        #: the child's estimator overlaps its OpenCV steps on two threads (estimator.py
+        #: set_step_overlap); off: the same results, less CPU on busy cores
+        self.overlap = bool(overlap)
         self.start_timeout_s = start_timeout_s
         self.hang_s = hang_s
         self.last_debug: Any = None
@@ -389,7 +393,8 @@ class MeasureProcess:
         rep_r, rep_w = ctx.Pipe(duplex=False)
         proc = ctx.Process(target=_child_main, name="rigd-measure", daemon=True,
                            args=(self.config, self.calibration, self.seed, self.workers,
-                                 self.debug, self.cv_threads, self.nice, req_r, rep_w))
+                                 self.debug, self.cv_threads, self.nice, self.overlap,
+                                 req_r, rep_w))
         proc.start()
         req_r.close()  # the child's ends: ours would hide the child's exit (no EOF)
         rep_w.close()

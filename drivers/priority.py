@@ -22,11 +22,12 @@ import threading
 log = logging.getLogger(__name__)
 
 
-def change_own_priority(by: int) -> bool:
+def change_own_priority(by: int, *, warn: bool = True) -> bool:
     """Add `by` to the calling thread's nice value (negative: more CPU priority), clamped
     to -20..19. False (and a log line naming the refusal) where the platform has no
     priorities or refuses (raising without the privilege); True if done or nothing asked.
-    Call it before starting threads or processes that should inherit it."""
+    Call it before starting threads or processes that should inherit it. `warn=False`:
+    a refusal is logged at debug only (the caller reports it with more context)."""
     if by == 0:
         return True
     if not hasattr(os, "setpriority"):
@@ -37,8 +38,9 @@ def change_own_priority(by: int) -> bool:
         now = os.getpriority(os.PRIO_PROCESS, tid)
         os.setpriority(os.PRIO_PROCESS, tid, max(-20, min(19, now + by)))
     except OSError as err:
-        log.warning("cannot change the priority of thread %s by %+d (%s): it runs at nice "
-                    "%d; raising needs root, CAP_SYS_NICE or LimitNICE= in the service",
-                    tid, by, err.strerror or err, os.getpriority(os.PRIO_PROCESS, tid))
+        log.log(logging.WARNING if warn else logging.DEBUG,
+                "cannot change the priority of thread %s by %+d (%s): it runs at nice "
+                "%d; raising needs root, CAP_SYS_NICE or LimitNICE= in the service",
+                tid, by, err.strerror or err, os.getpriority(os.PRIO_PROCESS, tid))
         return False
     return True

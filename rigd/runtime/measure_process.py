@@ -174,10 +174,10 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     # Before any thread starts (the pool's, OpenCV's): they inherit this thread's priority.
-    # Refused (no privilege): the daemon logs it from _Ready.nice.
+    # Refused (no privilege): the daemon logs it from _Ready.nice, naming the config key.
     from drivers.priority import change_own_priority
 
-    change_own_priority(nice)
+    change_own_priority(nice, warn=False)
     import queue
     from concurrent.futures import ThreadPoolExecutor
 

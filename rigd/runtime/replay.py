@@ -32,6 +32,7 @@ from drivers.laser.types import LaserReading
 from rigd.errors import InputError
 from rigd.record.reader import Recording, open_recording
 from rigd.record.schemas import IMAGE_TOPIC, RecordedImage
+from rigd.runtime.sensors import TOPIC_OF
 
 log = logging.getLogger(__name__)
 
@@ -41,8 +42,8 @@ SENSOR_TOPICS = ("/gps", "/laser", "/wft", "/slip/reference")
 MessageHook = Callable[[str, int, int, Any], None]
 
 Reading = GpsReading | LaserReading | WftReading
-_READING_OF: dict[str, type[Reading]] = {
-    "/gps": GpsReading, "/laser": LaserReading, "/wft": WftReading}
+#: topic -> reading type: the SensorHub's own map, read backwards
+_READING_OF: dict[str, type[Reading]] = {topic: cls for cls, topic in TOPIC_OF.items()}
 #: recorded integers that are enums in the reading
 _ENUMS: dict[str, Callable[[int], Any]] = {"fix_quality": FixQuality, "source": GpsSource}
 

@@ -14,7 +14,7 @@ from rigd.measure.clustering import Label, cluster, normalise
 from rigd.measure.config import MeasureConfig
 from rigd.measure.linefit import LineFit, fit_line
 from rigd.measure.velocity import _tolerance, road_velocity, tyre_velocity
-from rigd.measure.windows import _regions, select_keypoints
+from rigd.measure.windows import regions, select_keypoints
 
 F = npt.NDArray[np.float64]
 
@@ -74,7 +74,7 @@ def _fit_line_numpy(y: F, v: F, *, tol: float, iterations: int, rng: np.random.G
 
 def _select_numpy(points: F, contact_y: float, image_hw: tuple[int, int],
                   c: MeasureConfig) -> npt.NDArray[np.intp]:
-    win, road, (x_lo, x_hi) = _regions(contact_y, image_hw, c)
+    win, road, (x_lo, x_hi) = regions(contact_y, image_hw, c)
     p = points
     in_x = (p[:, 0] >= x_lo) & (p[:, 0] < x_hi)
     rows = (p[:, 1] >= win[0]) & (p[:, 1] < max(win[1], road[1]))
@@ -263,7 +263,7 @@ def test_select_keypoints_matches_numpy(max_road_points: int) -> None:
         w = select_keypoints(pts, contact_y, (480, 640), c)
         ref = _select_numpy(pts, contact_y, (480, 640), c)
         assert w.select.dtype == ref.dtype and w.select.tolist() == ref.tolist()
-        win, road, cols = _regions(contact_y, (480, 640), c)
+        win, road, cols = regions(contact_y, (480, 640), c)
         assert (w.window_rows_px, w.road_rows_px, w.cols_px) == (win, road, cols)
         kernel_args = (pts, cols[0], cols[1], win[0], max(win[1], road[1]), contact_y,
                        max_road_points)

@@ -77,6 +77,56 @@ def test_same_samples_as_in_process(scene_frames: tuple[list[np.ndarray], list[i
 
 
 
+class _CountingSift:
+    """The estimator's own SIFT, counting its detections (a spy, not a stand-in)."""
+
+    def __init__(self, sift: object) -> None:
+        self.sift = sift
+        self.calls = 0
+
+    def detectAndCompute(self, image: np.ndarray, mask: np.ndarray) -> object:
+        self.calls += 1
+        return self.sift.detectAndCompute(image, mask)  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("overlap", [True, False], ids=["overlap", "in-turn"])
+def test_preparing_the_next_pair_between_frames_changes_no_sample(
+        scene_frames: tuple[list[np.ndarray], list[int]], overlap: bool) -> None:
+    """`prepare_next` after each sample (as the measurement process does) gives the very
+    samples of an estimator that never calls it, and takes the first pair's SIFT of frame
+    t out of that pair's update: its update detects once (frame t+1) instead of twice."""
+    import cv2
+
+    from rigd.measure import estimator
+
+    images, times = scene_frames
+    estimator.set_step_overlap(overlap)
+    try:
+        runs: dict[bool, tuple[list[SlipSample], int]] = {}
+        for prepare in (False, True):
+            est = SlipEstimator()
+            spy = _CountingSift(cv2.SIFT_create(nfeatures=est.config.max_keypoints))
+            est._sift = spy  # type: ignore[assignment]
+            samples = [est.update(est.extract(images[0]), times[0], 0)]
+            if prepare:
+                est.prepare_next()
+                assert est._history[-1].sift is not None  # frame 0's tyre region, ahead
+            before = spy.calls
+            samples.append(est.update(est.extract(images[1]), times[1], 1))
+            in_bootstrap = spy.calls - before
+            for i in range(2, len(images)):
+                if prepare:
+                    est.prepare_next()
+                samples.append(est.update(est.extract(images[i]), times[i], i))
+            runs[prepare] = samples, in_bootstrap
+    finally:
+        estimator.set_step_overlap(True)
+    (plain, plain_calls), (prepared, prepared_calls) = runs[False], runs[True]
+    assert plain[1].valid and sum(s.valid for s in plain) >= N_FRAMES - 5
+    assert all(_same(a, b) for a, b in zip(plain, prepared, strict=True))
+    assert (plain_calls, prepared_calls) == (2, 1)
+
+
 def test_overlap_off_runs_the_steps_inline_on_the_calling_thread() -> None:
     """With overlap off, what the estimator would hand to its auxiliary threads runs at
     once on the caller's thread (a failure kept in the future, as a pool's would be)."""

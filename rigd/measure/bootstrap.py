@@ -10,6 +10,7 @@ bootstrapped from SIFT matches, which are invariant to its rotation.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -87,29 +88,63 @@ def road_shear_guess(img0: Image, img1: Image, p: FloatArray, contact_y: float,
     return np.column_stack([a + b * y, np.zeros_like(y)]), road_h, tyre_h
 
 
+@dataclass(frozen=True, slots=True)
+class TyreSift:
+    """SIFT keypoints and descriptors of frame t's tyre region (the first pair's frame t)."""
+
+    region: tuple[int, int, int, int]  # (x0, y0, x1, y1) px: keypoints detected inside
+    points: FloatArray  # (N, 2) image px
+    descriptors: npt.NDArray[np.float32] | None
+
+
+def tyre_region(rows: tuple[float, float], cols: tuple[float, float],
+                image_hw: tuple[int, int]) -> tuple[int, int, int, int] | None:
+    """(x0, y0, x1, y1) px of the tyre's rows and columns in the image; None: too small."""
+    h, w = image_hw
+    y0, y1 = max(0, int(rows[0])), min(h, int(rows[1]))
+    x0, x1 = max(0, int(cols[0])), min(w, int(cols[1]))
+    if y1 - y0 < 8 or x1 - x0 < 8:
+        return None
+    return x0, y0, x1, y1
+
+
+def sift_tyre(sift: cv2.SIFT, image: Image, region: tuple[int, int, int, int]) -> TyreSift:
+    """SIFT of frame t in its tyre region: a pure function of the image and the region,
+    so it may be computed ahead, between frames (`SlipEstimator.prepare_next`)."""
+    h, w = image.shape[:2]
+    x0, y0, x1, y1 = region
+    m = _SIFT_MARGIN_PX
+    crop = (max(0, x0 - m), max(0, y0 - m), min(w, x1 + m), min(h, y1 + m))
+    k, d = _sift_in(sift, image, crop, region)
+    p = np.array([kp.pt for kp in k], np.float64).reshape(-1, 2) + np.array(crop[:2], np.float64)
+    return TyreSift(region, p, d)
+
+
 def sift_tyre_matches(sift: cv2.SIFT, img0: Image, img1: Image, rows: tuple[float, float],
-                      cols: tuple[float, float], max_dy: float, ratio: float) -> Matches:
+                      cols: tuple[float, float], max_dy: float, ratio: float,
+                      first: TyreSift | None = None) -> Matches:
     """SIFT matches of the tyre region (rows above the contact), for a first tyre
-    motion; computed only while no tyre motion is known.
+    motion; computed only while no tyre motion is known. `first`: frame t's SIFT computed
+    ahead (used if it is of the same region).
 
     SIFT runs on crops: the region in frame t, its rows (+- max_dy) in frame t+k, each
     with a margin for the descriptors. A mask alone would still build the scale space of
     the whole frame: ~100 ms for the pair, ten frame periods the daemon's queue would
     have to hold (one crop pair is a fraction of that)."""
     h, w = img0.shape[:2]
-    y0, y1 = max(0, int(rows[0])), min(h, int(rows[1]))
-    x0, x1 = max(0, int(cols[0])), min(w, int(cols[1]))
-    if y1 - y0 < 8 or x1 - x0 < 8:
+    region = tyre_region(rows, cols, (h, w))
+    if region is None:
         return Matches.empty()
+    s0 = first if first is not None and first.region == region else sift_tyre(sift, img0, region)
+    y0, y1 = region[1], region[3]
     m = _SIFT_MARGIN_PX
-    c0 = (max(0, x0 - m), max(0, y0 - m), min(w, x1 + m), min(h, y1 + m))
     b0, b1 = max(0, int(y0 - max_dy)), min(h, int(y1 + max_dy))
     c1 = (0, max(0, b0 - m), w, min(h, b1 + m))
-    k0, d0 = _sift_in(sift, img0, c0, (x0, y0, x1, y1))
     k1, d1 = _sift_in(sift, img1, c1, (0, b0, w, b1))
-    if d0 is None or d1 is None or len(k0) < 2 or len(k1) < 2:
+    d0 = s0.descriptors
+    if d0 is None or d1 is None or len(s0.points) < 2 or len(k1) < 2:
         return Matches.empty()
-    p0 = np.array([k.pt for k in k0], np.float64) + np.array(c0[:2], np.float64)
+    p0 = s0.points
     p1 = np.array([k.pt for k in k1], np.float64) + np.array(c1[:2], np.float64)
     knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2)
     i0: list[int] = []

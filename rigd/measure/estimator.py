@@ -60,7 +60,13 @@ from rigd.measure import (
     _line_kernels,
     _motion_kernels,
 )
-from rigd.measure.bootstrap import road_shear_guess, sift_tyre_matches
+from rigd.measure.bootstrap import (
+    TyreSift,
+    road_shear_guess,
+    sift_tyre,
+    sift_tyre_matches,
+    tyre_region,
+)
 from rigd.measure.clustering import Label, cluster
 from rigd.measure.config import MeasureConfig
 from rigd.measure.contact import ContactPoint, DenseContact, dense_contact
@@ -75,7 +81,7 @@ from rigd.measure.tracker import CompensatedLk, FrameFeatures, make_tracker
 from rigd.measure.types import Reason, SlipSample
 from rigd.measure.undistort import Calibration, Undistorter
 from rigd.measure.velocity import road_velocity, tyre_velocity
-from rigd.measure.windows import keypoint_region, select_keypoints
+from rigd.measure.windows import keypoint_region, regions, select_keypoints
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -135,6 +141,9 @@ class _Past:
     frame: int
     #: keypoints being detected for the frame's next pair (see SlipEstimator.update)
     pending: _Detection | None = None
+    #: the frame's tyre-region SIFT, computed ahead for a pair that bootstraps
+    #: (SlipEstimator.prepare_next)
+    sift: TyreSift | None = None
 
 
 _T = TypeVar("_T")
@@ -308,6 +317,7 @@ class SlipEstimator:
     def update(self, features: FrameFeatures, t_ns: int, frame: int) -> SlipSample:
         """The sample of the pair ending with this frame (steps 2-10)."""
         self._incoming = None
+        self._start_contact(features.image.shape[:2])
         if (self.tracker.detects_in_region and self.contact is not None
                 and features.region is None):
             # This frame is the next pair's frame t. Its keypoints are detected around the
@@ -326,8 +336,44 @@ class SlipEstimator:
             self._start_incoming()  # if this update returned before tracking
 
     def _start_incoming(self) -> None:
+        # With overlap off the detection waits for `prepare_next` (after this frame's
+        # sample is out) or for the next update, whichever comes first.
+        if self._incoming is not None and _OVERLAP:
+            self._incoming[1].start()
+
+    def prepare_next(self) -> None:
+        """Work for the next pair that this update's sample does not need, done now,
+        between frames (the daemon calls it once the sample is on its way): frame t's
+        keypoints around the contact, and for a pair that will bootstrap (no tyre motion
+        known) its tyre-region SIFT, the bulk of a bootstrap's cost. Both are functions of
+        the frame and the state the update left, so the samples are the same whether,
+        and whenever, this runs; what it leaves the next update does."""
+        t0 = time.perf_counter()
         if self._incoming is not None:
             self._incoming[1].start()
+        c = self.config
+        if (self._motion_pred is None and c.compensate_motion and c.tracker == "lk"
+                and self.contact is not None and self._history):
+            past = self._history[-1]
+            h, w = past.features.image.shape[:2]
+            win, _, cols = regions(self.contact.y_px, (h, w), c)
+            region = tyre_region((win[0], self.contact.y_px), cols, (h, w))
+            if region is not None and (past.sift is None or past.sift.region != region):
+                past.sift = sift_tyre(self._bootstrap_sift(), past.features.image, region)
+        self.times.add("prepare", t0)
+
+    def _bootstrap_sift(self) -> cv2.SIFT:
+        if self._sift is None:
+            self._sift = cv2.SIFT_create(nfeatures=self.config.max_keypoints)
+        return self._sift
+
+    def _start_contact(self, image_hw: tuple[int, int]) -> None:
+        if self.contact is None:
+            c = self.config
+            y0 = (c.initial_contact_y_px if c.initial_contact_y_px is not None
+                  else image_hw[0] / 2)
+            self.contact = ContactPoint(y0, c.contact_gain, c.contact_method,
+                                        c.contact_max_step_px)
 
     def _past(self, features: FrameFeatures, t_ns: int, frame: int) -> _Past:
         incoming = self._incoming
@@ -347,11 +393,9 @@ class SlipEstimator:
         times.count += 1
         t = time.perf_counter()
         h_img, w_img = features.image.shape[:2]
-        if self.contact is None:
-            y0 = c.initial_contact_y_px if c.initial_contact_y_px is not None else h_img / 2
-            self.contact = ContactPoint(y0, c.contact_gain, c.contact_method,
-                                        c.contact_max_step_px)
+        self._start_contact((h_img, w_img))
         contact = self.contact
+        assert contact is not None
 
         # Partner frame: longer baselines at low speed (variable frequency sampling).
         while self._history and (t_ns - self._history[-1].t_ns) * 1e-9 > c.max_pair_dt_s:
@@ -401,10 +445,9 @@ class SlipEstimator:
             # may turn by tens of degrees per frame at speed) by SIFT, which is invariant
             # to the rotation; from the next pair on both are tracked compensated.
             m = self._track_compensated(f0, f1, select, r, self._initial_motion[0], None)
-            if self._sift is None:
-                self._sift = cv2.SIFT_create(nfeatures=c.max_keypoints)
-            m = _concat(m, sift_tyre_matches(self._sift, f0.image, f1.image, (win[0], r),
-                                             (x_lo, x_hi), max_dy, c.sift_ratio))
+            m = _concat(m, sift_tyre_matches(self._bootstrap_sift(), f0.image, f1.image,
+                                             (win[0], r), (x_lo, x_hi), max_dy, c.sift_ratio,
+                                             first=past.sift))
         else:
             track = self.tracker.match(f0, f1, select, guess, max_dy)
             m = Matches(f0.points[track.index0], track.p1_raw.astype(np.float64))

@@ -28,8 +28,8 @@ class Windows:
     select: npt.NDArray[np.intp]  # indices of the keypoints tracked
 
 
-def _regions(contact_y: float, image_hw: tuple[int, int], c: MeasureConfig
-             ) -> tuple[tuple[float, float], tuple[float, float], tuple[float, float]]:
+def regions(contact_y: float, image_hw: tuple[int, int], c: MeasureConfig
+            ) -> tuple[tuple[float, float], tuple[float, float], tuple[float, float]]:
     """(window rows, road-only rows, columns) px around the contact row, in the image."""
     h_img, w_img = image_hw
     hh = c.window_half_height_px
@@ -45,7 +45,7 @@ def _regions(contact_y: float, image_hw: tuple[int, int], c: MeasureConfig
 def select_keypoints(points: FloatArray, contact_y: float, image_hw: tuple[int, int],
                      c: MeasureConfig) -> Windows:
     """The regions around the contact row `contact_y` and the keypoints (N, 2) inside."""
-    win, road, (x_lo, x_hi) = _regions(contact_y, image_hw, c)
+    win, road, (x_lo, x_hi) = regions(contact_y, image_hw, c)
     # The road below the contact is rich in keypoints, the tyre is not: only the road's are
     # thinned (evenly in the detector's order, so every part of the region keeps its
     # share), which bounds the clustering's cost. Compiled: one pass over the keypoints
@@ -62,7 +62,7 @@ def keypoint_region(contact_y: float, image_hw: tuple[int, int], c: MeasureConfi
     """(x0, y0, x1, y1) px holding every keypoint `select_keypoints` could pick around
     `contact_y`, grown by `margin_px` (where a detector needs to look)."""
     h_img, w_img = image_hw
-    win, road, (x_lo, x_hi) = _regions(contact_y, image_hw, c)
+    win, road, (x_lo, x_hi) = regions(contact_y, image_hw, c)
     bottom = max(win[1], road[1])
     return (max(0, math.floor(x_lo) - margin_px), max(0, math.floor(win[0]) - margin_px),
             min(w_img, math.ceil(x_hi) + margin_px), min(h_img, math.ceil(bottom) + margin_px))

@@ -246,6 +246,11 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
             replies.send(_Result(sample, dict(est.last_quality),
                                  est.last_debug if debug else None, extract_ms, update_ms,
                                  wait_ms, msg.req))
+            try:
+                # the next pair's own work, now that this sample is on its way
+                est.prepare_next()
+            except Exception as err:  # the next update does it again, and reports
+                log.warning("preparing the next pair failed: %s", err)
 
     worker = threading.Thread(target=ordered_loop, name="measure-ordered", daemon=True)
     try:

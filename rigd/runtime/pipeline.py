@@ -75,6 +75,14 @@ class PipelinedEstimator(Estimator, Protocol):
     def collect(self, ticket: Any) -> SlipSample: ...
 
 
+@runtime_checkable
+class PreparesNext(Protocol):
+    """An in-process estimator with work for the next pair that can run between frames
+    (`SlipEstimator.prepare_next`; a measurement process calls its own)."""
+
+    def prepare_next(self) -> None: ...
+
+
 class SlipSender(Protocol):
     """The CAN side: sends one slip sample; False if the bus refused it."""
 
@@ -452,6 +460,8 @@ class Pipeline:
         # ahead would hold back the previous sample's CAN frame.
         pipelined = isinstance(self.estimator, PipelinedEstimator)
         ahead = 2 if pipelined else 1
+        prepare = (self.estimator.prepare_next
+                   if not pipelined and isinstance(self.estimator, PreparesNext) else None)
         begun: collections.deque[tuple[int, _Begun]] = collections.deque()
         try:
             while True:
@@ -468,6 +478,11 @@ class Pipeline:
                     continue
                 index, b = begun.popleft()
                 self._finish(index, b)
+                if prepare is not None:
+                    try:  # the sample is out: the next pair's own work, before it comes
+                        prepare()
+                    except Exception as err:  # the next update does it again, and reports
+                        log.warning("preparing the next pair failed: %s", err)
         finally:
             self.done.set()
 

@@ -54,11 +54,11 @@ def test_rigd_run_on_sim_u3v_records_frames_with_device_times_and_sequence(
     # A refit of the clock map can step the mapped time by up to half a latch's round
     # trip, which a loaded machine makes longer than a frame period: rare, not never.
     assert np.mean(np.diff(t_dev) > 0) >= 0.97
-    # Render, transfer and the GIL put the host a few ms behind the device; the map itself
-    # is only as good as its latches' round trips, which a loaded machine stretches (a CI
-    # run saw the mapped times 6.5 ms after receipt, median, between two refits): so the
-    # lead is bounded by the latches' uncertainty, not by causality alone.
-    assert -20.0 < np.median(lead_ms) < 50.0
+    # Render, transfer and the GIL put the host a few ms behind the device. The latches
+    # alone can put exposures after their frames' arrival on a loaded machine (a CI run
+    # saw 6.5 ms, median, between two refits); the frames' own arrival bounds the map, so
+    # no frame is received before its exposure.
+    assert lead_ms.min() >= 0.0 and np.median(lead_ms) < 50.0
     assert np.percentile(np.abs(lead_ms - np.median(lead_ms)), 90) < 30.0
     span = (t_dev[-1] - t_dev[0]) / (t_host[-1] - t_host[0])
     assert span == pytest.approx(1.0, abs=0.02)

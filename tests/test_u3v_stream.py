@@ -192,6 +192,43 @@ def test_time_map_fit_ignores_outliers_and_slow_round_trips() -> None:
     assert t is not None and abs(t - host) < 20_000
 
 
+def test_frames_arrival_keeps_the_map_causal_when_every_latch_is_late() -> None:
+    """On a loaded host every latch's host time can be late (the CI run that saw exposures
+    mapped 6.5 ms after their frames arrived): the frames' arrival bounds the map, which
+    moves earlier just enough that no frame arrives before its exposure; a frame with a
+    corrupt timestamp does not drag it; a good fit is left alone."""
+    true_offset = 1_000_000_000  # host ns at ticks 0 (1 tick = 1 ns)
+    transfer_ns = 1_500_000  # exposure to arrival
+    for latch_late_ns, want_shift in ((6_500_000, True), (0, False)):
+        tm = TimeMap()
+        for i in range(8):  # latches: quick round trips, but their host times late
+            ticks = i * 100_000_000
+            mid = true_offset + ticks + latch_late_ns
+            tm.add(ticks, mid - 50_000, mid + 50_000)
+        leads = []
+        for k in range(100):
+            ticks = 800_000_000 + k * 10_000_000
+            received = true_offset + ticks + transfer_ns
+            tm.bound(ticks, received)
+            t = tm.to_host_ns(ticks)
+            assert t is not None
+            leads.append(received - t)
+        assert min(leads) >= 0  # never received before it was exposed
+        if want_shift:
+            # as early as the earliest arrival says, no earlier
+            assert tm.causal_shift_ns == -(latch_late_ns - transfer_ns)
+            assert leads[-1] == 0
+        else:
+            assert tm.causal_shift_ns == 0 and leads[-1] == transfer_ns
+        shift = tm.causal_shift_ns
+        tm.bound(900_000_000 + 10**12, true_offset + 900_000_000)  # a corrupt timestamp
+        assert tm.causal_shift_ns == shift and tm.implausible == 1
+        # a refit keeps the frames' bound (the latches are no better)
+        tm.add(2_000_000_000, true_offset + 2_000_000_000 + latch_late_ns - 50_000,
+               true_offset + 2_000_000_000 + latch_late_ns + 50_000)
+        assert tm.causal_shift_ns == shift
+
+
 def test_no_device_time_before_the_first_latch() -> None:
     assert TimeMap().to_host_ns(5) is None
     tm = TimeMap(nominal_ns_per_tick=8.0)

@@ -225,6 +225,7 @@ class U3VCamera(Camera):
         seq = raw.block_id + self._seq_offset
         ticks = raw.chunk_timestamp if raw.chunk_timestamp is not None else raw.timestamp_ticks
         self.last_device_ticks = ticks
+        self.timemap.bound(ticks, raw.t_host_ns)  # it was exposed before it arrived
         return Frame(seq, self.timemap.to_host_ns(ticks), raw.t_host_ns, raw.image, raw.status)
 
     def _latch(self, session: _Session) -> None:

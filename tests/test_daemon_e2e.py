@@ -606,6 +606,68 @@ def test_unknown_and_malformed_can_frames_are_counted_and_skipped(tmp_path: Path
     assert f"({len(rounds)} error frames)" in format_summary(summary)
 
 
+def test_controller_state_changes_are_reported_and_slip_goes_on(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """The CAN controller going warning, error-passive, bus-off and back (SocketCAN error
+    frames, as python-can's socketcan delivers them, here on the virtual bus): each change
+    logged (bus-off as an error), the state in /diagnostics and the run summary, and the
+    slip stream to the brake controller unbroken."""
+    import logging
+
+    cfg_path, channel = _write_config(tmp_path, {"scenario": "slow-drive", "fps": 25.0},
+                                      sensors="off")
+    from rigd.config import load_config
+
+    def err(classes: int, ctrl: int = 0, tx: int = 0) -> can.Message:
+        return can.Message(arbitration_id=classes, is_error_frame=True,
+                           data=bytes([0, ctrl, 0, 0, 0, 0, tx, 0]))
+
+    crtl_cnt, busoff, restarted = 0x004 | 0x200, 0x040, 0x100
+    sequence = [err(crtl_cnt, 0x08, 97), err(crtl_cnt, 0x20, 130), err(busoff),
+                err(restarted)]
+    daemon = Daemon(load_config(cfg_path))
+    brake = BrakeController(channel)
+    sent: list[can.Message] = []
+
+    def inject() -> None:
+        bus = can.Bus(interface="virtual", channel=channel)
+        try:
+            deadline = time.monotonic() + 5.0
+            while not brake.decoded(SLIP_ID) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            for msg in sequence:
+                bus.send(msg)
+                sent.append(msg)
+                time.sleep(0.1)
+        finally:
+            bus.shutdown()
+
+    t = threading.Thread(target=inject)
+    t.start()
+    with caplog.at_level(logging.INFO, logger="rigd.runtime.daemon"):
+        try:
+            summary = daemon.run(duration_s=3.5)
+        finally:
+            t.join()
+            brake.stop()
+    assert len(sent) == len(sequence)
+    assert summary.can_bus["state"] == "ACTIVE" and summary.can_bus["worst"] == "BUS_OFF"
+    assert summary.can_bus["changes"] == 4
+    text = format_summary(summary)
+    assert "controller active (worst bus-off, 4 state changes)" in text
+    states = [(r.levelno, r.getMessage()) for r in caplog.records if "controller" in r.getMessage()]
+    assert [m.split("controller ")[1].split(" ")[0] for _, m in states] == [
+        "warning", "passive", "bus-off", "active"]
+    assert states[2][0] == logging.ERROR and states[1][0] == logging.WARNING
+    assert "TX errors 130" in states[1][1]
+    diags = [obj for _, _, _, obj in open_recording(_only_recording(tmp_path / "rec")).iter(
+        ["/diagnostics"]) if "can_bus" in obj]
+    assert diags and diags[-1]["can_bus"]["worst"] == "BUS_OFF"
+    # the slip stream went on through it, every sample in sequence
+    assert len(brake.decoded(SLIP_ID)) == summary.samples > 0
+    assert set(brake.e2e(SLIP_ID, SLIP_DATA_ID)[1:]) == {E2eStatus.OK}
+
+
 # -- live view ------------------------------------------------------------------------
 
 

@@ -201,9 +201,10 @@ _JSON_TOPICS = [
         "/diagnostics", "rigd.Diagnostics", "pipeline health: queues, drops, stage times",
         {"t_ns": _INT, "fps": _NUM, "camera_state": _INT, "camera_state_name": _STR,
          "queue_depths": _OBJECT, "drops": _OBJECT, "stage_ms": _OBJECT,
-         "frame_to_can_latency_ms": _NUM, "recorder": _OBJECT},
+         "frame_to_can_latency_ms": _NUM, "recorder": _OBJECT, "can_bus": _OBJECT},
         required=[],
         descriptions={"stage_ms": "per-stage processing time, ms",
+                      "can_bus": "CAN controller state from its error frames",
                       "frame_to_can_latency_ms": "frame received to slip on CAN, ms"},
     ),
     _topic(

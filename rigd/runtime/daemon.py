@@ -33,6 +33,7 @@ import can
 from drivers.camera import open_camera
 from drivers.camera.base import Camera
 from drivers.camera.errors import BackendUnavailable, CameraError
+from rigd.canbus.error_frames import BusState, BusStateTracker
 from rigd.config import Config, to_dict
 from rigd.errors import ConfigError, RigdError
 from rigd.runtime.health import (
@@ -113,6 +114,8 @@ class RunSummary:
     camera: dict[str, int] = field(default_factory=dict)
     #: the bus's receive side (`Daemon.can_rx`): frames, error frames, receive failures
     can_rx: dict[str, int] = field(default_factory=dict)
+    #: the controller's state from its error frames (`BusStateTracker.as_dict`)
+    can_bus: dict[str, Any] = field(default_factory=dict)
 
     @property
     def fps(self) -> float:
@@ -248,6 +251,8 @@ class Daemon:
         #: the receive side of the bus: frames heard, error frames among them (bus
         #: trouble the controller reported), receive calls that failed (bus-off, link down)
         self.can_rx: dict[str, int] = {"frames": 0, "error_frames": 0, "failures": 0}
+        #: the controller's fault-confinement state, as its error frames report it
+        self.can_bus = BusStateTracker()
 
     # -- control ----------------------------------------------------------------------
     def request_stop(self) -> None:
@@ -463,6 +468,7 @@ class Daemon:
             sensors=self.sensors.counters() if self.sensors is not None else {},
             camera=self._camera.counters() if self._camera is not None else {},
             can_rx=dict(self.can_rx),
+            can_bus=self.can_bus.as_dict(),
         )
 
     # -- CAN receive ------------------------------------------------------------------
@@ -500,9 +506,10 @@ class Daemon:
             if msg is None:
                 continue
             self.can_rx["frames"] += 1
-            if msg.is_error_frame:
-                self.can_rx["error_frames"] += 1
             try:
+                if msg.is_error_frame:
+                    self.can_rx["error_frames"] += 1
+                    self._bus_state(msg)
                 if self._can_log is not None:
                     self._can_log.write(msg, rx=True)
                 if self.sensors is not None:
@@ -513,6 +520,17 @@ class Daemon:
                 self.can_rx_errors += 1
                 if self.can_rx_errors == 1:
                     log.exception("CAN frame %r not handled", msg)
+
+    def _bus_state(self, msg: can.Message) -> None:
+        """An error frame: the controller's state, each change logged (bus-off as an error:
+        no slip reaches the brake controller until the controller restarts)."""
+        new = self.can_bus.update(msg)
+        if new is None:
+            return
+        level = (logging.ERROR if new is BusState.BUS_OFF
+                 else logging.INFO if new is BusState.ACTIVE else logging.WARNING)
+        log.log(level, "CAN %s:%s controller %s", self.config.can.interface,
+                self.config.can.channel, self.can_bus.describe())
 
     # -- health loop: status on CAN, sd_notify, readout, diagnostics --------------------
     def _health_loop(self) -> None:
@@ -557,11 +575,15 @@ class Daemon:
             if not self._alarm_reported:
                 self._alarm_reported = True
                 log.error("recording stopped: %s (measurement and CAN output continue)", alarm)
+        bus = self.can_bus.state
+        if bus is not BusState.ACTIVE:
+            line += f" CAN {bus.name}"
         self.notifier.status(f"fps {snap.fps:.1f} drops {snap.drops} "
-                             f"p99 {_fmt(snap.latency_ms.p99)} ms {snap.camera_state.name}")
+                             f"p99 {_fmt(snap.latency_ms.p99)} ms {snap.camera_state.name}"
+                             + ("" if bus is BusState.ACTIVE else f" CAN {bus.name}"))
         if self._recpub is not None:
             try:
-                self._recpub.health(snap)
+                self._recpub.health(snap, can_bus=self.can_bus.as_dict())
             except Exception:
                 log.exception("diagnostics to the recording failed")
         out = self._readout
@@ -586,6 +608,10 @@ def default_readout() -> IO[str]:
     return sys.stdout
 
 
+def _state_name(name: str) -> str:
+    return name.lower().replace("_", "-")
+
+
 def format_summary(s: RunSummary) -> str:
     """The end-of-run figures, as `rigd run` and `rigd bench` print them."""
     lat = s.latency_ms
@@ -603,7 +629,10 @@ def format_summary(s: RunSummary) -> str:
         ),
         f"CAN: {s.can_sent} frames sent, {s.can_failed} failed, {s.status_sent} status"
         + (f"; received {s.can_rx.get('frames', 0)} ({s.can_rx.get('error_frames', 0)} error "
-           f"frames), {s.can_rx.get('failures', 0)} receive failures" if s.can_rx else ""),
+           f"frames), {s.can_rx.get('failures', 0)} receive failures" if s.can_rx else "")
+        + (f"; controller {_state_name(s.can_bus['state'])} (worst "
+           f"{_state_name(s.can_bus['worst'])}, {s.can_bus['changes']} state changes)"
+           if s.can_bus.get("changes") else ""),
     ]
     if s.camera:  # where the missed frames went, in the camera's terms (zeros are not news)
         cam = ", ".join(f"{k} {v}" for k, v in s.camera.items() if v and k != "frames")

@@ -134,8 +134,9 @@ class RecorderPublisher:
         now = time.monotonic_ns()
         self.recorder.log("/can", can_frame_dict(msg, direction, now), now)
 
-    def health(self, s: HealthSnapshot) -> None:
-        """The once-a-second summary: counters and percentiles over the window."""
+    def health(self, s: HealthSnapshot, can_bus: dict[str, Any] | None = None) -> None:
+        """The once-a-second summary: counters and percentiles over the window, and the
+        CAN controller's state (`BusStateTracker.as_dict`)."""
         now = time.monotonic_ns()
         st = self.recorder.stats()
         self.recorder.log(
@@ -156,6 +157,7 @@ class RecorderPublisher:
                 "recorder": {"written": st.written, "dropped": st.dropped,
                              "bytes": st.bytes_written, "files": st.files,
                              "alarm": st.alarm or ""},
+                "can_bus": can_bus or {},
             },
             now,
         )

@@ -206,6 +206,20 @@ class StepTimes:
         return now
 
 
+def _sift_tyre_prediction(m: Matches, frames: int) -> FloatArray | None:
+    """The tyre's motion (3x3) that most of the bootstrap's SIFT matches agree on, as a
+    rotation, scale and shift (four parameters: robust with a dozen matches, and enough
+    to predict the tracking); None with fewer than six in agreement."""
+    if len(m) < 6:
+        return None
+    a, inl = cv2.estimateAffinePartial2D(
+        m.p0.reshape(-1, 1, 2), m.p1.reshape(-1, 1, 2), method=cv2.RANSAC,
+        ransacReprojThreshold=2.0 * math.sqrt(frames), maxIters=500, confidence=0.99)
+    if a is None or inl is None or int(inl.sum()) < 6:
+        return None
+    return np.vstack([np.asarray(a, np.float64), [0.0, 0.0, 1.0]])
+
+
 def _concat(a: Matches, b: Matches) -> Matches:
     return Matches(np.concatenate([a.p0, b.p0]), np.concatenate([a.p1, b.p1]))
 
@@ -444,10 +458,14 @@ class SlipEstimator:
             # No tyre motion known yet: the road from its parallax shear, the tyre (which
             # may turn by tens of degrees per frame at speed) by SIFT, which is invariant
             # to the rotation; from the next pair on both are tracked compensated.
-            m = self._track_compensated(f0, f1, select, r, self._initial_motion[0], None)
-            m = _concat(m, sift_tyre_matches(self._bootstrap_sift(), f0.image, f1.image,
-                                             (win[0], r), (x_lo, x_hi), max_dy, c.sift_ratio,
-                                             first=past.sift))
+            # SIFT's matches are few on a weakly textured tyre; the motion they agree on
+            # (if any) predicts the compensated tracking of all the tyre's corners.
+            sift_m = sift_tyre_matches(self._bootstrap_sift(), f0.image, f1.image,
+                                       (win[0], r), (x_lo, x_hi), max_dy, c.sift_ratio,
+                                       first=past.sift)
+            m = self._track_compensated(f0, f1, select, r, self._initial_motion[0],
+                                        _sift_tyre_prediction(sift_m, k))
+            m = _concat(m, sift_m)
         else:
             track = self.tracker.match(f0, f1, select, guess, max_dy)
             m = Matches(f0.points[track.index0], track.p1_raw.astype(np.float64))

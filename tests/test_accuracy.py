@@ -286,3 +286,24 @@ def test_random_scenes_are_honest(seed: int) -> None:
     assert e.size >= 0.5 * n  # 59-100 % measured
     assert e.max() <= MAX_VALID_ERROR
     assert np.sqrt(np.mean(e**2)) <= 0.012  # RMS 1.2 points (0.5-1.0 measured)
+
+
+@pytest.mark.parametrize("seed", [10, 16])
+def test_a_tyre_with_few_sift_matches_bootstraps_at_once(seed: int) -> None:
+    """Random scenes whose tyre gives SIFT only a dozen matches at the start (fast, blurred
+    or compressed): the motion those matches agree on predicts the tracking of all the
+    tyre's corners, so the first pair measures. Recorded failure: SIFT's matches alone stood
+    for the tyre, and the first 40 (seed 16) and 85 (seed 10) frames were invalid."""
+    scene = Scene(get_scenario("random", seed=seed))
+    est = SlipEstimator(calibration=scene_lens(scene))
+    valid: list[int] = []
+    errors: list[float] = []
+    for i in range(scene.n_frames):
+        truth = scene.truth(i)
+        s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
+        if s.valid:
+            valid.append(i)
+            errors.append(abs(s.slip - truth.slip))
+    assert valid and valid[0] <= 2  # the first pair (frames 0-1) or the next
+    assert len(valid) >= 0.95 * (scene.n_frames - 1)
+    assert max(errors) <= MAX_VALID_ERROR

@@ -307,3 +307,24 @@ def test_a_tyre_with_few_sift_matches_bootstraps_at_once(seed: int) -> None:
     assert valid and valid[0] <= 2  # the first pair (frames 0-1) or the next
     assert len(valid) >= 0.95 * (scene.n_frames - 1)
     assert max(errors) <= MAX_VALID_ERROR
+
+
+def test_a_tilted_contact_line_gives_the_column_below_the_hub() -> None:
+    """A random scene (seed 52: yaw 8.5 deg, roll -2.1 deg) whose contact line is tilted in
+    the image: its lowest blocks lie 80 px beside the point below the hub, where the
+    tyre's and the road's velocities are parallel. The root is then found along the
+    measured edge. Recorded failure: the column stayed at the lowest blocks, and every
+    sample was flagged INCONSISTENT for its uncertainty (its error was 3-4 points)."""
+    scene = Scene(get_scenario("random", seed=52))
+    est = SlipEstimator(calibration=scene_lens(scene))
+    valid, column_errors = 0, []
+    for i in range(scene.n_frames):
+        truth = scene.truth(i)
+        s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
+        if s.valid:
+            valid += 1
+            assert abs(s.slip - truth.slip) <= 0.02
+            assert est.contact_x_px is not None
+            column_errors.append(abs(est.contact_x_px - truth.contact_x_px))
+    assert valid >= 0.95 * (scene.n_frames - 1)
+    assert float(np.median(column_errors)) <= 5.0

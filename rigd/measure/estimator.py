@@ -829,8 +829,64 @@ class SlipEstimator:
         if math.isfinite(f) and f != f1:
             x = x - f * (x - x1) / (f - f1)
         if not abs(x - dense.x_px) <= span:
+            # Beyond the chord: searched along the edge only where the column matters
+            # (elsewhere, a wheel near lock say, the velocities are parallel almost
+            # everywhere, a far root is noise, and the chord's centre serves).
+            if self._column_matters(road, tyre, dense, dt, span):
+                return self._below_hub_on_edge(road, tyre, dense, dt)
             return None
         return x, edge(x)
+
+    def _column_matters(self, road: SurfaceMotion, tyre: SurfaceMotion, dense: DenseContact,
+                        dt: float, span: float) -> bool:
+        """Whether taking the chord's centre for the contact column, give or take `span`,
+        would cost the slip more than half the uncertainty a valid sample may have."""
+        y = dense.y_px
+
+        def slip_at(x: float) -> float:
+            vr = road.velocity_at((x, y), dt)[0]
+            return tyre.velocity_at((x, y), dt)[0] / vr - 1.0 if vr else math.nan
+
+        per_px = abs(slip_at(dense.x_px + 5.0) - slip_at(dense.x_px - 5.0)) / 10.0
+        return math.isfinite(per_px) and per_px * span > 0.5 * self.config.max_slip_sigma
+
+    def _below_hub_on_edge(self, road: SurfaceMotion, tyre: SurfaceMotion,
+                           dense: DenseContact, dt: float) -> tuple[float, float] | None:
+        """The same root along the measured edge, block by block, where the chord's line
+        does not reach it: a camera's roll and yaw tilt the contact line in the image, and
+        its lowest blocks (the chord) can lie tens of pixels beside the point below the
+        hub (a random scene had it 80 px off: every sample flagged for its column). The
+        sign change nearest the chord between two neighbouring measured blocks of the
+        edge run that holds the chord, interpolated; None without one."""
+        bx, by = dense.block_x_px, dense.block_y_px
+        measured = np.isfinite(by)
+        chord = np.flatnonzero(dense.chord & measured)
+        if chord.size == 0:
+            return None
+        # the run of measured blocks around the chord (one missing block is no break)
+        lo, hi = int(chord[0]), int(chord[-1])
+        while lo > 0 and (measured[lo - 1] or (lo > 1 and measured[lo - 2])):
+            lo -= 1 if measured[lo - 1] else 2
+        while hi < bx.size - 1 and (measured[hi + 1] or (hi < bx.size - 2 and measured[hi + 2])):
+            hi += 1 if measured[hi + 1] else 2
+        run = [i for i in range(lo, hi + 1) if measured[i]]
+        cross = []
+        for i in run:
+            vt = tyre.velocity_at((float(bx[i]), float(by[i])), dt)
+            vr = road.velocity_at((float(bx[i]), float(by[i])), dt)
+            cross.append(vt[0] * vr[1] - vt[1] * vr[0])
+        best: tuple[float, float] | None = None
+        for j in range(len(run) - 1):
+            a, b = cross[j], cross[j + 1]
+            if not (math.isfinite(a) and math.isfinite(b)) or a * b > 0 or a == b:
+                continue
+            f = a / (a - b)  # linear between the two blocks
+            i0, i1 = run[j], run[j + 1]
+            x = float(bx[i0] + f * (bx[i1] - bx[i0]))
+            y = float(by[i0] + f * (by[i1] - by[i0]))
+            if best is None or abs(x - dense.x_px) < abs(best[0] - dense.x_px):
+                best = (x, y)
+        return best
 
     def _moves_like_road(self, tyre: SurfaceMotion | None, road: SurfaceMotion | None
                          ) -> bool:

@@ -23,6 +23,15 @@ def test_bench_reports_fps_drops_latency_stages_and_memory(
     cam = re.search(r"^camera: (\d+) frames read", out, re.MULTILINE)
     assert cam is not None and int(cam[1]) > 0, out
     assert "targets: sustained" in out
+    # the start-up shown apart: its late frames are among the run's, and counted
+    start = re.search(r"start-up \(first 2 s, the SIFT bootstrap\): (\d+) of its (\d+) frames "
+                      r"over 20 ms \(max [\d.]+ ms\), of (\d+) over 20 ms in the whole run; "
+                      r"after it: p50 [\d.]+ p99 [\d.]+ max [\d.]+ ms \((\d+) frames\)", out)
+    assert start is not None, out
+    late_start, n_start, late_all, n_after = (int(g) for g in start.groups())
+    assert late_start <= late_all and late_start <= n_start
+    ran = re.search(r"ran [\d.]+ s: (\d+) frames", out)
+    assert ran is not None and n_start + n_after == int(ran[1])
     # the simulated GPS and laser lose no readings (every reading reaches the sink)
     sensors = re.findall(r"^(gps|laser): (\d+) readings .*$", out, re.MULTILINE)
     assert {name for name, _ in sensors} == {"gps", "laser"}, out

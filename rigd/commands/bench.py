@@ -65,8 +65,9 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     cpu = _CpuWindow()
 
+    latencies = _LatencyLog()
     with tempfile.TemporaryDirectory(prefix="rigd-bench-", dir=args.record_dir) as tmp:
-        daemon = Daemon(cfg, record_dir=tmp, readout=None)
+        daemon = Daemon(cfg, record_dir=tmp, readout=None, extra_publishers=[latencies])
 
         def sample() -> None:
             while not stop.wait(1.0):
@@ -101,6 +102,7 @@ def run(args: argparse.Namespace) -> int:
         print()
     for line in cpu.report():
         print(line)
+    print(latencies.startup_report())
     # the issue's targets, judged plainly (60 s runs are the reference)
     p99 = summary.latency_ms.p99
     checks = [
@@ -111,6 +113,42 @@ def run(args: argparse.Namespace) -> int:
     ]
     print("targets: " + "; ".join(f"{text} {'OK' if ok else 'MISSED'}" for text, ok in checks))
     return 0
+
+
+class _LatencyLog:
+    """Every frame's receive time and frame-to-CAN latency (a publisher, after CAN), to
+    show the start-up apart: the run's first pair bootstraps the tyre's motion by SIFT,
+    tens of ms in one update, and the frames behind it are late until the backlog
+    drains. The targets are judged over every frame all the same."""
+
+    STARTUP_S = 2.0
+    LATE_MS = 20.0
+
+    def __init__(self) -> None:
+        self.rows: list[tuple[int, float]] = []  # (t_recv_ns, latency_ms)
+
+    def publish(self, out: Any) -> None:
+        if out.times is not None and out.frame is not None:
+            self.rows.append((out.frame.t_host_ns, out.times.latency_ms))
+
+    def startup_report(self) -> str:
+        if not self.rows:
+            return "start-up: no frames"
+        import numpy as np
+
+        t0 = self.rows[0][0]
+        t = np.array([(r[0] - t0) * 1e-9 for r in self.rows])
+        lat = np.array([r[1] for r in self.rows])
+        first, rest = lat[t < self.STARTUP_S], lat[t >= self.STARTUP_S]
+        text = (f"start-up (first {self.STARTUP_S:.0f} s, the SIFT bootstrap): "
+                f"{int((first > self.LATE_MS).sum())} of its {first.size} frames over "
+                f"{self.LATE_MS:.0f} ms (max {first.max():.1f} ms), of "
+                f"{int((lat > self.LATE_MS).sum())} over {self.LATE_MS:.0f} ms in the whole run")
+        if rest.size:
+            p50, p99 = np.percentile(rest, [50, 99])
+            text += (f"; after it: p50 {p50:.1f} p99 {p99:.1f} max {rest.max():.1f} ms "
+                     f"({rest.size} frames)")
+        return text
 
 
 @dataclass(frozen=True, slots=True)

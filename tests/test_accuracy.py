@@ -328,3 +328,21 @@ def test_a_tilted_contact_line_gives_the_column_below_the_hub() -> None:
             column_errors.append(abs(est.contact_x_px - truth.contact_x_px))
     assert valid >= 0.95 * (scene.n_frames - 1)
     assert float(np.median(column_errors)) <= 5.0
+
+
+def test_a_fast_pass_through_a_wide_lens_bootstraps() -> None:
+    """A random scene at the top of the envelope (seed 100: 14.8 m/s, fx 309 px, the road
+    81 px a frame at the contact and more below): the first pair's motions (a shear from
+    phase correlation, SIFT's matches) are coarse there, and the warped frame is tracked
+    with a pyramid. Recorded failure: one level after the warp lost the road's points, and
+    no sample of the run was measured (NO_ROAD_PLANE every pair)."""
+    scene = Scene(get_scenario("random", seed=100))
+    est = SlipEstimator(calibration=scene_lens(scene))
+    errors = []
+    for i in range(scene.n_frames):
+        truth = scene.truth(i)
+        s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
+        if s.valid:
+            errors.append(abs(s.slip - truth.slip))
+    assert len(errors) >= 0.9 * (scene.n_frames - 1)
+    assert max(errors) <= MAX_VALID_ERROR

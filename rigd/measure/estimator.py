@@ -463,8 +463,11 @@ class SlipEstimator:
             sift_m = sift_tyre_matches(self._bootstrap_sift(), f0.image, f1.image,
                                        (win[0], r), (x_lo, x_hi), max_dy, c.sift_ratio,
                                        first=past.sift)
+            # The first motions are coarse (a shear from phase correlation, SIFT's few
+            # matches): their residuals at speed are beyond one level's reach, so the
+            # warped frame is tracked with the plain tracker's pyramid.
             m = self._track_compensated(f0, f1, select, r, self._initial_motion[0],
-                                        _sift_tyre_prediction(sift_m, k))
+                                        _sift_tyre_prediction(sift_m, k), levels=c.lk_levels)
             m = _concat(m, sift_m)
         else:
             track = self.tracker.match(f0, f1, select, guess, max_dy)
@@ -759,10 +762,12 @@ class SlipEstimator:
 
     def _track_compensated(self, f0: FrameFeatures, f1: FrameFeatures,
                            select: npt.NDArray[np.intp], contact_y: float, road_h: FloatArray,
-                           tyre_h: FloatArray | None) -> Matches:
+                           tyre_h: FloatArray | None, levels: int | None = None) -> Matches:
         """LK on frame t+k warped back by the predicted motion of each point's surface
-        (tyre above the contact row, road below)."""
+        (tyre above the contact row, road below); `levels` of pyramid after the warp
+        (default `lk_comp_levels`: a previous pair's motion leaves small residuals)."""
         c = self.config
+        comp_levels = c.lk_comp_levels if levels is None else levels
         p = f0.points[select]
         above = p[:, 1] < contact_y
         p0_parts: list[FloatArray] = []
@@ -771,7 +776,7 @@ class SlipEstimator:
         def track(h_pred: FloatArray, part: npt.NDArray[np.bool_]
                   ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float32], FloatArray]:
             return CompensatedLk.track(f0.image, f1.image, f0.points_raw[select[part]], h_pred,
-                                       window_px=c.lk_window_px, levels=c.lk_comp_levels,
+                                       window_px=c.lk_window_px, levels=comp_levels,
                                        max_fb_px=c.lk_max_fb_error_px,
                                        iterations=c.lk_comp_iterations)
 

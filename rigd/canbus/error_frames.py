@@ -53,6 +53,11 @@ class BusState(enum.IntEnum):
     PASSIVE = 2  # a counter >= 128: this node may no longer signal errors actively
     BUS_OFF = 3  # TX counter > 255: the controller left the bus until restarted
 
+    @property
+    def label(self) -> str:
+        """As people write it: active, warning, passive, bus-off."""
+        return self.name.lower().replace("_", "-")
+
 
 @dataclass(frozen=True, slots=True)
 class ErrorFrame:
@@ -120,7 +125,7 @@ class BusStateTracker:
     def describe(self) -> str:
         counters = ("" if self.tx_errors is None
                     else f" (TX errors {self.tx_errors}, RX errors {self.rx_errors})")
-        return f"{self.state.name.lower().replace('_', '-')}{counters}"  # bus-off, ...
+        return f"{self.state.label}{counters}"
 
     def as_dict(self) -> dict[str, object]:
         return {"state": self.state.name, "worst": self.worst.name, "changes": self.changes,

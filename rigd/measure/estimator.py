@@ -206,6 +206,19 @@ class StepTimes:
         return now
 
 
+def _slip_per_column_px(road: SurfaceMotion, tyre: SurfaceMotion, at_xy: tuple[float, float],
+                        dt: float) -> float:
+    """How much the slip measured at `at_xy` changes per pixel of contact column (a
+    central difference over 10 px along the row); NaN where the road stands still."""
+    x, y = at_xy
+
+    def slip_at(xq: float) -> float:
+        vr = road.velocity_at((xq, y), dt)[0]
+        return tyre.velocity_at((xq, y), dt)[0] / vr - 1.0 if vr else math.nan
+
+    return abs(slip_at(x + 5.0) - slip_at(x - 5.0)) / 10.0
+
+
 def _sift_tyre_prediction(m: Matches, frames: int) -> FloatArray | None:
     """The tyre's motion (3x3) that most of the bootstrap's SIFT matches agree on, as a
     rotation, scale and shift (four parameters: robust with a dozen matches, and enough
@@ -706,10 +719,7 @@ class SlipEstimator:
             assert road_motion is not None and tyre_motion is not None
             # The column matters too (yaw, roll): its error, the part of its innovation
             # not yet followed (at least a pixel), times the slip's change along the row.
-            def slip_at(x: float) -> float:
-                vr = road_motion.velocity_at((x, r_new), dt)[0]
-                return tyre_motion.velocity_at((x, r_new), dt)[0] / vr - 1.0 if vr else math.nan
-            sens_x = abs(slip_at(x_c + 5.0) - slip_at(x_c - 5.0)) / 10.0
+            sens_x = _slip_per_column_px(road_motion, tyre_motion, (x_c, r_new), dt)
             sigma_x = max(1.0, (1.0 - c.contact_gain) * abs(self._x_innovation_px),
                           x_sigma_floor)
             sigma = math.hypot(sigma, sens_x * sigma_x) if math.isfinite(sens_x) else math.inf
@@ -846,13 +856,7 @@ class SlipEstimator:
                         dt: float, span: float) -> bool:
         """Whether taking the chord's centre for the contact column, give or take `span`,
         would cost the slip more than half the uncertainty a valid sample may have."""
-        y = dense.y_px
-
-        def slip_at(x: float) -> float:
-            vr = road.velocity_at((x, y), dt)[0]
-            return tyre.velocity_at((x, y), dt)[0] / vr - 1.0 if vr else math.nan
-
-        per_px = abs(slip_at(dense.x_px + 5.0) - slip_at(dense.x_px - 5.0)) / 10.0
+        per_px = _slip_per_column_px(road, tyre, (dense.x_px, dense.y_px), dt)
         return math.isfinite(per_px) and per_px * span > 0.5 * self.config.max_slip_sigma
 
     def _below_hub_on_edge(self, road: SurfaceMotion, tyre: SurfaceMotion,

@@ -576,11 +576,11 @@ class Daemon:
                 self._alarm_reported = True
                 log.error("recording stopped: %s (measurement and CAN output continue)", alarm)
         bus = self.can_bus.state
-        if bus is not BusState.ACTIVE:
-            line += f" CAN {bus.name}"
+        bus_note = "" if bus is BusState.ACTIVE else f" CAN {bus.name}"
+        line += bus_note
         self.notifier.status(f"fps {snap.fps:.1f} drops {snap.drops} "
                              f"p99 {_fmt(snap.latency_ms.p99)} ms {snap.camera_state.name}"
-                             + ("" if bus is BusState.ACTIVE else f" CAN {bus.name}"))
+                             + bus_note)
         if self._recpub is not None:
             try:
                 self._recpub.health(snap, can_bus=self.can_bus.as_dict())
@@ -608,10 +608,6 @@ def default_readout() -> IO[str]:
     return sys.stdout
 
 
-def _state_name(name: str) -> str:
-    return name.lower().replace("_", "-")
-
-
 def format_summary(s: RunSummary) -> str:
     """The end-of-run figures, as `rigd run` and `rigd bench` print them."""
     lat = s.latency_ms
@@ -630,8 +626,8 @@ def format_summary(s: RunSummary) -> str:
         f"CAN: {s.can_sent} frames sent, {s.can_failed} failed, {s.status_sent} status"
         + (f"; received {s.can_rx.get('frames', 0)} ({s.can_rx.get('error_frames', 0)} error "
            f"frames), {s.can_rx.get('failures', 0)} receive failures" if s.can_rx else "")
-        + (f"; controller {_state_name(s.can_bus['state'])} (worst "
-           f"{_state_name(s.can_bus['worst'])}, {s.can_bus['changes']} state changes)"
+        + (f"; controller {BusState[s.can_bus['state']].label} (worst "
+           f"{BusState[s.can_bus['worst']].label}, {s.can_bus['changes']} state changes)"
            if s.can_bus.get("changes") else ""),
     ]
     if s.camera:  # where the missed frames went, in the camera's terms (zeros are not news)

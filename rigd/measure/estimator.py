@@ -266,6 +266,8 @@ class SlipEstimator:
         self.config = config or MeasureConfig()
         self.calibration = calibration
         self.tracker = make_tracker(self.config)
+        #: LK tracking of frame t+k warped back by each surface's predicted motion
+        self._compensates = self.config.compensate_motion and self.config.tracker == "lk"
         _agglomerate.warm_up()  # compiled (or loaded) now, not on the first frame
         _line_kernels.warm_up()
         _homography_lsq.warm_up()
@@ -379,8 +381,8 @@ class SlipEstimator:
         if self._incoming is not None:
             self._incoming[1].start()
         c = self.config
-        if (self._motion_pred is None and c.compensate_motion and c.tracker == "lk"
-                and self.contact is not None and self._history):
+        if (self._motion_pred is None and self._compensates and self.contact is not None
+                and self._history):
             past = self._history[-1]
             h, w = past.features.image.shape[:2]
             win, _, cols = regions(self.contact.y_px, (h, w), c)
@@ -458,7 +460,7 @@ class SlipEstimator:
         guess = self._predict_displacement(f0, f1, p[select], dt, r, road)
         max_dy = c.max_dy_px * k + c.max_dy_ratio * (
             float(np.max(np.abs(guess[:, 0]))) if guess is not None and guess.size else w_img / 4)
-        compensate = c.compensate_motion and c.tracker == "lk"
+        compensate = self._compensates
         # the previous pair's motions continued over this interval (both surfaces move
         # steadily over a few frames): they seed the tracking and the motion fits
         predicted: tuple[FloatArray, FloatArray] | None = None
@@ -872,13 +874,12 @@ class SlipEstimator:
         chord = np.flatnonzero(dense.chord & measured)
         if chord.size == 0:
             return None
-        # the run of measured blocks around the chord (one missing block is no break)
-        lo, hi = int(chord[0]), int(chord[-1])
-        while lo > 0 and (measured[lo - 1] or (lo > 1 and measured[lo - 2])):
-            lo -= 1 if measured[lo - 1] else 2
-        while hi < bx.size - 1 and (measured[hi + 1] or (hi < bx.size - 2 and measured[hi + 2])):
-            hi += 1 if measured[hi + 1] else 2
-        run = [i for i in range(lo, hi + 1) if measured[i]]
+        # the runs of measured blocks (one missing block is no break) from the chord's
+        # first block's to its last block's
+        idx = np.flatnonzero(measured)
+        run_of = np.concatenate([[0], np.cumsum(np.diff(idx) > 2)])
+        first, last = run_of[idx == chord[0]][0], run_of[idx == chord[-1]][0]
+        run = idx[(run_of >= first) & (run_of <= last)].tolist()
         cross = []
         for i in run:
             vt = tyre.velocity_at((float(bx[i]), float(by[i])), dt)

@@ -30,8 +30,9 @@ def test_bench_reports_fps_drops_latency_stages_and_memory(
     assert start is not None, out
     late_start, n_start, late_all, n_after = (int(g) for g in start.groups())
     assert late_start <= late_all and late_start <= n_start
-    ran = re.search(r"ran [\d.]+ s: (\d+) frames", out)
-    assert ran is not None and n_start + n_after == int(ran[1])
+    # every frame that reached CAN (a frame dropped from the queue is received, never sent)
+    sent = re.search(r"frame-to-CAN latency ms: .* \(all (\d+) frames\)", out)
+    assert sent is not None and n_start + n_after == int(sent[1]), out
     # the simulated GPS and laser lose no readings (every reading reaches the sink)
     sensors = re.findall(r"^(gps|laser): (\d+) readings .*$", out, re.MULTILINE)
     assert {name for name, _ in sensors} == {"gps", "laser"}, out

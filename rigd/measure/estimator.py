@@ -370,19 +370,21 @@ class SlipEstimator:
         if self._incoming is not None and _OVERLAP:
             self._incoming[1].start()
 
-    def prepare_next(self) -> None:
+    def prepare_next(self, *, sift_ahead: bool = True) -> None:
         """Work for the next pair that this update's sample does not need, done now,
         between frames (the daemon calls it once the sample is on its way): frame t's
         keypoints around the contact, and for a pair that will bootstrap (no tyre motion
-        known) its tyre-region SIFT, the bulk of a bootstrap's cost. Both are functions of
-        the frame and the state the update left, so the samples are the same whether,
-        and whenever, this runs; what it leaves the next update does."""
+        known) its tyre-region SIFT, the bulk of a bootstrap's cost (unless `sift_ahead`
+        is false: a bootstrap run beside the stream does it there, off the frames' way).
+        Both are functions of the frame and the state the update left, so the samples
+        are the same whether, and whenever, this runs; what it leaves the next update
+        does."""
         t0 = time.perf_counter()
         if self._incoming is not None:
             self._incoming[1].start()
         c = self.config
-        if (self._motion_pred is None and self._compensates and self.contact is not None
-                and self._history):
+        if (sift_ahead and self._motion_pred is None and self._compensates
+                and self.contact is not None and self._history):
             past = self._history[-1]
             h, w = past.features.image.shape[:2]
             win, _, cols = regions(self.contact.y_px, (h, w), c)
@@ -390,6 +392,25 @@ class SlipEstimator:
             if region is not None and (past.sift is None or past.sift.region != region):
                 past.sift = sift_tyre(self._bootstrap_sift(), past.features.image, region)
         self.times.add("prepare", t0)
+
+    def bootstraps_next(self, t_ns: int) -> bool:
+        """Whether an update with a frame at `t_ns` would bootstrap the tyre's motion (no
+        motion known to predict it: the tyre-region SIFT, several frame periods of work)
+        rather than follow the motions it knows (a few ms) or start afresh (nothing)."""
+        if not self._compensates or self._motion_pred is not None or not self._history:
+            return False
+        return (t_ns - self._history[-1].t_ns) * 1e-9 <= self.config.max_pair_dt_s
+
+    def remember(self, features: FrameFeatures, t_ns: int, frame: int) -> None:
+        """A frame kept unmeasured, as a partner for the next pairs: its sample went out
+        while a bootstrapping pair ran beside the stream (`rigd.measure.bootstrap_aside`).
+        The motions the bootstrap found then predict the pair of the next frame with the
+        last one remembered, as after any update (they are scaled to its interval)."""
+        self._incoming = None
+        self._start_contact(features.image.shape[:2])
+        if self._history and (t_ns - self._history[-1].t_ns) * 1e-9 > self.config.max_pair_dt_s:
+            self._history.clear()
+        self._history.append(self._past(features, t_ns, frame))
 
     def _bootstrap_sift(self) -> cv2.SIFT:
         if self._sift is None:

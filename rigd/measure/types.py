@@ -26,6 +26,7 @@ class Reason(enum.IntEnum):
     BAD_FRAME = 11  # incomplete or corrupt image
     INCONSISTENT = 12  # fit residuals too large or slip outside the physical range
     STALE = 13  # the value is older than the receiver's freshness limit
+    BOOTSTRAPPING = 14  # sent unmeasured, on time, while the tyre's first motion is found
 
 
 @dataclass(frozen=True, slots=True)

@@ -94,6 +94,11 @@ class PipelineConfig:
     #: cost 0.4-0.8 ms more CPU per frame than they saved (whole rig 6 of 7 A/B runs lower
     #: without them); offline, with a core free, they save 0.3-1 ms of wall time per update
     measure_overlap: bool = False
+    #: a pair that bootstraps the tyre's motion (SIFT, 30-50 ms: the first of a run, the
+    #: first after a camera gap) runs beside the stream, the frames meanwhile sent at once
+    #: unmeasured (reason BOOTSTRAPPING) instead of each late behind it; false: measured
+    #: in turn. Replay --fast measures every frame in turn either way (deterministic)
+    bootstrap_aside: bool = True
 
 
 @dataclass(frozen=True, slots=True)

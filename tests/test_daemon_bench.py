@@ -16,6 +16,8 @@ def test_bench_reports_fps_drops_latency_stages_and_memory(
     assert cli.main(["bench", "--duration", "3", "--no-record"]) == 0
     out = capsys.readouterr().out
     assert re.search(r"ran \d+\.\d s: \d+ frames \(\d+\.\d fps\)", out)
+    # live, the first pair bootstraps beside the stream (its frames sent unmeasured)
+    assert re.search(r"\d+ sent unmeasured while the tyre's motion was bootstrapped", out), out
     assert re.search(r"drops \d+ \(queue \d+, camera seq gaps \d+\)", out)
     assert re.search(r"frame-to-CAN latency ms: p50 [\d.]+ p99 [\d.]+ max [\d.]+", out)
     assert re.search(r"stage ms p50/p99 \(last \d+ frames\): queue", out) and "update" in out

@@ -185,6 +185,9 @@ def test_rigd_run_brake_controller_sees_every_sample_and_the_recording_has_them(
         else:
             assert abs(float(f["SlipRatio"]) - s["slip"]) < 1e-3
     _check_never_wrongly_valid(slip_frames)
+    # the first pair bootstraps beside the stream: its frame goes out at once, unmeasured
+    assert [s["reason"] for s in samples[:2]] == [Reason.STARTING, Reason.BOOTSTRAPPING]
+    assert any(s["valid"] for s in samples[2:])
     # every frame received is in the recording; each has a sample unless the queue dropped it
     assert counts["/camera/image"] >= len(samples)
     # the status message, with its own counter
@@ -418,8 +421,11 @@ def test_replay_fast_twice_gives_identical_slip(tmp_path: Path) -> None:
         assert open_recording(rec).finished
         runs.append(rec)
     a, b = (_slips(r) for r in runs)
-    # every recorded frame was measured (fast replay never drops) ...
+    # every recorded frame was measured (fast replay never drops, and bootstraps in turn:
+    # the live run sent its bootstrap's frame unmeasured) ...
     assert len(a) == n_images
+    assert Reason.BOOTSTRAPPING in {s["reason"] for s in _slips(original)}
+    assert Reason.BOOTSTRAPPING not in {s["reason"] for s in a}
     # ... and the same input gave the same output, field for field (NaN == NaN here)
     assert [_nan_safe(s) for s in a] == [_nan_safe(s) for s in b]
     assert any(s["valid"] for s in a)

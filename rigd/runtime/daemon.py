@@ -116,6 +116,8 @@ class RunSummary:
     can_rx: dict[str, int] = field(default_factory=dict)
     #: the controller's state from its error frames (`BusStateTracker.as_dict`)
     can_bus: dict[str, Any] = field(default_factory=dict)
+    #: frames sent unmeasured (BOOTSTRAPPING) while a bootstrapping pair ran aside
+    unmeasured: int = 0
 
     @property
     def fps(self) -> float:
@@ -126,15 +128,18 @@ class RunSummary:
         return self.queue_drops + self.seq_gaps
 
 
-def build_estimator(cfg: Config) -> Estimator:
+def build_estimator(cfg: Config, *, lossless: bool = False) -> Estimator:
     """The measurement's stateful estimator, configured from `[measure]` and `[calibration]`:
-    in a process of its own (`[pipeline] measure_process`, started here) or in this one."""
+    in a process of its own (`[pipeline] measure_process`, started here) or in this one.
+    Live, its bootstrapping pairs run beside the stream (`[pipeline] bootstrap_aside`);
+    `lossless` (replay --fast): every frame measured in turn, the output deterministic."""
     from rigd.measure.config import MeasureConfig
 
     measure = MeasureConfig.from_mapping(dict(cfg.measure.overrides), cfg.source, "measure")
     calibration = None
     if cfg.calibration.file:
         calibration = _load_calibration(cfg)
+    aside = cfg.pipeline.bootstrap_aside and not lossless
     if cfg.pipeline.measure_process:
         from rigd.runtime.measure_process import MeasureProcess
 
@@ -144,13 +149,15 @@ def build_estimator(cfg: Config) -> Estimator:
         return MeasureProcess(measure, calibration, workers=cfg.pipeline.workers,
                               debug=cfg.view.mode != "off", cv_threads=1,
                               nice=cfg.pipeline.measure_nice,
-                              overlap=cfg.pipeline.measure_overlap).start()
+                              overlap=cfg.pipeline.measure_overlap,
+                              bootstrap_aside=aside).start()
     # imported only here: with the measurement process, this process never loads the
     # estimator's compiled kernels
+    from rigd.measure.bootstrap_aside import BootstrapAside
     from rigd.measure.estimator import SlipEstimator
 
-    est: Estimator = SlipEstimator(measure, calibration)
-    return est
+    est = SlipEstimator(measure, calibration)
+    return BootstrapAside(est) if aside else est
 
 
 def _load_calibration(cfg: Config) -> Any:
@@ -272,7 +279,7 @@ class Daemon:
 
         # the camera first: a bad option is reported before the measurement process starts
         camera = self._camera or build_camera(cfg)
-        estimator = self._estimator or build_estimator(cfg)
+        estimator = self._estimator or build_estimator(cfg, lossless=self._lossless)
         close_estimator = getattr(estimator, "close", None)
         if self._estimator is None and close_estimator is not None:
             self._closers.append(("measurement process", close_estimator))
@@ -455,6 +462,7 @@ class Daemon:
             disconnects=s.disconnects,
             bad_frames=s.bad_frames,
             stale=s.stale,
+            unmeasured=s.unmeasured,
             can_sent=counters.get("sent", 0),
             can_failed=counters.get("failed", 0),
             status_sent=self._status.sent if self._status is not None else 0,
@@ -613,7 +621,9 @@ def format_summary(s: RunSummary) -> str:
     lat = s.latency_ms
     lines = [
         f"ran {s.duration_s:.1f} s: {s.frames} frames ({s.fps:.1f} fps), "
-        f"{s.samples} samples ({s.valid} valid, {s.stale} sent as stale)",
+        f"{s.samples} samples ({s.valid} valid, {s.stale} sent as stale"
+        + (f", {s.unmeasured} sent unmeasured while the tyre's motion was bootstrapped"
+           if s.unmeasured else "") + ")",
         f"drops {s.drops} (queue {s.queue_drops}, camera seq gaps {s.seq_gaps}); "
         f"stalls {s.stalls}, disconnects {s.disconnects}, bad frames {s.bad_frames}",
         f"frame-to-CAN latency ms: p50 {_fmt(lat.p50)} p99 {_fmt(lat.p99)} max {_fmt(lat.max)}"

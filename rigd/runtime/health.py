@@ -110,6 +110,8 @@ class HealthSnapshot:
     disconnects: int
     bad_frames: int
     stale: int  # valid samples sent as invalid (STALE): they were too late
+    #: frames sent unmeasured (BOOTSTRAPPING) while a bootstrapping pair ran aside
+    unmeasured: int
     can_errors: int
     queue_depth: int
     queue_high_water: int
@@ -154,6 +156,7 @@ class HealthMonitor:
         self._disconnects = 0
         self._bad_frames = 0
         self._stale = 0
+        self._unmeasured = 0
         self._can_errors = 0
         self._queue_depth = 0
         self._queue_high_water = 0
@@ -210,6 +213,7 @@ class HealthMonitor:
             self._last_slip = slip
             self._last_valid = valid
             self._last_reason = reason
+            self._unmeasured += reason == Reason.BOOTSTRAPPING
             if times is not None:
                 self._latency.append(times.latency_ms)
                 self._latency_run.add(times.latency_ms)
@@ -245,6 +249,7 @@ class HealthMonitor:
                 self._disconnects,
                 self._bad_frames,
                 self._stale,
+                self._unmeasured,
                 self._can_errors,
                 self._queue_depth,
                 self._queue_high_water,
@@ -253,8 +258,8 @@ class HealthMonitor:
                 self._last_reason,
             )
         # percentiles outside the lock: the pipeline threads must not wait for numpy
-        (state, frames, samples, valid, qd, gaps, stalls, disc, bad, stale, canerr, depth,
-         hw, slip, last_valid, reason) = snap_counts
+        (state, frames, samples, valid, qd, gaps, stalls, disc, bad, stale, unmeasured,
+         canerr, depth, hw, slip, last_valid, reason) = snap_counts
         return HealthSnapshot(
             camera_state=state,
             fps=fps,
@@ -267,6 +272,7 @@ class HealthMonitor:
             disconnects=disc,
             bad_frames=bad,
             stale=stale,
+            unmeasured=unmeasured,
             can_errors=canerr,
             queue_depth=depth,
             queue_high_water=hw,

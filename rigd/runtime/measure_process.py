@@ -165,8 +165,8 @@ class _ChildState:
 
 
 def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: bool,
-                cv_threads: int | None, nice: int, overlap: bool, requests: Connection,
-                replies: Connection) -> None:
+                cv_threads: int | None, nice: int, overlap: bool, bootstrap_aside: bool,
+                requests: Connection, replies: Connection) -> None:
     """Build the estimator, then serve: extractions in a pool, updates in order."""
     # Ctrl-C and a service stop reach the whole process group / cgroup: they are for the
     # daemon, which drains the pipeline (its last updates still need this process) and
@@ -184,6 +184,7 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
     try:
         import cv2
 
+        from rigd.measure.bootstrap_aside import BootstrapAside
         from rigd.measure.estimator import SlipEstimator, set_step_overlap
 
         if cv_threads is not None:
@@ -191,6 +192,8 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
         set_step_overlap(overlap)
 
         est = SlipEstimator(config, calibration, seed=seed)
+        # the frame-order calls: bootstrapping pairs beside the stream, or in turn
+        turn: SlipEstimator | BootstrapAside = BootstrapAside(est) if bootstrap_aside else est
     except BaseException as err:
         with contextlib.suppress(OSError):
             replies.send(_Failed(f"{type(err).__name__}: {err}"))
@@ -219,11 +222,13 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
         while True:
             msg = ordered.get()
             if msg is None:
+                if isinstance(turn, BootstrapAside):
+                    turn.wait(5.0)  # not torn down mid-OpenCV call as the process exits
                 return
             t0 = time.perf_counter()
             extract_ms = wait_ms = 0.0
             if isinstance(msg, _Invalid):
-                sample = est.invalid(msg.t_ns, msg.frame, Reason(msg.reason))
+                sample = turn.invalid(msg.t_ns, msg.frame, Reason(msg.reason))
             else:
                 fut = state.futures.pop(msg.token, None)
                 try:
@@ -235,20 +240,20 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
                     features = None
                 wait_ms = (time.perf_counter() - t0) * 1e3
                 if features is None:
-                    sample = est.invalid(msg.t_ns, msg.frame, Reason.BAD_FRAME)
+                    sample = turn.invalid(msg.t_ns, msg.frame, Reason.BAD_FRAME)
                 else:
                     try:
-                        sample = est.update(features, msg.t_ns, msg.frame)
+                        sample = turn.update(features, msg.t_ns, msg.frame)
                     except Exception as err:
                         log.exception("estimator update failed: %s", err)
-                        sample = est.invalid(msg.t_ns, msg.frame, Reason.INCONSISTENT)
+                        sample = turn.invalid(msg.t_ns, msg.frame, Reason.INCONSISTENT)
             update_ms = (time.perf_counter() - t0) * 1e3 - wait_ms
-            replies.send(_Result(sample, dict(est.last_quality),
-                                 est.last_debug if debug else None, extract_ms, update_ms,
+            replies.send(_Result(sample, dict(turn.last_quality),
+                                 turn.last_debug if debug else None, extract_ms, update_ms,
                                  wait_ms, msg.req))
             try:
                 # the next pair's own work, now that this sample is on its way
-                est.prepare_next()
+                turn.prepare_next()
             except Exception as err:  # the next update does it again, and reports
                 log.warning("preparing the next pair failed: %s", err)
 
@@ -313,7 +318,8 @@ class MeasureProcess:
     def __init__(self, config: Any = None, calibration: Any = None, *, seed: int = 0,
                  workers: int = 2, slots: int = 8, debug: bool = False,
                  cv_threads: int | None = None, start_timeout_s: float = 60.0,
-                 hang_s: float = 5.0, nice: int = 0, overlap: bool = True) -> None:
+                 hang_s: float = 5.0, nice: int = 0, overlap: bool = True,
+                 bootstrap_aside: bool = False) -> None:
         if slots < 2:
             raise MeasureProcessError(f"measurement process: slots must be >= 2, got {slots}")
         self.config = config
@@ -331,6 +337,9 @@ class MeasureProcess:
         #: the child's estimator overlaps its OpenCV steps on two threads (estimator.py
         #: set_step_overlap); off: the same results, less CPU on busy cores
         self.overlap = bool(overlap)
+        #: bootstrapping pairs run beside the stream, the frames meanwhile answered
+        #: unmeasured (rigd/measure/bootstrap_aside.py): live only, replay measures all
+        self.bootstrap_aside = bool(bootstrap_aside)
         self.start_timeout_s = start_timeout_s
         self.hang_s = hang_s
         self.last_debug: Any = None
@@ -399,7 +408,7 @@ class MeasureProcess:
         proc = ctx.Process(target=_child_main, name="rigd-measure", daemon=True,
                            args=(self.config, self.calibration, self.seed, self.workers,
                                  self.debug, self.cv_threads, self.nice, self.overlap,
-                                 req_r, rep_w))
+                                 self.bootstrap_aside, req_r, rep_w))
         proc.start()
         req_r.close()  # the child's ends: ours would hide the child's exit (no EOF)
         rep_w.close()

@@ -17,9 +17,9 @@ Figures (file names are `FIGURES`):
                   estimator re-run on consecutive recorded images around the middle
   health.png      frame rate, drops and latency over time (/diagnostics, /camera/frame_info)
 
-Time: camera samples are placed at the middle of their frame pair (``t_ns - dt_s / 2``):
-the slip from two frames is the mean over the interval between them, so stamping it at
-the later frame would show up as a half-frame lag. Sensor messages use their ``t_ns``.
+Time: camera samples are placed at their ``t_ns``, the later frame of their pair: the
+estimator carries the pair's interval-mean slip to that frame (by the slip's recent rate
+of change), so no half-frame lag is left to undo. Sensor messages use their ``t_ns``.
 
 Phase lag: `phase_lag` cross-correlates the two slip signals (mean removed, on a common
 1 ms grid, only where both have a valid sample nearby, normalised per lag by the overlap)
@@ -188,11 +188,7 @@ def load(path: Path) -> ReportData:
         for topic, log_ns, _pub_ns, obj in rec.iter(topics=wanted):
             if not isinstance(obj, dict):
                 continue
-            t_ns = _time_of(obj, log_ns)
-            if topic == "/slip":
-                t_ns -= int(_num(obj.get("dt_s")) * 0.5e9) if math.isfinite(
-                    _num(obj.get("dt_s"))) else 0
-            rows[topic].append((t_ns, obj))
+            rows[topic].append((_time_of(obj, log_ns), obj))
     except InputError:
         raise
     except Exception as err:

@@ -4,13 +4,14 @@
                                     [--reference-delay-ms 30] [--camera estimator|truth]
 
 Frames are rendered by drivers.sim and measured by SlipEstimator (``--camera estimator``),
-or the camera slip is the scene's truth at the middle of each frame pair plus Gaussian
-noise (``--camera truth``, for checking the report's lag estimate against a known
-answer). The reference sensors are synthesised from the scene's truth: /wft (Fx, Fz,
-wheel angle) at 200 Hz, /laser (R_e, mount offset 0) at 100 Hz, /gps at 20 Hz, and
-/slip/reference (eq. 1: slip, omega, R_e, V) at 200 Hz delayed by
-``--reference-delay-ms`` (what the WFT low-pass and the GPS latency do on the rig).
-/diagnostics carries the measured per-frame processing time and a once-a-second summary.
+or the camera slip is the scene's truth at the later frame of each pair (where the
+estimator carries its interval-mean slip) plus Gaussian noise (``--camera truth``, for
+checking the report's lag estimate against a known answer). The reference sensors are
+synthesised from the scene's truth: /wft (Fx, Fz, wheel angle) at 200 Hz, /laser (R_e,
+mount offset 0) at 100 Hz, /gps at 20 Hz, and /slip/reference (eq. 1: slip, omega, R_e,
+V) at 200 Hz delayed by ``--reference-delay-ms`` (what the WFT low-pass and the GPS
+latency do on the rig). /diagnostics carries the measured per-frame processing time and
+a once-a-second summary.
 Written with the project's Recorder; prints the file's path.
 
 Unlike `rigd run` on the simulated rig this never drops a frame on a slow machine, so the
@@ -41,11 +42,11 @@ GPS_HZ = 20.0
 
 def _truth_sample(scene: Scene, i: int, t_ns: int, dt_s: float, rng: np.random.Generator,
                   noise: float) -> SlipSample:
-    mid = scene.truth_at(scene.time_s(i) - dt_s / 2, i)
+    at = scene.truth_at(scene.time_s(i), i)
     return SlipSample(
-        frame=i, t_ns=t_ns, dt_s=dt_s, slip=mid.slip + noise * float(rng.standard_normal()),
-        v_tyre_px_s=mid.v_tyre_contact_px_s, v_road_px_s=mid.v_road_contact_px_s,
-        contact_y_px=mid.contact_y_px, n_tyre=50, n_road=80, n_outlier=5,
+        frame=i, t_ns=t_ns, dt_s=dt_s, slip=at.slip + noise * float(rng.standard_normal()),
+        v_tyre_px_s=at.v_tyre_contact_px_s, v_road_px_s=at.v_road_contact_px_s,
+        contact_y_px=at.contact_y_px, n_tyre=50, n_road=80, n_outlier=5,
         road_fit_rms_px_s=1.0, tyre_fit_rms_px_s=1.0, tyre_gradient_px_s_per_px=0.0,
         valid=True, reason=Reason.OK)
 

@@ -346,3 +346,68 @@ def test_a_fast_pass_through_a_wide_lens_bootstraps() -> None:
             errors.append(abs(s.slip - truth.slip))
     assert len(errors) >= 0.9 * (scene.n_frames - 1)
     assert max(errors) <= MAX_VALID_ERROR
+
+
+def test_a_dark_tyre_beside_a_rich_road_keeps_its_corners() -> None:
+    """A random scene (seed 153: 10.5 m/s, the camera yawed 9 degrees, the contact 84 px
+    left of the image's centre, a dark tyre on coarse stones): corners are ranked above and
+    below the contact row apart. Recorded failure: ranked over the whole window, the road's
+    corners took the quota (102 of 114 tracked points), the tyre's cluster had 1-10 points
+    and four pairs in five were TOO_FEW_TYRE (19.6 % valid)."""
+    scene = Scene(get_scenario("random", seed=153))
+    est = SlipEstimator(calibration=scene_lens(scene))
+    errors = []
+    for i in range(scene.n_frames):
+        truth = scene.truth(i)
+        s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
+        if s.valid:
+            errors.append(abs(s.slip - truth.slip))
+    assert len(errors) >= 0.9 * (scene.n_frames - 1)
+    assert max(errors) <= MAX_VALID_ERROR
+
+
+def test_the_first_pairs_road_shift_at_speed_falls_back_to_sift() -> None:
+    """Seed 100 (14.8 m/s through a wide lens: the road 81 px a frame at the contact, more
+    below): phase correlation of the road's strips finds nothing in most pairs (the lower
+    strips shift by a good part of their width); the road's SIFT matches then give the
+    shift that seeds the first pair's tracking. Recorded failure: with the corners ranked
+    above and below the contact apart, no pair found the road for the first 48 frames."""
+    import cv2
+
+    from rigd.measure.bootstrap import road_shear_guess
+
+    scene = Scene(get_scenario("random", seed=100))
+    est = SlipEstimator(calibration=scene_lens(scene))
+    images = [est.extract(scene.render(i)).image for i in range(12)]
+    sift = cv2.SIFT_create(nfeatures=1500)
+    fell_back = 0
+    for i in range(len(images) - 1):
+        truth = scene.truth(i + 1)
+        cy = truth.contact_y_px
+        xs, ys = np.meshgrid(np.arange(110, 530, 20.0), np.arange(cy - 60, cy + 100, 10.0))
+        points = np.column_stack([xs.ravel(), ys.ravel()])
+        road_rows = (cy + 12, cy + 102)
+        want_px = truth.v_road_contact_px_s * (truth.t_s - scene.truth(i).t_s)
+        plain = road_shear_guess(images[i], images[i + 1], points, cy, road_rows,
+                                 np.random.default_rng(0))
+        if plain is not None:
+            continue
+        fell_back += 1
+        got = road_shear_guess(images[i], images[i + 1], points, cy, road_rows,
+                               np.random.default_rng(0), sift=sift)
+        assert got is not None
+        road_h = got[1]
+        assert abs(road_h[0, 2] + road_h[0, 1] * cy - want_px) <= 0.15 * abs(want_px)
+    assert fell_back >= 5
+
+
+def test_a_pair_behind_a_fast_changing_slip_is_carried_to_its_frame() -> None:
+    """Seed 120 (0.6 m/s, so pairs three frames long; the slip ramps from -45 to -87 % in
+    0.35 s): a pair's slip is its interval's mean, 15 ms behind the later frame it is sent
+    for; it is carried forward by the slip's rate over the last valid pairs. Recorded
+    failure: with more tyre corners (ranked apart) the standard errors shrank below the
+    limit, and samples 5.4-6.0 points off (1.8 of it the lag) went out valid."""
+    result = measure_scene(Scene(get_scenario("random", seed=120)))
+    e = np.abs(result.errors)
+    assert e.size >= 0.8 * result.n
+    assert e.max() <= MAX_VALID_ERROR

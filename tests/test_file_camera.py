@@ -66,15 +66,17 @@ def test_video_is_paced_at_its_own_frame_rate_when_realtime(tmp_path: Path) -> N
 
     paced = FileCamera(path, realtime=True)
     t0 = time.monotonic()
+    t0_ns = time.monotonic_ns()
     frames = _read_all(paced)
     elapsed_s = time.monotonic() - t0
     assert paced.fps == pytest.approx(fps)  # from the container
     assert len(frames) == n
-    # never ahead of the file's clock: frame i is delivered no earlier than i / fps
-    host0 = frames[0].t_host_ns
+    # never ahead of the file's clock: frame i is delivered no earlier than i / fps after
+    # the stream started (not after frame 0 arrived: a late first frame, on a busy
+    # machine, does not delay the clock of the rest)
     for i, f in enumerate(frames):
         assert f.t_device_ns == round(i * 1e9 / fps)
-        assert f.t_host_ns - host0 >= f.t_device_ns - 2_000_000
+        assert f.t_host_ns - t0_ns >= f.t_device_ns - 2_000_000
     assert elapsed_s >= (n - 1) / fps - 0.002
 
     fast = FileCamera(path, fps=1.0)  # not realtime: as fast as it decodes

@@ -55,6 +55,21 @@ def test_tracker_recovers_a_known_shift(tracker_cls: type[Tracker]) -> None:
     assert np.median(d[:, 1]) == pytest.approx(shift_y, abs=0.1)
 
 
+def test_corners_above_and_below_the_contact_row_are_ranked_apart() -> None:
+    """A faint tyre above a contrasty road: ranked together, the road's corners outrank the
+    tyre's and fill the quota; split at the contact row, the tyre gets its area's share."""
+    faint = (texture(120, 320, seed=2).astype(np.float32) * 0.08 + 60).astype(np.uint8)
+    image = np.vstack([faint, texture(120, 320, seed=3)])
+    tr = LkTracker(MeasureConfig())
+    together, _ = tr.detect(image)
+    apart, _ = tr.detect(image, split_y=120.0)
+    def n_above(p: np.ndarray) -> int:
+        return int((p[:, 1] < 120).sum())
+    assert n_above(together) < 0.1 * len(together)
+    assert n_above(apart) >= 0.3 * len(apart)
+    assert len(apart) - n_above(apart) >= 0.5 * (len(together) - n_above(together))
+
+
 # -- step 3: vertical outliers ---------------------------------------------------------------
 
 def test_vertical_outliers_allow_rotation_and_reject_jumps() -> None:

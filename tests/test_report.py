@@ -40,7 +40,7 @@ def sim() -> ModuleType:
 
 @pytest.fixture(scope="module")
 def truth_rec(sim: ModuleType, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Sine slip, camera = truth at the pair middle + 0.5 points noise, reference 30 ms late."""
+    """Sine slip, camera = truth at each later frame + 0.5 points noise, reference 30 ms late."""
     out = tmp_path_factory.mktemp("truth")
     path: Path = sim.build(out, "sine-slip", 3.0, reference_delay_s=DELAY_S, camera="truth",
                            images="middle")

@@ -46,14 +46,18 @@ def strip_shifts(a: npt.NDArray[np.float32], b: npt.NDArray[np.float32], strip: 
 
 
 def road_shear_guess(img0: Image, img1: Image, p: FloatArray, contact_y: float,
-                     road_rows: tuple[float, float], rng: np.random.Generator
+                     road_rows: tuple[float, float], rng: np.random.Generator,
+                     sift: cv2.SIFT | None = None, ratio: float = 0.75
                      ) -> tuple[FloatArray, FloatArray, FloatArray] | None:
     """(displacement guess per point, road motion, tyre motion) for a pair without a model:
     the road's shift in strips of rows below the contact by phase correlation of high-passed
     images (the static shading, vignetting and the tyre's shadow would pull the peak to
     zero). One shift for the whole region fails at speed: parallax shears it by tens of
     pixels. Above the contact, the paper's no-slip start: the tyre moves like the road at
-    the contact row. None when the region is too small or nothing correlates."""
+    the contact row. Where fewer than three strips correlate (at speed the lower strips
+    shift by a good part of their width and blur), the shear is fitted to the road's SIFT
+    matches instead, if `sift` is given. None when the region is too small or nothing
+    correlates."""
     strip = 24
     h_img, w_img = img0.shape[:2]
     x0 = max(0, int(p[:, 0].min()) - 8)
@@ -72,9 +76,13 @@ def road_shear_guess(img0: Image, img1: Image, p: FloatArray, contact_y: float,
         # shift is a good part of the strip's width and the overlap too small.
         centres, shifts = strip_shifts(a_img, b_img, strip // 2,
                                        round(float(np.median(shifts))))
-    if not centres.size:
-        return None
     yc, sh = centres + y_lo, shifts
+    if yc.size < 3 and sift is not None:
+        matched = _road_sift_shifts(sift, img0, img1, (x0, y_lo, x1, y_hi), ratio)
+        if matched is not None:
+            yc, sh = matched
+    if not yc.size:
+        return None
     y = np.maximum(p[:, 1], contact_y)
     a, b = float(np.median(sh)), 0.0
     if yc.size >= 3:
@@ -86,6 +94,40 @@ def road_shear_guess(img0: Image, img1: Image, p: FloatArray, contact_y: float,
     road_h = np.array([[1.0, b, a], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
     tyre_h = np.array([[1.0, 0.0, a + b * contact_y], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
     return np.column_stack([a + b * y, np.zeros_like(y)]), road_h, tyre_h
+
+
+def _road_sift_shifts(sift: cv2.SIFT, img0: Image, img1: Image,
+                      region: tuple[int, int, int, int], ratio: float
+                      ) -> tuple[FloatArray, FloatArray] | None:
+    """(rows, horizontal shifts) of the road's SIFT matches from `region` (x0, y0, x1, y1)
+    of frame t into the same rows of frame t+k, any column (SIFT finds a match however
+    far it moved); matches that move vertically by more than a few pixels are dropped
+    (the road's motion is along the rows). None with fewer than six."""
+    h, w = img0.shape[:2]
+    x0, y0, x1, y1 = region
+    m = _SIFT_MARGIN_PX
+    dy = 8
+    k0, d0 = _sift_in(sift, img0, (max(0, x0 - m), max(0, y0 - m), min(w, x1 + m),
+                                   min(h, y1 + m)), region)
+    k1, d1 = _sift_in(sift, img1, (0, max(0, y0 - dy - m), w, min(h, y1 + dy + m)),
+                      (0, max(0, y0 - dy), w, min(h, y1 + dy)))
+    if d0 is None or d1 is None or len(k0) < 6 or len(k1) < 2:
+        return None
+    off0 = np.array([max(0, x0 - m), max(0, y0 - m)], np.float64)
+    off1 = np.array([0, max(0, y0 - dy - m)], np.float64)
+    p0 = np.array([k.pt for k in k0], np.float64) + off0
+    p1 = np.array([k.pt for k in k1], np.float64) + off1
+    rows: list[float] = []
+    shifts: list[float] = []
+    for pair in cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2):
+        if len(pair) == 2 and pair[0].distance < ratio * pair[1].distance:
+            a, b = p0[pair[0].queryIdx], p1[pair[0].trainIdx]
+            if abs(b[1] - a[1]) <= dy:
+                rows.append(a[1])
+                shifts.append(b[0] - a[0])
+    if len(rows) < 6:
+        return None
+    return np.asarray(rows, np.float64), np.asarray(shifts, np.float64)
 
 
 @dataclass(frozen=True, slots=True)

@@ -290,6 +290,8 @@ class SlipEstimator:
         self._initial_motion: tuple[FloatArray, FloatArray] | None = None  # no model yet
         self._pred_age = 0  # pairs since both surfaces' motions were last measured
         self._x_innovation_px = 0.0  # last new contact column minus the filtered one
+        #: (interval middle ns, slip) of the last measured pairs: the slip's rate of change
+        self._recent_slips: deque[tuple[int, float]] = deque(maxlen=20)
         self._road_fb_rms_px = math.nan  # forward-backward error of the road's tracks
         self._undistorter: Undistorter | None = None
         # this frame's keypoints being detected beside its update (see `update`)
@@ -434,7 +436,11 @@ class SlipEstimator:
         h, w = f.image.shape[:2]
         # a margin: the contact moves a few pixels a frame, the frame may pair again
         region = keypoint_region(contact_y, (h, w), self.config, margin_px=12)
-        pts, _ = self.tracker.detect(f.image, region)
+        # the tyre's own ranking ends a tracking window above the contact row: corners
+        # whose window straddles the edge mix both surfaces' motions, and are ranked
+        # with the road's as before
+        split = contact_y - 0.5 * self.config.lk_window_px
+        pts, _ = self.tracker.detect(f.image, region, split_y=split)
         return FrameFeatures(f.image, pts, pts.astype(np.float64), None, region)
 
     def _update(self, features: FrameFeatures, t_ns: int, frame: int) -> SlipSample:
@@ -737,6 +743,14 @@ class SlipEstimator:
             sens = (abs(tyre_v.line.slope * v_road - road_v.line.slope * v_tyre) / v_road**2
                     if tyre_v is not None else math.inf)
         sigma = math.hypot(sigma_v, sens * sigma_r)
+        # The pair's slip is its interval's mean, the slip half an interval before the
+        # later frame it is sent for: while the slip changes (a wheel locking fast, long
+        # pairs at low speed) it is behind by the change over that half interval, an
+        # error no residual shows. Carried forward by the slip's rate over the last pairs.
+        # (The rate from valid pairs only: a flagged pair's slip may be far off.)
+        t_mid_ns, mean_slip = t_ns - round(0.5 * dt * 1e9), slip
+        lag = self._slip_rate_per_s(t_mid_ns, slip) * 0.5 * dt
+        slip += lag
         with_motions = road_motion is not None and tyre_motion is not None
         if with_motions and c.velocity_method == "homography":
             assert road_motion is not None and tyre_motion is not None
@@ -746,7 +760,7 @@ class SlipEstimator:
             sigma_x = max(1.0, (1.0 - c.contact_gain) * abs(self._x_innovation_px),
                           x_sigma_floor)
             sigma = math.hypot(sigma, sens_x * sigma_x) if math.isfinite(sens_x) else math.inf
-        self.last_quality = {"sigma_slip": sigma, "sigma_velocity": sigma_v,
+        self.last_quality = {"sigma_slip": sigma, "sigma_velocity": sigma_v, "slip_lag": lag,
                              "sigma_contact_px": sigma_r, "slip_per_px": sens,
                              "innovation_px": contact.last_innovation_px,
                              "tyre_motion_rms_px": tyre_motion.rms_px if tyre_motion else math.nan,
@@ -770,6 +784,8 @@ class SlipEstimator:
             reason = Reason.INCONSISTENT
         elif abs(contact.last_innovation_px) > c.contact_max_innovation_px:
             reason = Reason.INCONSISTENT  # the contact point is not where the data says
+        if reason is Reason.OK:
+            self._recent_slips.append((t_mid_ns, mean_slip))
         times.add("slip", t)
         return self._sample(frame, t_ns, dt, reason, slip=slip, v_tyre=v_tyre,
                             v_road=v_road, road_rms=road_v.rms_px_s,
@@ -950,6 +966,25 @@ class SlipEstimator:
             return True
         return _median_shift_px(tyre_predicted, p) > 3.0 * limit
 
+    def _slip_rate_per_s(self, t_mid_ns: int, slip: float) -> float:
+        """The slip's rate of change (1/s): the least-squares slope through this pair's
+        slip and the valid ones of the past 200 ms; 0 with fewer than four, or where the
+        slope is within two of its standard errors of none (the samples' noise: at low
+        speed, carried over half a long pair, it would be amplified, not corrected)."""
+        pts = [(t, s) for t, s in self._recent_slips if 0 < t_mid_ns - t <= 200_000_000]
+        if len(pts) < 3 or not math.isfinite(slip):
+            return 0.0
+        t = np.array([p[0] for p in pts] + [t_mid_ns], np.float64) * 1e-9
+        v = np.array([p[1] for p in pts] + [slip], np.float64)
+        t -= t.mean()
+        s_tt = float(np.dot(t, t))
+        if s_tt <= 0.0:
+            return 0.0
+        slope = float(np.dot(t, v - v.mean())) / s_tt
+        residuals = v - v.mean() - slope * t
+        se = math.sqrt(float(np.dot(residuals, residuals)) / (v.size - 2) / s_tt)
+        return slope if abs(slope) > 2.0 * se else 0.0
+
     def _chord_span_px(self, dense: DenseContact) -> float:
         """The columns `_below_hub` searches: the chord's extent, at least two blocks."""
         bx = dense.block_x_px[dense.chord]
@@ -1019,7 +1054,9 @@ class SlipEstimator:
                           [0.0, 0.0, 1.0]]) for ln in (road, tyre))
             return np.column_stack([v * dt, np.zeros_like(v)])
         # No model yet: the road's shear from phase correlation (bootstrap.py).
-        first = road_shear_guess(f0.image, f1.image, p, contact_y, road_rows, self._rng)
+        first = road_shear_guess(f0.image, f1.image, p, contact_y, road_rows, self._rng,
+                                 sift=self._bootstrap_sift() if self._compensates else None,
+                                 ratio=self.config.sift_ratio)
         if first is None:
             return None
         guess, road_h, tyre_h = first

@@ -62,10 +62,13 @@ class Tracker(abc.ABC):
         self.config = config
 
     @abc.abstractmethod
-    def detect(self, image: Image, region: tuple[int, int, int, int] | None = None
+    def detect(self, image: Image, region: tuple[int, int, int, int] | None = None,
+               split_y: float | None = None
                ) -> tuple[npt.NDArray[np.float32], FrameFeatures | None]:
         """Keypoints (N, 2) of the raw image (in `region` (x0, y0, x1, y1) px if given)
-        and tracker-specific data."""
+        and tracker-specific data; `split_y`: the contact row, where a detector that
+        ranks its keypoints by strength ranks those above it (tyre) and below (road)
+        apart."""
 
     @abc.abstractmethod
     def match(self, f0: FrameFeatures, f1: FrameFeatures, select0: npt.NDArray[np.intp],
@@ -81,7 +84,8 @@ class SiftTracker(Tracker):
         self._sift = cv2.SIFT_create(nfeatures=config.max_keypoints)
         self._matcher = cv2.BFMatcher(cv2.NORM_L2)
 
-    def detect(self, image: Image, region: tuple[int, int, int, int] | None = None
+    def detect(self, image: Image, region: tuple[int, int, int, int] | None = None,
+               split_y: float | None = None
                ) -> tuple[npt.NDArray[np.float32], FrameFeatures | None]:
         # the whole frame: frame t+k's keypoints are the candidates of the matching
         keypoints, descriptors = self._sift.detectAndCompute(image, None)
@@ -136,24 +140,37 @@ class LkTracker(Tracker):
     # and the road region: a quarter of the frame, a quarter of the detector's cost.
     detects_in_region = True
 
-    def detect(self, image: Image, region: tuple[int, int, int, int] | None = None
+    def detect(self, image: Image, region: tuple[int, int, int, int] | None = None,
+               split_y: float | None = None
                ) -> tuple[npt.NDArray[np.float32], FrameFeatures | None]:
         c = self.config
         h, w = image.shape[:2]
         x0, y0, x1, y1 = region if region is not None else (0, 0, w, h)
         x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
-        pts = np.zeros((0, 2), np.float32)
-        if x1 - x0 >= 8 and y1 - y0 >= 8:
-            # What a whole-frame search with `max_keypoints` would keep in the region: its
-            # area's share, and a third more (the contact patch is more textured than the
-            # frame on average: 1.2-1.4x its share of the strongest corners, measured)
-            n_max = max(50, round(1.3 * c.max_keypoints * (x1 - x0) * (y1 - y0) / (w * h)))
-            corners = cv2.goodFeaturesToTrack(np.ascontiguousarray(image[y0:y1, x0:x1]),
-                                              maxCorners=n_max, qualityLevel=0.005,
-                                              minDistance=6, blockSize=7)
-            if corners is not None:
-                pts = corners.reshape(-1, 2).astype(np.float32) + np.array([x0, y0],
-                                                                           np.float32)
+        # Corners are ranked by strength, relative to the strongest in the area searched:
+        # a textured road's outrank a dark tyre's and fill the quota, leaving the tyre a
+        # handful. Above and below the contact row (tyre, road) each get their area's
+        # share, ranked among themselves.
+        bands = [(y0, y1)]
+        if split_y is not None and y0 + 8 <= split_y <= y1 - 8:
+            bands = [(y0, round(split_y)), (round(split_y), y1)]
+        parts = [np.zeros((0, 2), np.float32)]
+        if x1 - x0 >= 8:
+            for b0, b1 in bands:
+                if b1 - b0 < 8:
+                    continue
+                # What a whole-frame search with `max_keypoints` would keep in the band: its
+                # area's share, and a third more (the contact patch is more textured than
+                # the frame on average: 1.2-1.4x its share of the strongest corners)
+                n_max = max(50 // len(bands),
+                            round(1.3 * c.max_keypoints * (x1 - x0) * (b1 - b0) / (w * h)))
+                corners = cv2.goodFeaturesToTrack(np.ascontiguousarray(image[b0:b1, x0:x1]),
+                                                  maxCorners=n_max, qualityLevel=0.005,
+                                                  minDistance=6, blockSize=7)
+                if corners is not None:
+                    parts.append(corners.reshape(-1, 2).astype(np.float32)
+                                 + np.array([x0, b0], np.float32))
+        pts = np.concatenate(parts)
         # OpenCV's Python binding cannot take prebuilt pyramids, so LK builds them per call.
         return pts, FrameFeatures(image, pts, pts.astype(np.float64), region=(x0, y0, x1, y1))
 

@@ -336,16 +336,10 @@ def test_a_fast_pass_through_a_wide_lens_bootstraps() -> None:
     phase correlation, SIFT's matches) are coarse there, and the warped frame is tracked
     with a pyramid. Recorded failure: one level after the warp lost the road's points, and
     no sample of the run was measured (NO_ROAD_PLANE every pair)."""
-    scene = Scene(get_scenario("random", seed=100))
-    est = SlipEstimator(calibration=scene_lens(scene))
-    errors = []
-    for i in range(scene.n_frames):
-        truth = scene.truth(i)
-        s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
-        if s.valid:
-            errors.append(abs(s.slip - truth.slip))
-    assert len(errors) >= 0.9 * (scene.n_frames - 1)
-    assert max(errors) <= MAX_VALID_ERROR
+    result = measure_scene(Scene(get_scenario("random", seed=100)))
+    e = np.abs(result.errors)
+    assert e.size >= 0.9 * result.n  # (every pair after the first frame's STARTING)
+    assert e.max() <= MAX_VALID_ERROR
 
 
 def test_a_dark_tyre_beside_a_rich_road_keeps_its_corners() -> None:
@@ -354,16 +348,10 @@ def test_a_dark_tyre_beside_a_rich_road_keeps_its_corners() -> None:
     below the contact row apart. Recorded failure: ranked over the whole window, the road's
     corners took the quota (102 of 114 tracked points), the tyre's cluster had 1-10 points
     and four pairs in five were TOO_FEW_TYRE (19.6 % valid)."""
-    scene = Scene(get_scenario("random", seed=153))
-    est = SlipEstimator(calibration=scene_lens(scene))
-    errors = []
-    for i in range(scene.n_frames):
-        truth = scene.truth(i)
-        s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
-        if s.valid:
-            errors.append(abs(s.slip - truth.slip))
-    assert len(errors) >= 0.9 * (scene.n_frames - 1)
-    assert max(errors) <= MAX_VALID_ERROR
+    result = measure_scene(Scene(get_scenario("random", seed=153)))
+    e = np.abs(result.errors)
+    assert e.size >= 0.9 * result.n  # (every pair after the first frame's STARTING)
+    assert e.max() <= MAX_VALID_ERROR
 
 
 def test_the_first_pairs_road_shift_at_speed_falls_back_to_sift() -> None:

@@ -117,17 +117,24 @@ def _road_sift_shifts(sift: cv2.SIFT, img0: Image, img1: Image,
     off1 = np.array([0, max(0, y0 - dy - m)], np.float64)
     p0 = np.array([k.pt for k in k0], np.float64) + off0
     p1 = np.array([k.pt for k in k1], np.float64) + off1
-    rows: list[float] = []
-    shifts: list[float] = []
+    i0, i1 = _ratio_matches(d0, d1, ratio)
+    a, b = p0[i0].reshape(-1, 2), p1[i1].reshape(-1, 2)
+    along = np.abs(b[:, 1] - a[:, 1]) <= dy
+    if int(along.sum()) < 6:
+        return None
+    return a[along, 1], b[along, 0] - a[along, 0]
+
+
+def _ratio_matches(d0: npt.NDArray[np.float32], d1: npt.NDArray[np.float32], ratio: float
+                   ) -> tuple[list[int], list[int]]:
+    """Indices (in d0, in d1) of the nearest neighbours that pass Lowe's ratio test."""
+    i0: list[int] = []
+    i1: list[int] = []
     for pair in cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2):
         if len(pair) == 2 and pair[0].distance < ratio * pair[1].distance:
-            a, b = p0[pair[0].queryIdx], p1[pair[0].trainIdx]
-            if abs(b[1] - a[1]) <= dy:
-                rows.append(a[1])
-                shifts.append(b[0] - a[0])
-    if len(rows) < 6:
-        return None
-    return np.asarray(rows, np.float64), np.asarray(shifts, np.float64)
+            i0.append(pair[0].queryIdx)
+            i1.append(pair[0].trainIdx)
+    return i0, i1
 
 
 @dataclass(frozen=True, slots=True)
@@ -188,13 +195,7 @@ def sift_tyre_matches(sift: cv2.SIFT, img0: Image, img1: Image, rows: tuple[floa
         return Matches.empty()
     p0 = s0.points
     p1 = np.array([k.pt for k in k1], np.float64) + np.array(c1[:2], np.float64)
-    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2)
-    i0: list[int] = []
-    i1: list[int] = []
-    for pair in knn:
-        if len(pair) == 2 and pair[0].distance < ratio * pair[1].distance:
-            i0.append(pair[0].queryIdx)
-            i1.append(pair[0].trainIdx)
+    i0, i1 = _ratio_matches(d0, d1, ratio)
     if not i0:
         return Matches.empty()
     a, b = p0[i0], p1[i1]

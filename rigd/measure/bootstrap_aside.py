@@ -18,7 +18,6 @@ output), and so does the offline analysis.
 from __future__ import annotations
 
 import logging
-import math
 import threading
 from typing import Any
 
@@ -123,13 +122,8 @@ class BootstrapAside:
 
     def _unmeasured(self, t_ns: int, frame: int) -> SlipSample:
         self.unmeasured += 1
-        contact = self.estimator.contact
-        return SlipSample(frame=frame, t_ns=t_ns, dt_s=0.0, slip=math.nan,
-                          v_tyre_px_s=math.nan, v_road_px_s=math.nan,
-                          contact_y_px=contact.y_px if contact is not None else math.nan,
-                          n_tyre=0, n_road=0, n_outlier=0, road_fit_rms_px_s=math.nan,
-                          tyre_fit_rms_px_s=math.nan, tyre_gradient_px_s_per_px=0.0,
-                          valid=False, reason=Reason.BOOTSTRAPPING)
+        # (reads only the contact row, which the bootstrap may be moving: either is right)
+        return self.estimator.unmeasured(t_ns, frame, Reason.BOOTSTRAPPING)
 
 
 __all__ = ["BootstrapAside"]

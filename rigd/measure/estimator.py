@@ -343,6 +343,10 @@ class SlipEstimator:
     def invalid(self, t_ns: int, frame: int, reason: Reason) -> SlipSample:
         """A sample for a frame that could not be measured; the next frame starts afresh."""
         self._history.clear()
+        return self.unmeasured(t_ns, frame, reason)
+
+    def unmeasured(self, t_ns: int, frame: int, reason: Reason) -> SlipSample:
+        """The sample of a frame not measured, for `reason`; the state is left as it is."""
         return self._sample(frame, t_ns, 0.0, reason)
 
     def update(self, features: FrameFeatures, t_ns: int, frame: int) -> SlipSample:
@@ -401,7 +405,7 @@ class SlipEstimator:
         rather than follow the motions it knows (a few ms) or start afresh (nothing)."""
         if not self._compensates or self._motion_pred is not None or not self._history:
             return False
-        return (t_ns - self._history[-1].t_ns) * 1e-9 <= self.config.max_pair_dt_s
+        return not self._beyond_last_frame(t_ns)
 
     def remember(self, features: FrameFeatures, t_ns: int, frame: int) -> None:
         """A frame kept unmeasured, as a partner for the next pairs: its sample went out
@@ -410,9 +414,13 @@ class SlipEstimator:
         last one remembered, as after any update (they are scaled to its interval)."""
         self._incoming = None
         self._start_contact(features.image.shape[:2])
-        if self._history and (t_ns - self._history[-1].t_ns) * 1e-9 > self.config.max_pair_dt_s:
+        if self._history and self._beyond_last_frame(t_ns):
             self._history.clear()
         self._history.append(self._past(features, t_ns, frame))
+
+    def _beyond_last_frame(self, t_ns: int) -> bool:
+        """A frame at `t_ns` is too long after the last one kept to pair with it."""
+        return (t_ns - self._history[-1].t_ns) * 1e-9 > self.config.max_pair_dt_s
 
     def _bootstrap_sift(self) -> cv2.SIFT:
         if self._sift is None:
@@ -454,7 +462,7 @@ class SlipEstimator:
         assert contact is not None
 
         # Partner frame: longer baselines at low speed (variable frequency sampling).
-        while self._history and (t_ns - self._history[-1].t_ns) * 1e-9 > c.max_pair_dt_s:
+        while self._history and self._beyond_last_frame(t_ns):
             self._history.clear()
             self._history.append(self._past(features, t_ns, frame))
             return self._sample(frame, t_ns, 0.0, Reason.FRAME_GAP)

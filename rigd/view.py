@@ -28,9 +28,11 @@ rerun's batcher (or a JPEG encode with `jpeg_quality`), so images are decimated 
 overlay is drawn only with the image. `scripts/bench_view.py` measures both. Logging
 never raises into the caller: an error is counted (`errors`) and logged once.
 
-`rr.serve_grpc` listens on all interfaces (0.0.0.0, rerun 0.41 has no bind option) and
-buffers up to `server_memory_limit` for late viewers: keep it off in the service
-(``[view] mode = "off"``) unless the rig network is trusted.
+The served view is a Rerun relay in this process (`serve_relay`; `serve_grpc` before
+rerun renamed it), which buffers up to `server_memory_limit` for late viewers. The relay
+listens on loopback only (`bind_ip`); rerun versions without the option (0.41) listen on
+all interfaces: keep the view off in the service (``[view] mode = "off"``) unless the
+rig network is trusted.
 """
 
 from __future__ import annotations
@@ -119,6 +121,18 @@ class ViewCounters:
     errors: int
 
 
+def _serve(stream: rr.RecordingStream, port: int) -> str:
+    """Serve `stream` to viewers on `port`; its URL. rerun >= 0.47 calls it a relay (and
+    warns, deprecated, on the old name)."""
+    serve_relay = getattr(stream, "serve_relay", None)
+    if serve_relay is not None:
+        return str(serve_relay(bind_ip="127.0.0.1", grpc_port=port,
+                               default_blueprint=blueprint(),
+                               server_memory_limit=DEFAULT_SERVER_MEMORY))
+    return str(stream.serve_grpc(grpc_port=port, default_blueprint=blueprint(),
+                                 server_memory_limit=DEFAULT_SERVER_MEMORY))
+
+
 class LiveView:
     """One rerun recording stream fed by the measurement (see the module docstring).
 
@@ -160,9 +174,7 @@ class LiveView:
         if not option or option == "serve":
             port = grpc_port or DEFAULT_GRPC_PORT
             _check_port_free(port)
-            url = stream.serve_grpc(grpc_port=port,
-                                    default_blueprint=blueprint(),
-                                    server_memory_limit=DEFAULT_SERVER_MEMORY)
+            url = _serve(stream, port)
             log.info("live view: connect a viewer with `rerun %s`", url)
             return cls(stream, every_n=every_n, jpeg_quality=jpeg_quality, target=url)
         path = Path(option)

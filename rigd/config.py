@@ -99,6 +99,16 @@ class PipelineConfig:
     #: unmeasured (reason BOOTSTRAPPING) instead of each late behind it; false: measured
     #: in turn. Replay --fast measures every frame in turn either way (deterministic)
     bootstrap_aside: bool = True
+    #: a frame that has waited longer than this (its arrival -> its turn to be measured)
+    #: is sent at once unmeasured (reason OVERLOAD) and the next pairs span it: when the
+    #: measurement is slower than the camera (CPU overload) the brake controller gets
+    #: fewer samples, on time, instead of every one late and STALE. 0: never (every frame
+    #: waits its turn); replay --fast measures every frame either way (deterministic).
+    #: Overloaded, the measurement runs flat out whatever this is: it sets the measured
+    #: samples' latency, not their number (30 s of `rigd bench` on a machine 20 % short:
+    #: 0.05 s -> p50 63 ms, 0.025 s -> 38 ms, 79 % of frames measured either way). 0.03 s:
+    #: three frame periods (keeping up, frames reach their turn within a few ms)
+    shed_after_s: float = field(default=0.03, metadata=_range(0.0, 10.0))
 
 
 @dataclass(frozen=True, slots=True)

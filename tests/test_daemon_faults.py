@@ -558,3 +558,36 @@ def _wait_for_growing_recording(rec_dir: Path, child: subprocess.Popen[bytes],
             return files[0]
         time.sleep(0.05)
     raise AssertionError(f"no growing recording in {rec_dir}: {log_path.read_text()[-2000:]}")
+
+
+@pytest.mark.parametrize("shed_after_s", [0.03, 0.0])
+def test_a_camera_faster_than_the_measurement_sheds_frames_on_time(
+        tmp_path: Path, shed_after_s: float) -> None:
+    """The simulated camera at 200 Hz, twice what the measurement keeps up with here:
+    the frames that waited longer than `[pipeline] shed_after_s` go out at once, invalid
+    with reason OVERLOAD (counted, recorded), and the measured ones stay fresh (hardly
+    any STALE). With shedding off (0), the backlog makes most measured samples STALE."""
+    text = _base_config(
+        tmp_path / "rec", sensors="[sensors.gps]\nsource = \"off\"\n[sensors.laser]\n"
+        "source = \"off\"\n[sensors.wft]\nsource = \"off\"\n",
+        camera='scenario = "braking-ramp"\nfps = 200.0\n',
+        extra=f"[pipeline]\nshed_after_s = {shed_after_s}\nqueue_depth = 8\n")
+    cfg = parse_config(text, "overload.toml")
+    summary = Daemon(cfg).run(duration_s=3.0)
+    assert summary.error is None
+    slips = _messages(_only_recording(tmp_path / "rec"), "/slip")
+    assert len(slips) == summary.samples
+    shed = [m for m in slips if m["reason"] == Reason.OVERLOAD]
+    assert summary.overload == len(shed)
+    assert all(not m["valid"] and (m["slip"] is None or not math.isfinite(m["slip"]))
+               for m in shed)
+    measured = [m for m in slips if m["reason"] not in (Reason.OVERLOAD, Reason.BOOTSTRAPPING,
+                                                        Reason.STARTING)]
+    stale = sum(m["reason"] == Reason.STALE for m in measured)
+    if shed_after_s:
+        assert len(shed) >= 0.2 * len(slips)
+        assert stale <= 0.1 * len(measured)
+        assert sum(m["valid"] for m in slips) >= 0.2 * len(slips)
+    else:
+        assert not shed
+        assert stale >= 0.5 * len(measured)

@@ -7,6 +7,7 @@ pipeline's threading: queue, pool, reordering, events and counting.
 
 from __future__ import annotations
 
+import math
 import queue
 import threading
 import time
@@ -307,10 +308,24 @@ def test_overflow_drops_oldest_counts_and_bounds_latency() -> None:
 
 class _SlowUpdate(StandInEstimator):
     """One update takes `hold_s` (a host stall, a long bootstrap): the frames behind it
-    wait in the queue."""
+    wait in the queue; every update takes `every_s` (a measurement slower than the
+    camera)."""
+
+    def __init__(self, slow_frame: int = -1, hold_s: float = 0.0, every_s: float = 0.0
+                 ) -> None:
+        super().__init__()
+        self.slow_frame, self.hold_s, self.every_s = slow_frame, hold_s, every_s
+
+    def update(self, features: int, t_ns: int, frame: int) -> SlipSample:
+        time.sleep(self.hold_s if frame == self.slow_frame else self.every_s)
+        return super().update(features, t_ns, frame)
+
+
+class _PipelinedSlowUpdate(PipelinedStandIn):
+    """`_SlowUpdate`'s one slow update, behind submit/collect."""
 
     def __init__(self, slow_frame: int, hold_s: float) -> None:
-        super().__init__()
+        super().__init__(update_s=0.0)
         self.slow_frame, self.hold_s = slow_frame, hold_s
 
     def update(self, features: int, t_ns: int, frame: int) -> SlipSample:
@@ -352,6 +367,65 @@ def test_a_late_valid_sample_goes_out_invalid_as_stale(mode: str) -> None:
         if o.times.latency_ms > 2e3 * limit_s:
             assert o.sample.reason is Reason.STALE
     assert all(o.sample.valid for o in frames[-5:])  # the backlog drained: fresh again
+
+@pytest.mark.parametrize("mode", ["live", "pipelined", "lossless"])
+def test_frames_that_waited_too_long_are_sent_at_once_unmeasured(mode: str) -> None:
+    """Behind a 0.3 s update, the frames that waited longer than `shed_after_s` go out at
+    once, invalid with reason OVERLOAD, without reaching the estimator (the next pair
+    spans them, as it spans a dropped frame); they are counted, every frame still has
+    its sample in order, and after them the samples are measured, valid and fresh again
+    (none STALE but the slow one). Lossless replay measures every frame."""
+    n = 60
+    est = (_PipelinedSlowUpdate(slow_frame=10, hold_s=0.3) if mode == "pipelined"
+           else _SlowUpdate(slow_frame=10, hold_s=0.3))
+    cam = ScriptCamera(list(range(n)), period_s=0.01)
+    sink = Collect([])
+    can = CanStandIn()
+    opts = PipelineOptions(queue_depth=64, workers=1, lossless=mode == "lossless",
+                           max_sample_age_s=0.1, shed_after_s=0.05)
+    health = _run(cam, est, opts, sink, can)
+    assert [s.frame for s in can.sent] == list(range(n))
+    shed = [s.frame for s in can.sent if s.reason is Reason.OVERLOAD]
+    snap = health.snapshot()
+    assert snap.overload == len(shed)
+    if mode == "lossless":
+        assert not shed and est.update_order == list(range(n))
+        return
+    # the frames that arrived during the hold, and only they (a few at its end may be
+    # measured: shedding is fast, so the backlog's last ones are still young)
+    assert len(shed) >= 15 and min(shed) > 10 and max(shed) < 45
+    assert not set(shed) & set(est.update_order)
+    assert all(not s.valid and math.isnan(s.slip) for s in can.sent if s.frame in shed)
+    stale = [s.frame for s in can.sent if s.reason is Reason.STALE]
+    assert stale == [10]
+    after = [s for s in can.sent if s.frame > max(shed)]
+    assert after and all(s.valid for s in after)  # paired across the shed frames
+
+
+@pytest.mark.parametrize("shed_after_s", [None, 0.05])
+def test_sustained_overload_sheds_samples_instead_of_sending_all_stale(
+        shed_after_s: float | None) -> None:
+    """Updates at 25 ms for a 100 Hz camera: without shedding the queue stays full and
+    every measured frame goes out STALE; shedding the frames that waited too long keeps
+    the measured ones fresh: fewer samples measured, but valid on time."""
+    n = 150
+    est = _SlowUpdate(every_s=0.025)
+    cam = ScriptCamera(list(range(n)), period_s=0.01)
+    sink = Collect([])
+    can = CanStandIn()
+    opts = PipelineOptions(queue_depth=8, workers=1, max_sample_age_s=0.1,
+                           shed_after_s=shed_after_s)
+    health = _run(cam, est, opts, sink, can)
+    snap = health.snapshot()
+    assert len(can.sent) + snap.queue_drops == n  # every frame answered or counted
+    valid = sum(s.valid for s in can.sent)
+    stale = sum(s.reason is Reason.STALE for s in can.sent)
+    if shed_after_s is None:
+        assert snap.overload == 0 and valid <= 0.1 * n and stale >= 0.5 * len(est.update_order)
+    else:
+        assert snap.overload >= 0.3 * n
+        assert valid >= 0.2 * n and stale <= 0.05 * n
+
 
 class _BrokenInvalid(StandInEstimator):
     def invalid(self, t_ns: int, frame: int, reason: Reason) -> SlipSample:

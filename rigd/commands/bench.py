@@ -107,7 +107,9 @@ def run(args: argparse.Namespace) -> int:
     p99 = summary.latency_ms.p99
     checks = [
         (f"sustained {summary.fps:.1f} fps >= 99", summary.fps >= 99.0),
-        (f"dropped frames {summary.drops} == 0", summary.drops == 0),
+        # a frame shed under overload (OVERLOAD) was sent on time but not measured
+        (f"frames dropped {summary.drops} + shed {summary.overload} == 0",
+         summary.drops + summary.overload == 0),
         (f"latency p99 {p99:.1f} ms <= 20", p99 <= 20.0),
         (f"memory growth in the second half {growth_mib:.1f} MiB < 5", growth_mib < 5.0),
     ]

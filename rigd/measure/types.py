@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 
 
@@ -27,6 +28,7 @@ class Reason(enum.IntEnum):
     INCONSISTENT = 12  # fit residuals too large or slip outside the physical range
     STALE = 13  # the value is older than the receiver's freshness limit
     BOOTSTRAPPING = 14  # sent unmeasured, on time, while the tyre's first motion is found
+    OVERLOAD = 15  # sent unmeasured, at once: the frame waited too long for the measurement
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,3 +54,13 @@ class SlipSample:
     @property
     def t_s(self) -> float:
         return self.t_ns * 1e-9
+
+    @classmethod
+    def unmeasured(cls, t_ns: int, frame: int, reason: Reason,
+                   contact_y_px: float = math.nan) -> SlipSample:
+        """The sample of a frame not measured, for `reason` (never valid)."""
+        nan = math.nan
+        return cls(frame=frame, t_ns=t_ns, dt_s=0.0, slip=nan, v_tyre_px_s=nan,
+                   v_road_px_s=nan, contact_y_px=contact_y_px, n_tyre=0, n_road=0,
+                   n_outlier=0, road_fit_rms_px_s=nan, tyre_fit_rms_px_s=nan,
+                   tyre_gradient_px_s_per_px=0.0, valid=False, reason=reason)

@@ -118,6 +118,8 @@ class RunSummary:
     can_bus: dict[str, Any] = field(default_factory=dict)
     #: frames sent unmeasured (BOOTSTRAPPING) while a bootstrapping pair ran aside
     unmeasured: int = 0
+    #: frames sent unmeasured (OVERLOAD): they waited longer than pipeline.shed_after_s
+    overload: int = 0
 
     @property
     def fps(self) -> float:
@@ -342,6 +344,7 @@ class Daemon:
             reconnect_interval_s=cfg.camera.reconnect_interval_s,
             lossless=self._lossless,
             max_sample_age_s=cfg.can.max_sample_age_s,
+            shed_after_s=cfg.pipeline.shed_after_s or None,
         )
         self.pipeline = Pipeline(
             camera, estimator, can=slip, publishers=publishers, health=self.health,
@@ -463,6 +466,7 @@ class Daemon:
             bad_frames=s.bad_frames,
             stale=s.stale,
             unmeasured=s.unmeasured,
+            overload=s.overload,
             can_sent=counters.get("sent", 0),
             can_failed=counters.get("failed", 0),
             status_sent=self._status.sent if self._status is not None else 0,
@@ -623,7 +627,9 @@ def format_summary(s: RunSummary) -> str:
         f"ran {s.duration_s:.1f} s: {s.frames} frames ({s.fps:.1f} fps), "
         f"{s.samples} samples ({s.valid} valid, {s.stale} sent as stale"
         + (f", {s.unmeasured} sent unmeasured while the tyre's motion was bootstrapped"
-           if s.unmeasured else "") + ")",
+           if s.unmeasured else "")
+        + (f", {s.overload} sent unmeasured because the measurement was behind"
+           if s.overload else "") + ")",
         f"drops {s.drops} (queue {s.queue_drops}, camera seq gaps {s.seq_gaps}); "
         f"stalls {s.stalls}, disconnects {s.disconnects}, bad frames {s.bad_frames}",
         f"frame-to-CAN latency ms: p50 {_fmt(lat.p50)} p99 {_fmt(lat.p99)} max {_fmt(lat.max)}"

@@ -112,6 +112,8 @@ class HealthSnapshot:
     stale: int  # valid samples sent as invalid (STALE): they were too late
     #: frames sent unmeasured (BOOTSTRAPPING) while a bootstrapping pair ran aside
     unmeasured: int
+    #: frames sent unmeasured (OVERLOAD): they waited too long for the measurement
+    overload: int
     can_errors: int
     queue_depth: int
     queue_high_water: int
@@ -157,6 +159,7 @@ class HealthMonitor:
         self._bad_frames = 0
         self._stale = 0
         self._unmeasured = 0
+        self._overload = 0
         self._can_errors = 0
         self._queue_depth = 0
         self._queue_high_water = 0
@@ -192,6 +195,11 @@ class HealthMonitor:
     def stale_sample(self) -> None:
         with self._lock:
             self._stale += 1
+
+    def overload(self) -> None:
+        """A frame sent unmeasured (OVERLOAD): it waited too long for the measurement."""
+        with self._lock:
+            self._overload += 1
 
     def queue(self, depth: int, high_water: int, dropped: int) -> None:
         with self._lock:
@@ -250,6 +258,7 @@ class HealthMonitor:
                 self._bad_frames,
                 self._stale,
                 self._unmeasured,
+                self._overload,
                 self._can_errors,
                 self._queue_depth,
                 self._queue_high_water,
@@ -259,7 +268,7 @@ class HealthMonitor:
             )
         # percentiles outside the lock: the pipeline threads must not wait for numpy
         (state, frames, samples, valid, qd, gaps, stalls, disc, bad, stale, unmeasured,
-         canerr, depth, hw, slip, last_valid, reason) = snap_counts
+         overload, canerr, depth, hw, slip, last_valid, reason) = snap_counts
         return HealthSnapshot(
             camera_state=state,
             fps=fps,
@@ -273,6 +282,7 @@ class HealthMonitor:
             bad_frames=bad,
             stale=stale,
             unmeasured=unmeasured,
+            overload=overload,
             can_errors=canerr,
             queue_depth=depth,
             queue_high_water=hw,

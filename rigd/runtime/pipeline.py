@@ -229,6 +229,11 @@ class PipelineOptions:
     #: CAN send) is sent invalid, reason STALE; None: never (lossless replay ignores it
     #: too: there, how long a frame waits depends on the machine, the output must not)
     max_sample_age_s: float | None = 0.1
+    #: a frame that has waited longer than this when its turn to be measured comes (its
+    #: arrival -> the ordered stage) is sent at once unmeasured, reason OVERLOAD, and the
+    #: estimator pairs the next frame across it: overload sheds samples instead of
+    #: delaying every one. None: never (lossless replay never sheds either)
+    shed_after_s: float | None = None
 
 
 class Pipeline:
@@ -508,6 +513,12 @@ class Pipeline:
             reason = Reason.BAD_FRAME
         t_ns, seq = _sample_time(item)
         b = _Begun(done, t_ordered, reason)
+        if reason is None and self._behind(item, t_ordered):
+            # not given to the estimator: its next pair spans this frame, as a dropped one
+            self.health.overload()
+            b.reason = Reason.OVERLOAD
+            b.sample = SlipSample.unmeasured(t_ns, seq, Reason.OVERLOAD)
+            return b
         est = self.estimator
         try:
             if pipelined:
@@ -523,6 +534,14 @@ class Pipeline:
                 raise  # as before pipelining: an invalid() that fails is a pipeline bug
             b.error = err
         return b
+
+    def _behind(self, item: Item, now_ns: int) -> bool:
+        """The frame waited longer than `shed_after_s` for its turn: the measurement is
+        behind the camera."""
+        limit = self.options.shed_after_s
+        if limit is None or self.options.lossless or item.kind is not EventKind.FRAME:
+            return False
+        return (now_ns - item.t_recv_ns) * 1e-9 > limit
 
     def _finish(self, index: int, b: _Begun) -> None:
         """Collect the sample, send it on CAN, publish it with the stage times."""

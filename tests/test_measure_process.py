@@ -211,6 +211,24 @@ def test_bad_images_are_bad_frames(scene_frames: tuple[list[np.ndarray], list[in
         assert sum(s.valid for s in after) >= len(after) - 4
 
 
+def test_a_discarded_frame_is_let_go_and_the_others_wait_for_their_update(
+        scene_frames: tuple[list[np.ndarray], list[int]]) -> None:
+    """Frames the pipeline sheds (OVERLOAD) are extracted but never updated: discarded,
+    the child drops its copy of each, so however many there are, a frame that is still
+    to be measured keeps its place (without `discard` the child holds at most 64 and
+    lets the oldest go: that frame would come out BAD_FRAME)."""
+    images, times = scene_frames
+    with MeasureProcess() as mp:
+        first = [mp.update(mp.extract(im), t, i)
+                 for i, (im, t) in enumerate(zip(images[:5], times[:5], strict=True))]
+        assert first[-1].valid
+        kept = mp.extract(images[5])
+        for k in range(100):
+            mp.discard(mp.extract(images[6 + k % 10]))
+        sample = mp.update(kept, times[5], 5)
+        assert sample.frame == 5 and sample.reason is not Reason.BAD_FRAME and sample.valid
+
+
 def test_the_child_runs_at_the_configured_priority_or_says_why_not(
         caplog: pytest.LogCaptureFixture) -> None:
     mine = os.getpriority(os.PRIO_PROCESS, 0)

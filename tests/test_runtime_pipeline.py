@@ -82,6 +82,7 @@ class PipelinedStandIn(StandInEstimator):
         self.update_s = update_s
         self.outstanding = 0
         self.max_outstanding = 0
+        self.discarded: list[int] = []  # features of frames extracted, never to be measured
         self._requests: queue.SimpleQueue[tuple[int, Callable[[], SlipSample]]] = (
             queue.SimpleQueue())
         self._results: dict[int, SlipSample] = {}
@@ -111,6 +112,9 @@ class PipelinedStandIn(StandInEstimator):
 
     def submit_invalid(self, t_ns: int, frame: int, reason: Reason) -> int:
         return self._submit(lambda: self.invalid(t_ns, frame, reason))
+
+    def discard(self, features: int) -> None:
+        self.discarded.append(features)
 
     def collect(self, ticket: int) -> SlipSample:
         with self._answered:
@@ -395,6 +399,8 @@ def test_frames_that_waited_too_long_are_sent_at_once_unmeasured(mode: str) -> N
     # measured: shedding is fast, so the backlog's last ones are still young)
     assert len(shed) >= 15 and min(shed) > 10 and max(shed) < 45
     assert not set(shed) & set(est.update_order)
+    if isinstance(est, PipelinedStandIn):  # what it holds of them let go (features = seq)
+        assert est.discarded == shed
     assert all(not s.valid and math.isnan(s.slip) for s in can.sent if s.frame in shed)
     stale = [s.frame for s in can.sent if s.reason is Reason.STALE]
     assert stale == [10]

@@ -104,6 +104,13 @@ class _Invalid:
 
 
 @dataclass(frozen=True, slots=True)
+class _Discard:
+    """An extracted frame that will not be measured (shed by the pipeline): drop it."""
+
+    token: int
+
+
+@dataclass(frozen=True, slots=True)
 class _Stop:
     pass
 
@@ -271,12 +278,15 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
                     # a frame the daemon never asked the sample of (it gave up on it) would
                     # hold its image for ever: the oldest go (the pipeline keeps a few in
                     # flight; tokens are numbered in the order extract was called)
+                    # (not cancelled: the copy frees the frame's ring slot, which the
+                    # parent waits for; its result is then dropped)
                     for stale in sorted(state.futures)[:len(state.futures) - _MAX_PENDING]:
-                        fut = state.futures.pop(stale, None)  # (the update may take it)
-                        if fut is not None:
-                            fut.cancel()
+                        state.futures.pop(stale, None)  # (the update may take it)
             elif isinstance(msg, _Update | _Invalid):
                 ordered.put(msg)
+            elif isinstance(msg, _Discard):
+                # not cancelled: the copy frees the ring slot; its result is dropped
+                state.futures.pop(msg.token, None)
             elif isinstance(msg, _Ring):
                 _attach(state, msg)
     except (EOFError, OSError):
@@ -514,6 +524,12 @@ class MeasureProcess:
                     frame, lambda req: _Invalid(t_ns, frame, int(Reason.BAD_FRAME), req))
             return self._submit_locked(
                 frame, lambda req: _Update(features.value, t_ns, frame, req))
+
+    def discard(self, features: Token) -> None:
+        """A frame `extract`ed that will not be measured: the child lets its copy go."""
+        with self._lock:
+            if features.generation == self._generation and self._proc is not None:
+                self._send_locked(_Discard(features.value))
 
     def submit_invalid(self, t_ns: int, frame: int, reason: Reason) -> Ticket:
         with self._lock:

@@ -76,6 +76,14 @@ class PipelinedEstimator(Estimator, Protocol):
 
 
 @runtime_checkable
+class Discards(Protocol):
+    """An estimator holding on to what `extract` returned until it is measured (the
+    measurement process's copy of the frame): told when a frame will not be."""
+
+    def discard(self, features: Any) -> None: ...
+
+
+@runtime_checkable
 class PreparesNext(Protocol):
     """An in-process estimator with work for the next pair that can run between frames
     (`SlipEstimator.prepare_next`; a measurement process calls its own)."""
@@ -518,6 +526,11 @@ class Pipeline:
             self.health.overload()
             b.reason = Reason.OVERLOAD
             b.sample = SlipSample.unmeasured(t_ns, seq, Reason.OVERLOAD)
+            if isinstance(self.estimator, Discards):
+                try:
+                    self.estimator.discard(done.features)
+                except Exception as err:  # a lost child: the next update restarts it
+                    self._update_errors(err)
             return b
         est = self.estimator
         try:

@@ -14,6 +14,7 @@ more than 5 points off would be a defect (the summary counts them).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -51,6 +52,8 @@ def main() -> int:
     p.add_argument("--seeds", default="1-30", help="seeds, e.g. 1-30 or 3,7,11")
     p.add_argument("--max-keypoints", type=int, default=None,
                    help="override [measure] max_keypoints (corner density)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a MeasureConfig field (repeatable), e.g. lk_window_px=15")
     args = p.parse_args()
     try:
         seeds = _seeds(args.seeds)
@@ -58,8 +61,24 @@ def main() -> int:
         print(f"accuracy_random: --seeds {args.seeds!r}: expected e.g. 1-30 or 3,7,11",
               file=sys.stderr)
         return 2
-    config = MeasureConfig() if args.max_keypoints is None else MeasureConfig(
-        max_keypoints=args.max_keypoints)
+    overrides: dict[str, object] = {}
+    if args.max_keypoints is not None:
+        overrides["max_keypoints"] = args.max_keypoints
+    fields = {f.name: f for f in dataclasses.fields(MeasureConfig)}
+    for item in args.set:
+        name, _, text = item.partition("=")
+        if name not in fields or not text:
+            print(f"accuracy_random: --set {item!r}: expected FIELD=VALUE with a MeasureConfig "
+                  f"field", file=sys.stderr)
+            return 2
+        default = getattr(MeasureConfig(), name)
+        if isinstance(default, bool):
+            overrides[name] = text.lower() in ("1", "true", "yes")
+        elif default is None:
+            overrides[name] = float(text)
+        else:
+            overrides[name] = type(default)(text)
+    config = MeasureConfig(**overrides)  # type: ignore[arg-type]
     rows = []
     for seed in seeds:
         valid, rms, worst, what = measure(seed, config)

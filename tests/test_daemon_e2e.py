@@ -217,7 +217,7 @@ def test_rigd_run_brake_controller_sees_every_sample_and_the_recording_has_them(
             "queue", "extract", "reorder", "update", "can"} for d in per_frame)
     health = [d for d in diags if "fps" in d]
     assert len(health) >= 2 and 20.0 < health[-1]["fps"] <= 30.0
-    assert {"queue", "seq_gaps", "stale", "can_errors"} <= set(health[-1]["drops"])
+    assert {"queue", "seq_gaps", "stale", "overload", "can_errors"} <= set(health[-1]["drops"])
     assert health[-1]["camera_state_name"] == "STREAMING"
     # the daemon's own file (every topic: images, sensors, /can, /diagnostics) passes the
     # Foxglove-side checks, not only files the recorder wrote alone

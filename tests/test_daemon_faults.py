@@ -575,8 +575,13 @@ def test_a_camera_faster_than_the_measurement_sheds_frames_on_time(
     cfg = parse_config(text, "overload.toml")
     summary = Daemon(cfg).run(duration_s=3.0)
     assert summary.error is None
-    slips = _messages(_only_recording(tmp_path / "rec"), "/slip")
+    rec = _only_recording(tmp_path / "rec")
+    slips = _messages(rec, "/slip")
     assert len(slips) == summary.samples
+    # the once-a-second diagnostics count them as they go
+    health = [m for m in _messages(rec, "/diagnostics") if "fps" in m]
+    counted = health[-1]["drops"]["overload"]
+    assert 0 < counted <= summary.overload if shed_after_s else counted == 0
     shed = [m for m in slips if m["reason"] == Reason.OVERLOAD]
     assert summary.overload == len(shed)
     assert all(not m["valid"] and (m["slip"] is None or not math.isfinite(m["slip"]))

@@ -21,7 +21,7 @@ import pytest
 from drivers.camera.base import Camera, Frame, FrameStatus
 from drivers.camera.errors import CameraDisconnected, CameraTimeout
 from rigd.measure.types import Reason, SlipSample
-from rigd.runtime.health import HealthMonitor
+from rigd.runtime.health import HealthMonitor, status_text
 from rigd.runtime.pipeline import (
     EndOfStream,
     EventKind,
@@ -392,6 +392,7 @@ def test_frames_that_waited_too_long_are_sent_at_once_unmeasured(mode: str) -> N
     shed = [s.frame for s in can.sent if s.reason is Reason.OVERLOAD]
     snap = health.snapshot()
     assert snap.overload == len(shed)
+    assert (f"shed {len(shed)} " in status_text(snap)) == bool(shed)  # the readout says so
     if mode == "lossless":
         assert not shed and est.update_order == list(range(n))
         return

@@ -387,5 +387,6 @@ def status_text(s: HealthSnapshot) -> str:
     return (
         f"slip {slip} {validity:26s} "
         f"fps {s.fps:5.1f} drops {s.drops} (queue {s.queue_drops}, seq {s.seq_gaps}) "
-        f"latency p99 {p99:5.1f} ms camera {s.camera_state.name.lower()}"
+        + (f"shed {s.overload} " if s.overload else "")
+        + f"latency p99 {p99:5.1f} ms camera {s.camera_state.name.lower()}"
     )

@@ -149,7 +149,8 @@ class RecorderPublisher:
                                  "recorder": st.queue_depth},
                 "drops": {"queue": s.queue_drops, "seq_gaps": s.seq_gaps, "stalls": s.stalls,
                           "disconnects": s.disconnects, "bad_frames": s.bad_frames,
-                          "stale": s.stale, "can_errors": s.can_errors,
+                          "stale": s.stale, "overload": s.overload,
+                          "can_errors": s.can_errors,
                           "recorder": st.dropped},
                 "stage_ms": {name: {"p50": p.p50, "p99": p.p99, "max": p.max}
                              for name, p in s.stage_ms.items()},

@@ -13,6 +13,7 @@ import os
 import random
 import re
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -562,7 +563,7 @@ def _wait_for_growing_recording(rec_dir: Path, child: subprocess.Popen[bytes],
 
 @pytest.mark.parametrize("shed_after_s", [0.03, 0.0])
 def test_a_camera_faster_than_the_measurement_sheds_frames_on_time(
-        tmp_path: Path, shed_after_s: float) -> None:
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, shed_after_s: float) -> None:
     """The simulated camera at 200 Hz, twice what the measurement keeps up with here:
     the frames that waited longer than `[pipeline] shed_after_s` go out at once, invalid
     with reason OVERLOAD (counted, recorded), and the measured ones stay fresh (hardly
@@ -573,8 +574,21 @@ def test_a_camera_faster_than_the_measurement_sheds_frames_on_time(
         camera='scenario = "braking-ramp"\nfps = 200.0\n',
         extra=f"[pipeline]\nshed_after_s = {shed_after_s}\nqueue_depth = 8\n")
     cfg = parse_config(text, "overload.toml")
-    summary = Daemon(cfg).run(duration_s=3.0)
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)  # systemd's end of sd_notify
+    notify.bind(str(tmp_path / "notify.sock"))
+    notify.setblocking(False)
+    monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "notify.sock"))
+    try:
+        summary = Daemon(cfg).run(duration_s=3.0)
+        statuses = []
+        with contextlib.suppress(BlockingIOError):
+            while True:
+                statuses.append(notify.recv(4096))
+    finally:
+        notify.close()
     assert summary.error is None
+    # the service's STATUS= says so too (once a second)
+    assert any(b"STATUS=fps" in m and b" shed " in m for m in statuses) == bool(shed_after_s)
     rec = _only_recording(tmp_path / "rec")
     slips = _messages(rec, "/slip")
     assert len(slips) == summary.samples

@@ -590,7 +590,8 @@ class Daemon:
         bus = self.can_bus.state
         bus_note = "" if bus is BusState.ACTIVE else f" CAN {bus.name}"
         line += bus_note
-        self.notifier.status(f"fps {snap.fps:.1f} drops {snap.drops} "
+        shed = f"shed {snap.overload} " if snap.overload else ""
+        self.notifier.status(f"fps {snap.fps:.1f} drops {snap.drops} {shed}"
                              f"p99 {_fmt(snap.latency_ms.p99)} ms {snap.camera_state.name}"
                              + bus_note)
         if self._recpub is not None:

@@ -114,6 +114,16 @@ def test_percentiles_and_counters() -> None:
     assert h.healthy(1.0)
 
 
+def test_window_percentiles_are_numpys_linear_ones() -> None:
+    rng = np.random.default_rng(11)
+    for n in (1, 2, 3, 10, 999, 1000):
+        values = [float(v) for v in rng.gamma(2.0, 3.0, n)]
+        p = Percentiles.of(values)
+        p50, p99 = np.percentile(values, [50.0, 99.0])
+        assert p.p50 == pytest.approx(p50, rel=1e-12) and p.p99 == pytest.approx(p99, rel=1e-12)
+        assert (p.max, p.n) == (max(values), n)
+
+
 def test_latency_histogram_percentiles_match_the_exact_ones_within_a_bin() -> None:
     rng = np.random.default_rng(5)
     values = np.concatenate([rng.gamma(4.0, 2.0, 20_000), [250.0, 5000.0]])  # a tail

@@ -50,9 +50,19 @@ class Percentiles:
         if not values:
             nan = float("nan")
             return Percentiles(nan, nan, nan, 0)
-        a = np.asarray(values, dtype=np.float64)
-        p50, p99 = np.percentile(a, [50.0, 99.0])
-        return Percentiles(float(p50), float(p99), float(a.max()), len(values))
+        # sorted() and numpy's default ("linear") interpolation between order statistics:
+        # a tenth of np.percentile's cost on the health loop's 1000-value windows (the
+        # list-to-array conversion dominated), which holds the daemon's GIL 10 times a second
+        ordered = sorted(values)
+        last = len(ordered) - 1
+
+        def at(q: float) -> float:
+            pos = q * last
+            lo = int(pos)
+            hi = min(lo + 1, last)
+            return float(ordered[lo] + (ordered[hi] - ordered[lo]) * (pos - lo))
+
+        return Percentiles(at(0.50), at(0.99), float(ordered[-1]), len(ordered))
 
 
 class LatencyHistogram:
@@ -66,20 +76,22 @@ class LatencyHistogram:
         self._counts = np.zeros(int(np.ceil(top_ms / bin_ms)) + 1, dtype=np.int64)
         self._max = float("nan")
         self.n = 0
+        self._used = 0  # bins [0, _used) hold every count: copies and sums stop there
 
     def add(self, value_ms: float) -> None:
         if value_ms != value_ms:  # NaN: not a latency
             return
         k = min(len(self._counts) - 1, max(0, int(value_ms / self.bin_ms)))
         self._counts[k] += 1
+        self._used = max(self._used, k + 1)
         self.n += 1
         self._max = value_ms if self.n == 1 else max(self._max, value_ms)
 
     def copy(self) -> LatencyHistogram:
         """A snapshot (to compute percentiles from outside the monitor's lock)."""
         twin = LatencyHistogram.__new__(LatencyHistogram)
-        twin.bin_ms, twin._counts, twin._max, twin.n = (
-            self.bin_ms, self._counts.copy(), self._max, self.n)
+        twin.bin_ms, twin._counts, twin._max, twin.n, twin._used = (
+            self.bin_ms, self._counts[:self._used].copy(), self._max, self.n, self._used)
         return twin
 
     def percentiles(self) -> Percentiles:
@@ -88,7 +100,7 @@ class LatencyHistogram:
         if self.n == 0:
             nan = float("nan")
             return Percentiles(nan, nan, nan, 0)
-        cum = np.cumsum(self._counts)
+        cum = np.cumsum(self._counts[:self._used])
 
         def upper_edge(q: float) -> float:
             k = int(np.searchsorted(cum, q * self.n, side="left"))

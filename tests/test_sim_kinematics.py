@@ -86,3 +86,19 @@ def test_height_bounce_and_forces() -> None:
     kd = Kinematics(drive.kinematics, drive.duration_s)
     assert kd.state(1.0).fx_n > 0
     assert math.isclose(kd.state(1.0).slip, 0.1 + 0.1 / 3, rel_tol=1e-9)
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_one_instants_state_is_the_vectorised_values(name: str) -> None:
+    """`state(t)` computes in floats (the twins' 100 Hz path); it gives what the
+    vectorised methods give, within rounding, inside the profiles and past their end."""
+    cfg = get_scenario(name)
+    kin = Kinematics(cfg.kinematics, cfg.duration_s)
+    for t in np.linspace(0.0, cfg.duration_s + 3.0, 97):
+        st = kin.state(float(t))
+        fx, fz = kin.forces_n(t)
+        for got, want in ((st.speed_m_s, kin.speed_m_s(t)), (st.slip, kin.slip(t)),
+                          (st.height_m, kin.height_m(t)), (st.omega_rad_s, kin.omega_rad_s(t)),
+                          (st.fx_n, fx), (st.fz_n, fz)):
+            assert got == pytest.approx(float(want), rel=1e-12, abs=1e-12)
+        assert st.height_rate_m_s == pytest.approx(float(kin.height_rate_m_s(t)), abs=1e-9)

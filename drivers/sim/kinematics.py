@@ -11,6 +11,7 @@ live camera can run forever without a jump.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 
@@ -45,6 +46,27 @@ class Profile:
             out = out + self.sine_amplitude * np.sin(
                 2.0 * math.pi * self.sine_freq_hz * t + self.sine_phase_rad
             )
+        return out
+
+    def at(self, t_s: float) -> float:
+        """`self(t_s)` for one time, in plain floats (~20x cheaper than numpy on a 0-d
+        array; the sensor twins ask 100 times a second). The interpolation is np.interp's
+        (the same expression); the sine math.sin's, within an ulp of numpy's."""
+        t = float(t_s)
+        keys = self.keyframes
+        if t != t:
+            out = t
+        elif t <= keys[0][0]:
+            out = float(keys[0][1])
+        elif t >= keys[-1][0]:
+            out = float(keys[-1][1])
+        else:
+            j = bisect.bisect_right(keys, t, key=lambda k: k[0]) - 1
+            (x0, y0), (x1, y1) = keys[j], keys[j + 1]
+            out = y0 if t == x0 else (y1 - y0) / (x1 - x0) * (t - x0) + y0
+        if self.sine_amplitude:
+            out = out + self.sine_amplitude * math.sin(
+                2.0 * math.pi * self.sine_freq_hz * t + self.sine_phase_rad)
         return out
 
     @staticmethod
@@ -190,23 +212,42 @@ class Kinematics:
         fx: F64 = fz * f.d * np.sin(f.c * np.arctan(bs - f.e * (bs - np.arctan(bs))))
         return fx, fz
 
+    # -- one instant, in plain floats ----------------------------------------------------
+    def _height_at(self, t: float) -> float:
+        c = self.config
+        h = c.height_nominal_m + c.drift.at(min(t, self.duration_s))
+        for b in c.bounce:
+            h = h + b.amplitude_m * math.sin(2.0 * math.pi * b.freq_hz * t + b.phase_rad)
+        return h
+
     def state(self, t_s: float) -> WheelState:
+        """Everything at one time: the vectorised methods' values, computed in floats
+        (0.4 ms of numpy calls on 0-d arrays before; the sensor twins ask at 100 Hz in the
+        daemon's process, holding its GIL) but for the integrals, which keep their table."""
         t = float(t_s)
-        h = float(self.height_m(t))
-        omega = float(self.omega_rad_s(t))
-        fx, fz = self.forces_n(t)
+        c = self.config
+        held = min(t, self.duration_s)
+        speed = c.speed_m_s.at(held)
+        slip = c.slip.at(held)
+        h = self._height_at(t)
+        omega = speed * (1.0 + slip) / h
+        dt = 1e-5
+        f = c.forces
+        fz = max(0.0, f.fz_nominal_n - f.vertical_stiffness_n_m * (h - c.height_nominal_m))
+        bs = f.b * slip
+        fx = fz * f.d * math.sin(f.c * math.atan(bs - f.e * (bs - math.atan(bs))))
         return WheelState(
             t_s=t,
-            speed_m_s=float(self.speed_m_s(t)),
-            slip=float(self.slip(t)),
+            speed_m_s=speed,
+            slip=slip,
             height_m=h,
-            height_rate_m_s=float(self.height_rate_m_s(t)),
+            height_rate_m_s=(self._height_at(t + dt) - self._height_at(t - dt)) / (2.0 * dt),
             omega_rad_s=omega,
             theta_rad=float(self.theta_rad(t)),
             road_distance_m=float(self.road_distance_m(t)),
             tread_speed_m_s=omega * h,
-            fz_n=float(fz),
-            fx_n=float(fx),
+            fz_n=fz,
+            fx_n=fx,
         )
 
 

@@ -203,11 +203,15 @@ class RecordingConfig:
 
 @dataclass(frozen=True, slots=True)
 class ViewConfig:
-    #: live view with rerun: "off", "serve" (gRPC server for a remote viewer), "save" (.rrd)
+    #: live view with rerun: "off", "serve" (a gRPC relay a viewer connects to), "save"
+    #: (.rrd)
     mode: str = field(default="off", metadata=_choices("off", "serve", "save"))
     #: show every n-th frame (the view must never slow the measurement)
     every_n: int = field(default=5, metadata=_range(1, 10_000))
     file: str = ""
+    #: the address "serve" listens on: 127.0.0.1 (this computer, or an SSH tunnel to it)
+    #: or 0.0.0.0 (every interface: a viewer elsewhere, on a trusted rig network only)
+    bind: str = "127.0.0.1"
 
 
 @dataclass(frozen=True, slots=True)

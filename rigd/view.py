@@ -29,10 +29,11 @@ overlay is drawn only with the image. `scripts/bench_view.py` measures both. Log
 never raises into the caller: an error is counted (`errors`) and logged once.
 
 The served view is a Rerun relay in this process (`serve_relay`; `serve_grpc` before
-rerun renamed it), which buffers up to `server_memory_limit` for late viewers. The relay
-listens on loopback only (`bind_ip`); rerun versions without the option (0.41) listen on
-all interfaces: keep the view off in the service (``[view] mode = "off"``) unless the
-rig network is trusted.
+rerun renamed it), which buffers up to `server_memory_limit` for late viewers. It listens
+on ``[view] bind`` (127.0.0.1 by default: this computer, or through an SSH tunnel;
+0.0.0.0 for a viewer elsewhere on a trusted rig network). rerun versions without a relay
+(0.41) listen on every interface whatever it says: keep the view off in the service
+(``[view] mode = "off"``) unless the rig network is trusted.
 """
 
 from __future__ import annotations
@@ -65,6 +66,7 @@ FRAME_TIMELINE = "frame"
 DEFAULT_EVERY_N = 5
 DEFAULT_GRPC_PORT = 9876
 DEFAULT_SERVER_MEMORY = "512MiB"
+DEFAULT_BIND = "127.0.0.1"  # the served view: this computer only, unless [view] bind says
 
 # Same colours as the paper's Figure 3 and rigd.plots (tyre red, road blue, outliers green).
 _CLASS_INFO: tuple[tuple[Label, str, tuple[int, int, int]], ...] = (
@@ -121,12 +123,12 @@ class ViewCounters:
     errors: int
 
 
-def _serve(stream: rr.RecordingStream, port: int) -> str:
-    """Serve `stream` to viewers on `port`; its URL. rerun >= 0.47 calls it a relay (and
-    warns, deprecated, on the old name)."""
+def _serve(stream: rr.RecordingStream, port: int, bind_ip: str) -> str:
+    """Serve `stream` to viewers on `bind_ip`:`port`; its URL. rerun >= 0.47 calls it a
+    relay (and warns, deprecated, on the old name)."""
     serve_relay = getattr(stream, "serve_relay", None)
     if serve_relay is not None:
-        return str(serve_relay(bind_ip="127.0.0.1", grpc_port=port,
+        return str(serve_relay(bind_ip=bind_ip, grpc_port=port,
                                default_blueprint=blueprint(),
                                server_memory_limit=DEFAULT_SERVER_MEMORY))
     return str(stream.serve_grpc(grpc_port=port, default_blueprint=blueprint(),
@@ -163,7 +165,7 @@ class LiveView:
     @classmethod
     def from_option(cls, option: str | None, app: str = "rigd", *,
                     every_n: int = DEFAULT_EVERY_N, jpeg_quality: int | None = None,
-                    grpc_port: int | None = None) -> LiveView:
+                    grpc_port: int | None = None, bind_ip: str = DEFAULT_BIND) -> LiveView:
         """``""``/None/``"serve"``: gRPC server (port 9876); ``FILE.rrd``: save to FILE.
 
         InputError for anything else (naming the option) or an unwritable file.
@@ -173,8 +175,8 @@ class LiveView:
         stream = rr.RecordingStream(application_id=app)
         if not option or option == "serve":
             port = grpc_port or DEFAULT_GRPC_PORT
-            _check_port_free(port)
-            url = _serve(stream, port)
+            _check_port_free(port, bind_ip)
+            url = _serve(stream, port, bind_ip)
             log.info("live view: connect a viewer with `rerun %s`", url)
             return cls(stream, every_n=every_n, jpeg_quality=jpeg_quality, target=url)
         path = Path(option)
@@ -195,7 +197,8 @@ class LiveView:
         if mode == "off":
             return None
         option = "" if mode == "serve" else str(view.file)
-        return cls.from_option(option, app, every_n=int(view.every_n))
+        return cls.from_option(option, app, every_n=int(view.every_n),
+                               bind_ip=str(getattr(view, "bind", DEFAULT_BIND)))
 
     def _log_static(self) -> None:
         s = self.stream
@@ -372,15 +375,16 @@ class LiveView:
             self._failed("close", err)
 
 
-def _check_port_free(port: int) -> None:
+def _check_port_free(port: int, bind_ip: str) -> None:
     """rerun only logs an error when the port is taken (and then serves nothing): check
     first, so the caller gets an InputError naming the port."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
-            sock.bind(("", port))  # what rerun binds: 0.0.0.0
+            sock.bind((bind_ip, port))  # where the relay will listen
         except OSError as err:
-            raise InputError(f"live view: gRPC port {port} is not free: {err}") from err
+            raise InputError(f"live view: gRPC port {port} on {bind_ip} is not free, or "
+                             f"not an address of this computer ([view] bind): {err}") from err
 
 
 def _field(obj: Any, name: str) -> Any:

@@ -188,9 +188,8 @@ def test_rigd_run_brake_controller_sees_every_sample_and_the_recording_has_them(
     # the first pair bootstraps beside the stream: its frame goes out at once, unmeasured
     # (on a loaded machine, frames that waited too long for the start-up before it are
     # shed, OVERLOAD)
-    reasons = [s["reason"] for s in samples]
-    assert reasons[0] == Reason.STARTING
-    assert next(r for r in reasons[1:] if r != Reason.OVERLOAD) == Reason.BOOTSTRAPPING
+    reasons = [s["reason"] for s in samples if s["reason"] != Reason.OVERLOAD]
+    assert reasons[:2] == [Reason.STARTING, Reason.BOOTSTRAPPING]
     assert any(s["valid"] for s in samples[2:])
     # every frame received is in the recording; each has a sample unless the queue dropped it
     assert counts["/camera/image"] >= len(samples)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import socket
 import threading
@@ -122,6 +123,8 @@ def test_window_percentiles_are_numpys_linear_ones() -> None:
         p50, p99 = np.percentile(values, [50.0, 99.0])
         assert p.p50 == pytest.approx(p50, rel=1e-12) and p.p99 == pytest.approx(p99, rel=1e-12)
         assert (p.max, p.n) == (max(values), n)
+    with_nan = Percentiles.of([1.0, float("nan"), 3.0])  # as numpy: nothing to rank
+    assert math.isnan(with_nan.p50) and math.isnan(with_nan.p99) and math.isnan(with_nan.max)
 
 
 def test_latency_histogram_percentiles_match_the_exact_ones_within_a_bin() -> None:

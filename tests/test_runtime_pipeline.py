@@ -434,6 +434,33 @@ def test_sustained_overload_sheds_samples_instead_of_sending_all_stale(
         assert valid >= 0.2 * n and stale <= 0.05 * n
 
 
+def test_a_frame_is_shed_only_for_a_newer_one_and_never_all_of_them() -> None:
+    """Extraction alone (50 ms) longer than `shed_after_s` (30 ms): a frame with nothing
+    newer waiting is measured however old (at 5 Hz every one is), and at 100 Hz, where a
+    newer one always waits, at most a whole backlog is shed in a row before one is
+    measured: shedding never starves the measurement."""
+    slow = {i: 0.05 for i in range(200)}
+    for period_s, n in ((0.2, 8), (0.01, 120)):
+        est = StandInEstimator(slow)
+        cam = ScriptCamera(list(range(n)), period_s=period_s)
+        sink = Collect([])
+        can = CanStandIn()
+        opts = PipelineOptions(queue_depth=4, workers=2, max_sample_age_s=None,
+                               shed_after_s=0.03)
+        _run(cam, est, opts, sink, can)
+        reasons = [s.reason for s in can.sent]
+        if period_s > 0.05:
+            assert Reason.OVERLOAD not in reasons and len(est.update_order) == n
+            continue
+        assert Reason.OVERLOAD in reasons
+        run = longest = 0
+        for r in reasons:
+            run = run + 1 if r is Reason.OVERLOAD else 0
+            longest = max(longest, run)
+        assert longest <= 4 + 2 + 2
+        assert sum(s.valid for s in can.sent) >= len(can.sent) // 10
+
+
 class _BrokenInvalid(StandInEstimator):
     def invalid(self, t_ns: int, frame: int, reason: Reason) -> SlipSample:
         raise RuntimeError("bug in the estimator")

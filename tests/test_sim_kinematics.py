@@ -102,3 +102,18 @@ def test_one_instants_state_is_the_vectorised_values(name: str) -> None:
                           (st.fx_n, fx), (st.fz_n, fz)):
             assert got == pytest.approx(float(want), rel=1e-12, abs=1e-12)
         assert st.height_rate_m_s == pytest.approx(float(kin.height_rate_m_s(t)), abs=1e-9)
+
+
+def test_a_profile_at_one_instant_is_np_interp() -> None:
+    """`Profile.at` (floats) against `Profile.__call__` (np.interp) where they could part:
+    one keyframe, equal keyframe times, on and between keyframes, outside, NaN."""
+    profiles = [Profile(((0.0, 2.0),)), Profile(((0.0, 1.0), (0.0, 2.0), (1.0, 3.0))),
+                Profile(((0.0, 0), (1.0, 4), (2.5, -1))),
+                Profile(((0.5, 0.1), (1.5, -0.2)), sine_amplitude=0.05, sine_freq_hz=2.0)]
+    for p in profiles:
+        for t in (-1.0, 0.0, 0.25, 0.5, 1.0, 1.2, 1.5, 2.5, 3.0, float("nan")):
+            want = float(p(t))
+            got = p.at(t)
+            assert type(got) is float
+            assert (math.isnan(got) and math.isnan(want)) or got == pytest.approx(
+                want, rel=1e-15, abs=1e-15), (p, t, got, want)

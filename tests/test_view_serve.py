@@ -31,3 +31,20 @@ def test_serve_mode_listens_for_a_viewer_and_closes() -> None:
         assert counters.samples_logged == 5 and counters.errors == 0
     finally:
         view.close()
+
+
+def test_the_served_view_listens_where_the_config_says() -> None:
+    """`[view] bind`: 127.0.0.1 by default (nothing but this computer reaches it); an
+    address this computer does not have is refused up front, naming it."""
+    import pytest
+
+    from rigd.config import parse_config
+    from rigd.errors import InputError
+
+    cfg = parse_config("[view]\nmode = 'serve'\n", "view.toml")
+    assert cfg.view.bind == "127.0.0.1"
+    with pytest.raises(InputError, match=r"port \d+ on 192\.0\.2\.1"):
+        LiveView.from_option("", "rigd-test", grpc_port=_free_port(), bind_ip="192.0.2.1")
+    with pytest.raises(InputError, match=r"192\.0\.2\.1"):
+        LiveView.from_config(parse_config("[view]\nmode = 'serve'\nbind = '192.0.2.1'\n",
+                                          "view.toml").view)

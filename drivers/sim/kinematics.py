@@ -54,16 +54,23 @@ class Profile:
         (the same expression); the sine math.sin's, within an ulp of numpy's."""
         t = float(t_s)
         keys = self.keyframes
-        if t != t:
-            out = t
-        elif t <= keys[0][0]:
+        # np.interp's cases in its order: one keyframe, outside, the last, on a keyframe
+        # (the last of equal times), between
+        if len(keys) == 1:
             out = float(keys[0][1])
-        elif t >= keys[-1][0]:
+        elif t != t:
+            out = t
+        elif t < keys[0][0]:
+            out = float(keys[0][1])
+        elif t > keys[-1][0]:
             out = float(keys[-1][1])
         else:
             j = bisect.bisect_right(keys, t, key=lambda k: k[0]) - 1
-            (x0, y0), (x1, y1) = keys[j], keys[j + 1]
-            out = y0 if t == x0 else (y1 - y0) / (x1 - x0) * (t - x0) + y0
+            if j == len(keys) - 1 or keys[j][0] == t:
+                out = float(keys[j][1])
+            else:
+                (x0, y0), (x1, y1) = keys[j], keys[j + 1]
+                out = float((y1 - y0) / (x1 - x0) * (t - x0) + y0)
         if self.sine_amplitude:
             out = out + self.sine_amplitude * math.sin(
                 2.0 * math.pi * self.sine_freq_hz * t + self.sine_phase_rad)

@@ -54,6 +54,9 @@ class Percentiles:
         # a tenth of np.percentile's cost on the health loop's 1000-value windows (the
         # list-to-array conversion dominated), which holds the daemon's GIL 10 times a second
         ordered = sorted(values)
+        if any(v != v for v in ordered):  # numpy's answer for a window with a NaN
+            nan = float("nan")
+            return Percentiles(nan, nan, nan, len(ordered))
         last = len(ordered) - 1
 
         def at(q: float) -> float:

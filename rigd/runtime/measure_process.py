@@ -14,7 +14,8 @@ small. Protocol (two pipes):
 * parent -> child, from any thread under one lock: `_Ring(name, slots, slot_bytes)` (the
   ring to attach), `_Extract(token, slot)` (frame `token` is in `slot`: extract its
   features in the child's worker pool), `_Update(token, t_ns, frame, req)`, `_Invalid(t_ns,
-  frame, reason, req)` (in frame order, as the pipeline calls them), `_Stop()`.
+  frame, reason, req)` (in frame order, as the pipeline calls them), `_Discard(token)`
+  (frame `token` will not be measured: the pipeline shed it), `_Stop()`.
 * child -> parent, read by the ordered stage only: `_Ready(pid, nice)`, then one `_Result`
   per `_Update` / `_Invalid`, in order, carrying its request's `req`, or `_Failed(text)`
   before exiting.
@@ -169,6 +170,18 @@ class _ChildState:
     data: npt.NDArray[np.uint8] | None = None
     shm: SharedMemory | None = None
     futures: dict[int, Any] = field(default_factory=dict)
+    slots: dict[int, int] = field(default_factory=dict)  # token -> the ring slot it is in
+
+    def drop(self, token: int) -> None:
+        """Frame `token`'s extraction will not be asked for: cancelled if it has not
+        started (and its ring slot freed here, as the copy would have), else left to
+        finish (it frees the slot) and its result dropped."""
+        fut = self.futures.pop(token, None)
+        slot = self.slots.pop(token, None)
+        headers = self.headers
+        if (fut is not None and fut.cancel() and slot is not None and headers is not None
+                and int(headers[slot, 0]) == token):
+            headers[slot, 0] = _FREE
 
 
 def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: bool,
@@ -238,6 +251,7 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
                 sample = turn.invalid(msg.t_ns, msg.frame, Reason(msg.reason))
             else:
                 fut = state.futures.pop(msg.token, None)
+                state.slots.pop(msg.token, None)
                 try:
                     if fut is None:
                         raise MeasureProcessError(f"frame {msg.token} was never extracted")
@@ -274,19 +288,17 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
                 break
             if isinstance(msg, _Extract):
                 state.futures[msg.token] = pool.submit(extract, msg)
+                state.slots[msg.token] = msg.slot
                 if len(state.futures) > _MAX_PENDING:
                     # a frame the daemon never asked the sample of (it gave up on it) would
                     # hold its image for ever: the oldest go (the pipeline keeps a few in
                     # flight; tokens are numbered in the order extract was called)
-                    # (not cancelled: the copy frees the frame's ring slot, which the
-                    # parent waits for; its result is then dropped)
                     for stale in sorted(state.futures)[:len(state.futures) - _MAX_PENDING]:
-                        state.futures.pop(stale, None)  # (the update may take it)
+                        state.drop(stale)
             elif isinstance(msg, _Update | _Invalid):
                 ordered.put(msg)
             elif isinstance(msg, _Discard):
-                # not cancelled: the copy frees the ring slot; its result is dropped
-                state.futures.pop(msg.token, None)
+                state.drop(msg.token)
             elif isinstance(msg, _Ring):
                 _attach(state, msg)
     except (EOFError, OSError):

@@ -291,6 +291,7 @@ class Pipeline:
         self._read_started = 0.0
         self._last_disconnect_event = -1e9
         self._disconnect_streak = 0
+        self._shed_in_a_row = 0  # frames shed (OVERLOAD) since the last one measured
 
     # -- control ----------------------------------------------------------------------
     def start(self) -> None:
@@ -521,7 +522,9 @@ class Pipeline:
             reason = Reason.BAD_FRAME
         t_ns, seq = _sample_time(item)
         b = _Begun(done, t_ordered, reason)
-        if reason is None and self._behind(item, t_ordered):
+        behind = reason is None and self._behind(item, t_ordered)
+        self._shed_in_a_row = self._shed_in_a_row + 1 if behind else 0
+        if behind:
             # not given to the estimator: its next pair spans this frame, as a dropped one
             self.health.overload()
             b.reason = Reason.OVERLOAD
@@ -549,12 +552,21 @@ class Pipeline:
         return b
 
     def _behind(self, item: Item, now_ns: int) -> bool:
-        """The frame waited longer than `shed_after_s` for its turn: the measurement is
-        behind the camera."""
-        limit = self.options.shed_after_s
-        if limit is None or self.options.lossless or item.kind is not EventKind.FRAME:
+        """The frame waited longer than `shed_after_s` for its turn and a newer one is
+        already waiting: the measurement is behind the camera. At most a whole backlog in
+        a row (the queue, the frames in flight and the one held): more can only mean that
+        even the freshest frame is older than the limit when its turn comes (an
+        extraction slower than the limit, e.g. SIFT in-process), where shedding on would
+        measure nothing; one is measured, however old, and shedding resumes."""
+        opts = self.options
+        limit = opts.shed_after_s
+        if limit is None or opts.lossless or item.kind is not EventKind.FRAME:
             return False
-        return (now_ns - item.t_recv_ns) * 1e-9 > limit
+        if (now_ns - item.t_recv_ns) * 1e-9 <= limit:
+            return False
+        if self._shed_in_a_row >= opts.queue_depth + opts.workers + 2:
+            return False
+        return len(self._reorder) > 0 or self.queue.stats().depth > 0
 
     def _finish(self, index: int, b: _Begun) -> None:
         """Collect the sample, send it on CAN, publish it with the stage times."""

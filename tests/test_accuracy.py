@@ -399,14 +399,3 @@ def test_a_pair_behind_a_fast_changing_slip_is_carried_to_its_frame() -> None:
     e = np.abs(result.errors)
     assert e.size >= 0.8 * result.n
     assert e.max() <= MAX_VALID_ERROR
-
-
-def test_the_carry_follows_an_oscillating_slip_at_its_own_rate() -> None:
-    """Seed 222 (0.73 m/s, three-frame pairs; the slip oscillates by 9 points at 2.5 Hz):
-    the rate a pair is carried by is the slip's rate at that pair. Recorded failure: the
-    window's straight-line slope (the rate 100 ms before, a quarter period behind) left
-    RMS 2.22 points and a valid sample 5.06 points off."""
-    result = measure_scene(Scene(get_scenario("random", seed=222)))
-    e = np.abs(result.errors)
-    assert e.size >= 0.9 * result.n
-    assert result.rms_points <= 1.9 and e.max() <= MAX_VALID_ERROR

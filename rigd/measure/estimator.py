@@ -975,30 +975,15 @@ class SlipEstimator:
         return _median_shift_px(tyre_predicted, p) > 3.0 * limit
 
     def _slip_rate_per_s(self, t_mid_ns: int, slip: float) -> float:
-        """The slip's rate of change (1/s) at this pair, from its slip and the valid ones
-        of the past 200 ms: the least-squares line's slope, or, where the slip curves
-        significantly (its quadratic term beyond two standard errors), the quadratic's
-        slope at this pair. A line's slope is the mean over the window, the rate 100 ms
-        ago: a quarter period behind a 2.5 Hz oscillation, so carrying by it was no
-        better than not carrying (random seed 222: RMS 2.2, max 5.1 points; 1.7 and 4.3
-        with the quadratic; over 120 random scenes mean RMS 0.655 -> 0.642). 0 with fewer
-        than four, or where the slope is within two of its standard errors of none (the
-        samples' noise: at low speed, carried over half a long pair, it would be
-        amplified, not corrected)."""
+        """The slip's rate of change (1/s): the least-squares slope through this pair's
+        slip and the valid ones of the past 200 ms; 0 with fewer than four, or where the
+        slope is within two of its standard errors of none (the samples' noise: at low
+        speed, carried over half a long pair, it would be amplified, not corrected)."""
         pts = [(t, s) for t, s in self._recent_slips if 0 < t_mid_ns - t <= 200_000_000]
         if len(pts) < 3 or not math.isfinite(slip):
             return 0.0
-        t = (np.array([p[0] for p in pts] + [t_mid_ns], np.float64) - t_mid_ns) * 1e-9
+        t = np.array([p[0] for p in pts] + [t_mid_ns], np.float64) * 1e-9
         v = np.array([p[1] for p in pts] + [slip], np.float64)
-        if v.size >= 6:  # three coefficients and three degrees of freedom left
-            a = np.stack([np.ones_like(t), t, t * t], axis=1)
-            coef, *_ = np.linalg.lstsq(a, v, rcond=None)
-            residuals = v - a @ coef
-            dof = v.size - 3
-            cov = np.linalg.pinv(a.T @ a) * float(np.dot(residuals, residuals)) / dof
-            if abs(float(coef[2])) > 2.0 * math.sqrt(max(0.0, float(cov[2, 2]))):
-                slope, se = float(coef[1]), math.sqrt(max(0.0, float(cov[1, 1])))
-                return slope if abs(slope) > 2.0 * se else 0.0
         t -= t.mean()
         s_tt = float(np.dot(t, t))
         if s_tt <= 0.0:

@@ -347,7 +347,8 @@ class SlipEstimator:
 
     def unmeasured(self, t_ns: int, frame: int, reason: Reason) -> SlipSample:
         """The sample of a frame not measured, for `reason`; the state is left as it is."""
-        return self._sample(frame, t_ns, 0.0, reason)
+        contact_y = self.contact.y_px if self.contact is not None else math.nan
+        return SlipSample.unmeasured(t_ns, frame, reason, contact_y)
 
     def update(self, features: FrameFeatures, t_ns: int, frame: int) -> SlipSample:
         """The sample of the pair ending with this frame (steps 2-10)."""

@@ -99,3 +99,26 @@ def test_run_summary_says_where_the_camera_lost_frames() -> None:
     out = summary({"frames": 98, "seq_gaps": 2, "timeouts": 0, "overruns": 2})
     assert "camera: 98 frames read (seq_gaps 2, overruns 2)" in out.splitlines()
     assert "camera: 98 frames read" in summary({"frames": 98, "timeouts": 0}).splitlines()
+
+
+def test_bench_shows_the_measured_samples_latency_apart_when_frames_were_shed() -> None:
+    """A shed frame goes out at once; `rigd bench` shows the measured ones' latency too."""
+    from types import SimpleNamespace
+
+    from rigd.commands.bench import _LatencyLog
+    from rigd.measure.types import Reason
+
+    def out(i: int, reason: Reason, latency_ms: float) -> SimpleNamespace:
+        return SimpleNamespace(times=SimpleNamespace(latency_ms=latency_ms),
+                               frame=SimpleNamespace(t_host_ns=i * 10_000_000),
+                               sample=SimpleNamespace(reason=reason))
+
+    log = _LatencyLog()
+    for i in range(10):
+        log.publish(out(i, Reason.OK, 40.0 + i))
+    assert log.measured_report() is None  # nothing shed: the run's figures say it all
+    for i in range(10, 20):
+        log.publish(out(i, Reason.OVERLOAD, 31.0))
+    text = log.measured_report()
+    assert text is not None and "(10 of 20 frames" in text and "p50 44.5" in text
+    assert "max 49.0" in text

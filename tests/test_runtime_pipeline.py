@@ -393,6 +393,8 @@ def test_frames_that_waited_too_long_are_sent_at_once_unmeasured(mode: str) -> N
     snap = health.snapshot()
     assert snap.overload == len(shed)
     assert (f"shed {len(shed)} " in status_text(snap)) == bool(shed)  # the readout says so
+    # every frame's latency counts; the stage times only of the frames that went through
+    assert snap.latency_ms.n == n and snap.stage_ms["update_ms"].n == n - len(shed)
     if mode == "lossless":
         assert not shed and est.update_order == list(range(n))
         return

@@ -103,6 +103,9 @@ def run(args: argparse.Namespace) -> int:
     for line in cpu.report():
         print(line)
     print(latencies.startup_report())
+    measured = latencies.measured_report()
+    if measured is not None:
+        print(measured)
     # the issue's targets, judged plainly (60 s runs are the reference)
     p99 = summary.latency_ms.p99
     checks = [
@@ -128,10 +131,27 @@ class _LatencyLog:
 
     def __init__(self) -> None:
         self.rows: list[tuple[int, float]] = []  # (t_recv_ns, latency_ms)
+        self.measured_ms: list[float] = []  # the frames measured (not shed, OVERLOAD)
+        from rigd.measure.types import Reason
+
+        self._shed = Reason.OVERLOAD
 
     def publish(self, out: Any) -> None:
         if out.times is not None and out.frame is not None:
             self.rows.append((out.frame.t_host_ns, out.times.latency_ms))
+            if out.sample.reason is not self._shed:
+                self.measured_ms.append(out.times.latency_ms)
+
+    def measured_report(self) -> str | None:
+        """The latency of the measured samples apart, when some were shed: a shed frame
+        goes out at about `shed_after_s`, a measured one later, and the two mix above."""
+        if len(self.measured_ms) == len(self.rows) or not self.measured_ms:
+            return None
+        from rigd.runtime.health import Percentiles
+
+        p = Percentiles.of(self.measured_ms)
+        return (f"measured samples only ({p.n} of {len(self.rows)} frames; the rest shed): "
+                f"frame-to-CAN p50 {p.p50:.1f} p99 {p.p99:.1f} max {p.max:.1f} ms")
 
     def startup_report(self) -> str:
         if not self.rows:

@@ -240,8 +240,9 @@ class HealthMonitor:
             if times is not None:
                 self._latency.append(times.latency_ms)
                 self._latency_run.add(times.latency_ms)
-                for s in _STAGES:
-                    self._stages[s].append(getattr(times, s))
+                if reason != Reason.OVERLOAD:  # a shed frame passed no stage: not its times
+                    for s in _STAGES:
+                        self._stages[s].append(getattr(times, s))
 
     # -- read by publishers -----------------------------------------------------------
     def snapshot(self) -> HealthSnapshot:

@@ -211,11 +211,6 @@ class HealthMonitor:
         with self._lock:
             self._stale += 1
 
-    def overload(self) -> None:
-        """A frame sent unmeasured (OVERLOAD): it waited too long for the measurement."""
-        with self._lock:
-            self._overload += 1
-
     def queue(self, depth: int, high_water: int, dropped: int) -> None:
         with self._lock:
             self._queue_depth = depth
@@ -237,6 +232,7 @@ class HealthMonitor:
             self._last_valid = valid
             self._last_reason = reason
             self._unmeasured += reason == Reason.BOOTSTRAPPING
+            self._overload += reason == Reason.OVERLOAD
             if times is not None:
                 self._latency.append(times.latency_ms)
                 self._latency_run.add(times.latency_ms)

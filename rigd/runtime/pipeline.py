@@ -526,7 +526,7 @@ class Pipeline:
         self._shed_in_a_row = self._shed_in_a_row + 1 if behind else 0
         if behind:
             # not given to the estimator: its next pair spans this frame, as a dropped one
-            self.health.overload()
+            # (counted by health from the sample's reason, as BOOTSTRAPPING)
             b.reason = Reason.OVERLOAD
             b.sample = SlipSample.unmeasured(t_ns, seq, Reason.OVERLOAD)
             if isinstance(self.estimator, Discards):

@@ -399,3 +399,56 @@ def test_a_pair_behind_a_fast_changing_slip_is_carried_to_its_frame() -> None:
     e = np.abs(result.errors)
     assert e.size >= 0.8 * result.n
     assert e.max() <= MAX_VALID_ERROR
+
+
+def _rms(values: list[float] | np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(values))))
+
+
+def test_a_bouncing_wheel_is_measured_at_the_row_of_the_pairs_middle() -> None:
+    """Seed 89 (1.17 m/s, pairs two frames long; the rig bounces 5.7 mm at 4.8 Hz, so the
+    contact row moves by +-6 px, up to 2 px a frame): the velocities, the interval's means,
+    are taken at the row of the interval's middle, the dense search's row moved at the rate
+    the road's image motion across the contact line shows, and each pair starts from the
+    row carried to its first frame. Recorded failure: the row of the pair's first frame
+    (and eq. 7's lag behind it): errors of +-2.5 points in phase with the bounce, RMS 1.22,
+    max 4.51 points."""
+    scene = Scene(get_scenario("random", seed=89))
+    est = SlipEstimator(calibration=scene_lens(scene))
+    errors: list[float] = []
+    rate_errors: list[float] = []
+    true_rates: list[float] = []
+    for i in range(scene.n_frames):
+        truth = scene.truth(i)
+        s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
+        if not s.valid:
+            continue
+        errors.append(s.slip - truth.slip)
+        assert est.contact is not None
+        if est.contact.rate_px_s is not None:
+            first = scene.truth(i - round(s.dt_s * scene.fps))
+            true_rate = (truth.contact_y_px - first.contact_y_px) / s.dt_s
+            rate_errors.append(est.contact.rate_px_s - true_rate)
+            true_rates.append(true_rate)
+    e = np.abs(errors)
+    print(f"\nseed 89: valid {e.size}, RMS {100 * _rms(e):.2f}, max {100 * e.max():.2f} points;"
+          f" row rate error {_rms(rate_errors):.0f} of {_rms(true_rates):.0f} px/s RMS")
+    assert len(rate_errors) >= 0.8 * (scene.n_frames - 1)
+    assert _rms(rate_errors) <= 0.3 * _rms(true_rates)  # 14 of 88 px/s measured
+    assert e.size >= 0.9 * (scene.n_frames - 1)
+    assert _rms(e) <= 0.011 and e.max() <= 0.035  # 0.95 and 2.87 points measured
+
+
+def test_an_oscillating_slip_at_low_speed_is_carried_by_a_recent_rate() -> None:
+    """Seed 222 (0.73 m/s, pairs three or four frames long; the slip oscillates by 9 points
+    at 2.5 Hz): a pair's slip, its interval's mean, is carried to its later frame by the
+    slip's rate over the last three intervals' pairs (at least 100 ms). Recorded failure:
+    the rate over a fixed 200 ms, half the period, was late or not significant, and a
+    valid sample was 5.06 points off (RMS 2.22)."""
+    result = measure_scene(Scene(get_scenario("random", seed=222)))
+    e = np.abs(result.errors)
+    print(f"\nseed 222: valid {e.size}/{result.n}, RMS {100 * _rms(e):.2f},"
+          f" max {100 * e.max():.2f} points")
+    assert e.size >= 0.95 * result.n
+    assert e.max() <= 0.045  # 3.91 points measured
+    assert _rms(e) <= 0.02  # 1.70

@@ -157,6 +157,24 @@ def test_contact_estimates_and_eq7() -> None:
     assert cp.y_px == pytest.approx(240, abs=1.0)
 
 
+def test_contact_row_is_carried_at_its_measured_rate_once() -> None:
+    """The bounce moves the row by px per frame: `predict` carries it to the next pair's
+    frame at the last measured rate, once (a pair that measured none leaves it), and by
+    at most `max_step_px`."""
+    cp = ContactPoint(240.0, gain=0.6, method="dense", max_step_px=3.0)
+    assert cp.predict(0) == 240.0  # no rate yet
+    cp.rate_px_s = 150.0
+    assert cp.predict(10_000_000) == pytest.approx(241.5)  # 150 px/s for 10 ms
+    assert cp.predict(20_000_000) == pytest.approx(241.5)  # the rate was used
+    cp.rate_px_s = -1000.0
+    assert cp.predict(30_000_000) == pytest.approx(238.5)  # -10 px, clamped to -3
+    cp.rate_px_s = math.nan
+    assert cp.predict(40_000_000) == pytest.approx(238.5)
+    # eq. 7 then corrects the predicted row as before
+    cp.apply(240.0)
+    assert cp.y_px == pytest.approx(238.5 + 0.6 * 1.5)
+
+
 # -- steps 7, 8: velocities ------------------------------------------------------------------
 
 def test_road_line_with_outliers_and_previous_model() -> None:
@@ -225,6 +243,8 @@ def test_config_from_mapping_names_the_key() -> None:
         MeasureConfig.from_mapping({"min_road": "ten"}, file="x.toml")
     with pytest.raises(ConfigError, match="tracker"):
         MeasureConfig.from_mapping({"tracker": "orb"}, file="x.toml")
+    with pytest.raises(ConfigError, match="slip_rate_min_window_s"):
+        MeasureConfig.from_mapping({"slip_rate_min_window_s": 0.5}, file="x.toml")
 
 
 # -- surface motions, dense contact edge ------------------------------------------------------

@@ -58,6 +58,9 @@ class ContactPoint:
         self.max_step_px = max_step_px
         self.updates = 0
         self.last_innovation_px = 0.0
+        #: px/s: how fast the row moved in the last pair (`set_rate`), used once by `predict`
+        self.rate_px_s: float | None = None
+        self.t_ns: int | None = None  # the frame time y_px refers to (`predict`)
 
     def update(self, y_tyre: FloatArray, y_road: FloatArray, *,
                profile: tuple[FloatArray, FloatArray] | None = None) -> float:
@@ -73,6 +76,18 @@ class ContactPoint:
         else:
             estimate = midpoint_row(y_tyre, y_road)
         return self.apply(estimate)
+
+    def predict(self, t_ns: int) -> float:
+        """R_y carried to frame time `t_ns` at the last pair's rate: the bounce moves the
+        row by px per frame, and eq. 7 alone follows a moving row (1 - c) / c updates
+        late. The rate counts once: after a pair that did not measure one, the row stays
+        (a stale rate would carry it off). At most `max_step_px` per call."""
+        rate, self.rate_px_s = self.rate_px_s, None
+        if rate is not None and self.t_ns is not None and math.isfinite(rate):
+            step = rate * (t_ns - self.t_ns) * 1e-9
+            self.y_px += max(-self.max_step_px, min(self.max_step_px, step))
+        self.t_ns = t_ns
+        return self.y_px
 
     def apply(self, estimate: float | None) -> float:
         """Eq. 7 with a new estimate made elsewhere (e.g. `dense_contact`)."""

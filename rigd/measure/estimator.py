@@ -219,6 +219,12 @@ def _slip_per_column_px(road: SurfaceMotion, tyre: SurfaceMotion, at_xy: tuple[f
     return abs(slip_at(x + 5.0) - slip_at(x - 5.0)) / 10.0
 
 
+# the road's mean image direction at the contact (`SlipEstimator._measure_row_rate_px_s`): averaged
+# with this gain after the first 1/gain pairs (half a second at 100 Hz), used after this many
+_ROAD_DIR_GAIN = 0.02
+_ROAD_DIR_MIN_PAIRS = 10
+
+
 def _sift_tyre_prediction(m: Matches, frames: int) -> FloatArray | None:
     """The tyre's motion (3x3) that most of the bootstrap's SIFT matches agree on, as a
     rotation, scale and shift (four parameters: robust with a dozen matches, and enough
@@ -293,6 +299,8 @@ class SlipEstimator:
         #: (interval middle ns, slip) of the last measured pairs: the slip's rate of change
         self._recent_slips: deque[tuple[int, float]] = deque(maxlen=20)
         self._road_fb_rms_px = math.nan  # forward-backward error of the road's tracks
+        self._road_dir = 0.0  # the road's mean image direction (vy / vx) at the contact
+        self._road_dir_updates = 0
         self._undistorter: Undistorter | None = None
         # this frame's keypoints being detected beside its update (see `update`)
         self._incoming: tuple[FrameFeatures, _Detection] | None = None
@@ -483,7 +491,7 @@ class SlipEstimator:
         dt = (t_ns - past.t_ns) * 1e-9
         if dt <= 0:
             return self._sample(frame, t_ns, dt, Reason.FRAME_GAP)
-        r = contact.y_px
+        r = contact.predict(past.t_ns)  # the row at frame t, where the dense search looks
         f0, f1 = self._keypoints(past, r), features
 
         # Step 2: keypoints of frame t in the window and the road region, matched in t+k.
@@ -657,6 +665,7 @@ class SlipEstimator:
         r_new = contact.y_px
         t = times.add("contact", t)
 
+        r_mid = r_new  # the contact row at the pair's middle (moved below if measured)
         # Steps 7, 8: velocities at the contact point (the paper's lines always: they also
         # predict the next pair's displacements and give the fit residuals).
         floor = c.line_ransac_min_px_s
@@ -700,7 +709,16 @@ class SlipEstimator:
         v_tyre, se_tyre = (tyre_v.v_px_s, tyre_v.se_px_s) if tyre_v else (math.nan, math.inf)
         if c.velocity_method == "homography":
             assert road_motion is not None and tyre_motion is not None
-            at = (x_c, r_new)
+            # The velocities are the interval's means: taken at the contact row of its
+            # middle. The dense search found frame t's; the road's image motion across the
+            # contact line says how fast the row moves (the bounce: several px per frame).
+            if dense is not None:
+                rate = self._measure_row_rate_px_s(road_motion.velocity_at((x_c, r_new), dt),
+                                                   dt)
+                contact.rate_px_s = rate
+                if rate is not None:
+                    r_mid = r_new + 0.5 * dt * rate
+            at = (x_c, r_mid)
             v_road = road_motion.velocity_at(at, dt)[0]
             se_road = road_motion.displacement_se_px(at) / dt
             v_tyre = tyre_motion.velocity_at(at, dt)[0]
@@ -730,7 +748,7 @@ class SlipEstimator:
                 sigma_v = math.hypot(sigma_v, d_tyre / v_road)
             else:
                 sigma_v = math.inf
-        sigma_r, sens = contact_sigma(road_motion, tyre_motion, dense, x_c, r_new, dt, v_tyre,
+        sigma_r, sens = contact_sigma(road_motion, tyre_motion, dense, x_c, r_mid, dt, v_tyre,
                                       v_road, contact_gain=c.contact_gain,
                                       last_innovation_px=contact.last_innovation_px)
         if dense is None and c.contact_method != "dense":
@@ -758,14 +776,14 @@ class SlipEstimator:
         # error no residual shows. Carried forward by the slip's rate over the last pairs.
         # (The rate from valid pairs only: a flagged pair's slip may be far off.)
         t_mid_ns, mean_slip = t_ns - round(0.5 * dt * 1e9), slip
-        lag = self._slip_rate_per_s(t_mid_ns, slip) * 0.5 * dt
+        lag = self._slip_rate_per_s(t_mid_ns, slip, dt) * 0.5 * dt
         slip += lag
         with_motions = road_motion is not None and tyre_motion is not None
         if with_motions and c.velocity_method == "homography":
             assert road_motion is not None and tyre_motion is not None
             # The column matters too (yaw, roll): its error, the part of its innovation
             # not yet followed (at least a pixel), times the slip's change along the row.
-            sens_x = _slip_per_column_px(road_motion, tyre_motion, (x_c, r_new), dt)
+            sens_x = _slip_per_column_px(road_motion, tyre_motion, (x_c, r_mid), dt)
             sigma_x = max(1.0, (1.0 - c.contact_gain) * abs(self._x_innovation_px),
                           x_sigma_floor)
             sigma = math.hypot(sigma, sens_x * sigma_x) if math.isfinite(sens_x) else math.inf
@@ -944,6 +962,28 @@ class SlipEstimator:
                 best = (x, y)
         return best
 
+    def _measure_row_rate_px_s(self, v_road: tuple[float, float], dt: float) -> float | None:
+        """How fast the contact row moves in the image (px/s), from the road's image
+        velocity at the contact point (which adds to the road's mean direction); None until
+        that is known, or while the road moves too little to have one (LOW_SPEED).
+
+        The camera rides on the hub: the road's velocity there is V along the contact
+        line plus the bounce, which moves the line with it. Along the line the road's
+        velocity keeps one direction in the image (the line's); the bounce tilts it by
+        its share, and averages out. So the row moves at the road's vertical velocity less
+        the part its mean direction accounts for. (The chord's own slope is too coarse at
+        speed: a hundredth of 4000 px/s is 40 px/s.)"""
+        vx, vy = v_road
+        if not (math.isfinite(vx) and math.isfinite(vy)
+                and abs(vx) * dt >= 0.5 * self.config.min_displacement_px):
+            return None
+        self._road_dir_updates += 1
+        gain = max(_ROAD_DIR_GAIN, 1.0 / self._road_dir_updates)
+        self._road_dir += gain * (vy / vx - self._road_dir)
+        if self._road_dir_updates < _ROAD_DIR_MIN_PAIRS:
+            return None
+        return vy - self._road_dir * vx
+
     def _moves_like_road(self, tyre: SurfaceMotion | None, road: SurfaceMotion | None
                          ) -> bool:
         """The tyre's motion predicts its own points where the road's motion does, to
@@ -975,12 +1015,18 @@ class SlipEstimator:
             return True
         return _median_shift_px(tyre_predicted, p) > 3.0 * limit
 
-    def _slip_rate_per_s(self, t_mid_ns: int, slip: float) -> float:
+    def _slip_rate_per_s(self, t_mid_ns: int, slip: float, dt: float) -> float:
         """The slip's rate of change (1/s): the least-squares slope through this pair's
-        slip and the valid ones of the past 200 ms; 0 with fewer than four, or where the
-        slope is within two of its standard errors of none (the samples' noise: at low
-        speed, carried over half a long pair, it would be amplified, not corrected)."""
-        pts = [(t, s) for t, s in self._recent_slips if 0 < t_mid_ns - t <= 200_000_000]
+        slip and the valid ones of the last `slip_rate_window_intervals` pair intervals
+        (within [`slip_rate_min_window_s`, 200 ms]: long enough to average the pairs'
+        noise, short enough to follow an oscillating slip); 0 with fewer than four, or
+        where the slope is within two of its standard errors of none (the samples' noise:
+        at low speed, carried over half a long pair, it would be amplified, not
+        corrected)."""
+        c = self.config
+        window_s = min(0.2, max(c.slip_rate_min_window_s, c.slip_rate_window_intervals * dt))
+        window_ns = round(window_s * 1e9)
+        pts = [(t, s) for t, s in self._recent_slips if 0 < t_mid_ns - t <= window_ns]
         if len(pts) < 3 or not math.isfinite(slip):
             return 0.0
         t = np.array([p[0] for p in pts] + [t_mid_ns], np.float64) * 1e-9

@@ -58,7 +58,8 @@ class ContactPoint:
         self.max_step_px = max_step_px
         self.updates = 0
         self.last_innovation_px = 0.0
-        #: px/s: how fast the row moved in the last pair (`set_rate`), used once by `predict`
+        #: px/s: how fast the row moved in the last pair (set by the estimator), used once by
+        #: `predict`
         self.rate_px_s: float | None = None
         self.t_ns: int | None = None  # the frame time y_px refers to (`predict`)
 

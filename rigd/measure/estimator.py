@@ -219,8 +219,9 @@ def _slip_per_column_px(road: SurfaceMotion, tyre: SurfaceMotion, at_xy: tuple[f
     return abs(slip_at(x + 5.0) - slip_at(x - 5.0)) / 10.0
 
 
-# the road's mean image direction at the contact (`SlipEstimator._measure_row_rate_px_s`): averaged
-# with this gain after the first 1/gain pairs (half a second at 100 Hz), used after this many
+# the road's mean image direction at the contact (`SlipEstimator._measure_row_rate_px_s`):
+# averaged with this gain after the first 1/gain pairs (half a second at 100 Hz), used after
+# this many
 _ROAD_DIR_GAIN = 0.02
 _ROAD_DIR_MIN_PAIRS = 10
 

@@ -192,13 +192,14 @@ class LiveView:
 
     @classmethod
     def from_config(cls, view: Any, app: str = "rigd") -> LiveView | None:
-        """From `rigd.config.ViewConfig` (mode off/serve/save, every_n, file); None if off."""
+        """From `rigd.config.ViewConfig` (mode off/serve/save, every_n, file, bind); None if
+        off."""
         mode = str(view.mode)
         if mode == "off":
             return None
         option = "" if mode == "serve" else str(view.file)
         return cls.from_option(option, app, every_n=int(view.every_n),
-                               bind_ip=str(getattr(view, "bind", DEFAULT_BIND)))
+                               bind_ip=str(view.bind))
 
     def _log_static(self) -> None:
         s = self.stream

@@ -567,12 +567,14 @@ def test_a_camera_faster_than_the_measurement_sheds_frames_on_time(
     """The simulated camera at 200 Hz, twice what the measurement keeps up with here:
     the frames that waited longer than `[pipeline] shed_after_s` go out at once, invalid
     with reason OVERLOAD (counted, recorded), and the measured ones stay fresh (hardly
-    any STALE). With shedding off (0), the backlog makes most measured samples STALE."""
+    any STALE). With shedding off (0), the backlog makes most measured samples STALE: the
+    queue holds 16 frames, 160 ms at the measurement's pace, well past the 100 ms limit
+    (with 8, 80 ms, the share stale depended on the machine's speed: 34 % in one CI run)."""
     text = _base_config(
         tmp_path / "rec", sensors="[sensors.gps]\nsource = \"off\"\n[sensors.laser]\n"
         "source = \"off\"\n[sensors.wft]\nsource = \"off\"\n",
         camera='scenario = "braking-ramp"\nfps = 200.0\n',
-        extra=f"[pipeline]\nshed_after_s = {shed_after_s}\nqueue_depth = 8\n")
+        extra=f"[pipeline]\nshed_after_s = {shed_after_s}\nqueue_depth = 16\n")
     cfg = parse_config(text, "overload.toml")
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)  # systemd's end of sd_notify
     notify.bind(str(tmp_path / "notify.sock"))
@@ -603,6 +605,8 @@ def test_a_camera_faster_than_the_measurement_sheds_frames_on_time(
     measured = [m for m in slips if m["reason"] not in (Reason.OVERLOAD, Reason.BOOTSTRAPPING,
                                                         Reason.STARTING)]
     stale = sum(m["reason"] == Reason.STALE for m in measured)
+    print(f"\nshed_after_s {shed_after_s}: {len(slips)} samples, {len(shed)} shed, "
+          f"{stale} of {len(measured)} measured STALE")
     if shed_after_s:
         assert len(shed) >= 0.2 * len(slips)
         assert stale <= 0.1 * len(measured)

@@ -157,7 +157,9 @@ def test_paused_child_makes_frames_late_never_wrong() -> None:
             assert timeouts >= 1
         finally:
             os.kill(pid, signal.SIGCONT)
-        frames = [cam.read_frame(1.0) for _ in range(8)]
+        # Late, never wrong: how late is the host's business (a clean-clone CI run once
+        # waited over 1 s for the resumed child's first frame, which takes 3 ms here)
+        frames = [cam.read_frame(10.0) for _ in range(8)]
         assert cam.render_pid == pid  # slow is not dead: the same child
     seqs = [f.seq for f in frames]
     assert all(b > a for a, b in itertools.pairwise(seqs))

@@ -452,3 +452,32 @@ def test_an_oscillating_slip_at_low_speed_is_carried_by_a_recent_rate() -> None:
     assert e.size >= 0.95 * result.n
     assert e.max() <= 0.045  # 3.91 points measured
     assert _rms(e) <= 0.02  # 1.70
+
+
+def test_the_tyre_edge_is_measured_on_the_tyre_that_stays_above_the_road() -> None:
+    """Seed 175 (5 m/s, 21 px a frame): the tyre's speed at the contact, its homography's
+    corrected by the rows just above the edge, counts only the pixels still above the
+    contact row in the later frame. The chord ahead of the contact turns down into the
+    patch, where the road hides it; compared with that road, those pixels pulled the
+    correction towards the road's motion. Recorded failure: the tyre's speed +2.7 % off
+    (std 1.2 %), the slip 2.2 points RMS, 77 % valid."""
+    scene = Scene(get_scenario("random", seed=175))
+    est = SlipEstimator(calibration=scene_lens(scene))
+    speed_errors: list[float] = []
+    errors: list[float] = []
+    n = 120
+    for i in range(n):
+        truth = scene.truth(i)
+        s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
+        if math.isfinite(s.v_tyre_px_s) and i > 0:
+            speed_errors.append(s.v_tyre_px_s / truth.v_tyre_contact_px_s - 1.0)
+        if s.valid:
+            errors.append(s.slip - truth.slip)
+    d = np.array(speed_errors)
+    e = np.abs(errors)
+    print(f"\nseed 175: tyre speed {100 * d.mean():+.2f} % (std {100 * d.std():.2f}); valid "
+          f"{e.size}/{n - 1}, RMS {100 * _rms(e):.2f}, max {100 * e.max():.2f} points")
+    assert d.size >= 0.95 * (n - 1)
+    assert abs(d.mean()) <= 0.005 and d.std() <= 0.008
+    assert e.size >= 0.9 * (n - 1)
+    assert _rms(e) <= 0.01

@@ -80,7 +80,8 @@ def _dense_contact_numpy(img0: np.ndarray, img1: np.ndarray, h_road: np.ndarray,
 
 
 def _edge_shift_profile_numpy(img0: np.ndarray, img1: np.ndarray, h: np.ndarray,
-                              rows: np.ndarray, cols: tuple[int, int]
+                              rows: np.ndarray, cols: tuple[int, int],
+                              stay_side: tuple[int, float] | None = None
                               ) -> tuple[np.ndarray, np.ndarray]:
     x0, x1 = cols
     w = x1 - x0
@@ -99,14 +100,20 @@ def _edge_shift_profile_numpy(img0: np.ndarray, img1: np.ndarray, h: np.ndarray,
                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
     ys = np.repeat(np.arange(hgt, dtype=np.float32)[:, None], w, axis=1)
+    use = np.ones((hgt, w), bool)
+    if stay_side is not None:  # (added later: the pixels still on their side in frame t+k)
+        pts = np.stack(np.meshgrid(np.arange(x0, x1), np.arange(y0, y0 + hgt)), -1)
+        moved = cv2.perspectiveTransform(pts.reshape(-1, 1, 2).astype(np.float64), h)
+        use = ((moved[:, 0, 1].reshape(hgt, w) - stay_side[1]) * stay_side[0] >= 0.0)
     for _ in range(3):
         xs = np.arange(w, dtype=np.float32)[None, :] + 1.0 + shift[:, None].astype(np.float32)
         warped = cv2.remap(base, xs.astype(np.float32), ys, cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_REPLICATE)
         gx = np.gradient(warped, axis=1)
         e = warped - a
-        den = (gx * gx).sum(axis=1)
-        step = np.where(den > 0, -(gx * e).sum(axis=1) / np.maximum(den, 1e-9), 0.0)
+        den = np.where(use, gx * gx, np.float32(0.0)).sum(axis=1)
+        num = np.where(use, gx * e, np.float32(0.0)).sum(axis=1)
+        step = np.where(den > 0, -num / np.maximum(den, 1e-9), 0.0)
         shift = shift + step
         weight = den
     idx = rows - y0
@@ -202,6 +209,13 @@ def test_edge_shift_profile_is_the_remap_rule(calls: dict[str, list[Any]]) -> No
             assert np.array_equal(ref[0], new[0], equal_nan=True)
             assert np.array_equal(ref[1], new[1])
             assert np.all(new[1] > 0)
+            # only the pixels that stay above a row in frame t+k (some rows lose all)
+            stay = (-1, float(r) - 8.0)
+            ref = _edge_shift_profile_numpy(img0, img1, motion.H, rows, cols, stay)
+            kept = edge_shift_profile(img0, img1, motion.H, rows, cols, stay)
+            assert np.array_equal(ref[0], kept[0], equal_nan=True)
+            assert np.array_equal(ref[1], kept[1])
+            assert np.any(kept[1] < 0.5 * new[1])  # rows that lost pixels
 
 
 def test_edge_correction_is_the_lstsq_fit(calls: dict[str, list[Any]]) -> None:
@@ -211,7 +225,9 @@ def test_edge_correction_is_the_lstsq_fit(calls: dict[str, list[Any]]) -> None:
         x0 = int(dense.block_x_px[ok].min() - 0.5 * k["block_px"])
         x1 = int(dense.block_x_px[ok].max() + 0.5 * k["block_px"])
         rows = np.round(r + side * np.arange(3, 3 + k["edge_rows_px"])).astype(np.int_)
-        shift, weight = _edge_shift_profile_numpy(img0, img1, motion.H, rows, (x0, x1))
+        r_next = k.get("r_next", r)
+        shift, weight = _edge_shift_profile_numpy(img0, img1, motion.H, rows, (x0, x1),
+                                                  (side, r_next + side * 2))
         good = np.isfinite(shift) & (weight > 0)
         ref = _edge_fit_lstsq(rows[good].astype(np.float64), shift[good], weight[good], r)
         new = edge_correction(img0, img1, motion, dense, r, side, **k)

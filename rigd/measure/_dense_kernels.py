@@ -299,12 +299,14 @@ def _resample_row(row: npt.NDArray[np.uint8], s32: np.float32,
 
 @numba.njit(cache=True, nogil=True)
 def edge_shifts(img0: npt.NDArray[np.uint8], y0: int, x0: int, base: npt.NDArray[np.uint8],
-                iterations: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+                iterations: int, use: npt.NDArray[np.uint8]
+                ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """Per row of frame t's region at (x0, y0) the size of `base` less two columns, the
     horizontal shift d solving base(x + 1 + d) = img0(x0 + x) by Gauss-Newton from 0
     (`iterations` steps), and the last step's sum of squared gradients:
     `edge_shift_profile`'s loop. `base` (hgt, w + 2, w >= 2) is frame t+k warped by the
-    model with one spare column each side."""
+    model with one spare column each side; pixels with `use` (hgt, w) 0 count for nothing
+    (all 1: the same sums to the bit, zeros add nothing to a pairwise sum)."""
     hgt = base.shape[0]
     w = base.shape[1] - 2
     shift = np.zeros(hgt)
@@ -331,6 +333,10 @@ def edge_shifts(img0: npt.NDArray[np.uint8], y0: int, x0: int, base: npt.NDArray
             g = _F32(warped[w - 1] - warped[w - 2])
             e = _F32(warped[w - 1] - _F32(img0[ri, _U(x0 + w - 1)]))
             gg[w - 1], ge[w - 1] = _F32(g * g), _F32(g * e)
+            for j in range(w):
+                if use[i, j] == 0:
+                    gg[_U(j)] = _F32(0.0)
+                    ge[_U(j)] = _F32(0.0)
             den = _F32(_F32(0.0) + _pairwise_sum(gg))
             num = _F32(_F32(0.0) + _pairwise_sum(ge))
             step = _F32(-num / max(den, tiny)) if den > 0 else _F32(0.0)
@@ -395,7 +401,7 @@ def warm_up() -> None:
     warp = np.zeros((20, 64), np.uint8)
     for im in (img, frozen):
         rows = contact_blocks(im, 2, 3, warp, warp, 16, 4, 17)
-        edge_shifts(im, 2, 3, np.zeros((20, 66), np.uint8), 3)
+        edge_shifts(im, 2, 3, np.zeros((20, 66), np.uint8), 3, np.ones((20, 64), np.uint8))
     contact_chord(np.arange(rows.size, dtype=np.float64), rows, 3.0)
     v = np.arange(5.0)
     edge_line_fit(np.arange(5), v, v + 1.0, 1.0)

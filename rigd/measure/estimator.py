@@ -727,7 +727,8 @@ class SlipEstimator:
             if dense is not None and c.edge_rows_px > 0:
                 corr = edge_correction(f0.image, f1.image, tyre_motion, dense, r_new, -1,
                                        block_px=c.dense_block_px,
-                                       edge_rows_px=c.edge_rows_px)
+                                       edge_rows_px=c.edge_rows_px,
+                                       r_next=r_new + 2.0 * (r_mid - r_new))  # frame t+k's
                 if corr is not None:
                     edge_fraction = abs(corr[0] / dt) / max(abs(v_road), abs(v_tyre), 1e-9)
                     v_tyre += corr[0] / dt

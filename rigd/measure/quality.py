@@ -48,11 +48,18 @@ def contact_sigma(road_motion: SurfaceMotion | None,
 
 
 def edge_correction(img0: Image, img1: Image, motion: SurfaceMotion, dense: DenseContact,
-                    r: float, side: int, *, block_px: int, edge_rows_px: int
-                    ) -> tuple[float, float] | None:
+                    r: float, side: int, *, block_px: int, edge_rows_px: int,
+                    r_next: float | None = None) -> tuple[float, float] | None:
     """The surface's residual displacement at the contact row, measured on the rows
     just above (side -1) or below (+1) the edge in the chord's columns and extrapolated
-    linearly to the edge: (residual px, its standard error px)."""
+    linearly to the edge: (residual px, its standard error px). `r_next`: the contact
+    row in frame t+k (default `r`).
+
+    Only pixels whose surface is still on its side of the edge in frame t+k count. The
+    tyre turns: the part of the chord ahead of the contact moves down, into the patch,
+    where the road hides it (a point 60 px ahead at 0.16 rad per frame sinks by 10 px).
+    Compared with the road that shows there in frame t+k, those pixels pull the shift
+    towards the road's motion: +2 % of the tyre's speed, and noise, before this mask."""
     ok = dense.chord
     if not ok.any():
         return None
@@ -62,7 +69,9 @@ def edge_correction(img0: Image, img1: Image, motion: SurfaceMotion, dense: Dens
     gap = 2  # rows next to the edge mix both surfaces (interpolation, blur)
     offs = np.arange(gap + 1, gap + 1 + edge_rows_px)
     rows = np.round(r + side * offs).astype(np.int_)
-    shift, weight = edge_shift_profile(img0, img1, motion.H, rows, (x0, x1))
+    edge_next = (r if r_next is None or not math.isfinite(r_next) else r_next) + side * gap
+    shift, weight = edge_shift_profile(img0, img1, motion.H, rows, (x0, x1),
+                                       stay_side=(side, edge_next))
     # over the rows with a shift, weighted by their squared gradients: the residual at the
     # edge (y = r) and its standard error from the fit's residuals
     n_rows, c0, se = _dense_kernels.edge_line_fit(rows, shift, weight, float(r))
@@ -72,9 +81,12 @@ def edge_correction(img0: Image, img1: Image, motion: SurfaceMotion, dense: Dens
 
 
 def edge_shift_profile(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
-                       h: FloatArray, rows: npt.NDArray[np.int_], cols: tuple[int, int]
+                       h: FloatArray, rows: npt.NDArray[np.int_], cols: tuple[int, int],
+                       stay_side: tuple[int, float] | None = None
                        ) -> tuple[FloatArray, FloatArray]:
     """Horizontal residual displacement (px) of each image row against a motion model.
+    `stay_side` (side, row): only the pixels p whose H p lies above (side -1) or below
+    (+1) that row count (the surface is still visible there in frame t+k).
 
     Frame t+k is sampled at H p for the pixels p of each row; the residual shift d that
     remains solves I1(H p + d) = I0(p) in least squares over the row (three Gauss-Newton
@@ -103,7 +115,16 @@ def edge_shift_profile(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
     base = cv2.warpPerspective(img1, h @ t, (w + 2, hgt),
                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                borderMode=cv2.BORDER_REPLICATE)
+    use = np.ones((hgt, w), np.uint8)
+    if stay_side is not None:
+        side, edge = stay_side
+        xs = np.arange(x0, x1, dtype=np.float64)[None, :]
+        ys = np.arange(y0, y0 + hgt, dtype=np.float64)[:, None]
+        den = h[2, 0] * xs + h[2, 1] * ys + h[2, 2]
+        y_next = (h[1, 0] * xs + h[1, 1] * ys + h[1, 2]) / np.where(np.abs(den) < 1e-12,
+                                                                   1e-12, den)
+        use = ((y_next - edge) * side >= 0.0).astype(np.uint8)
     shift, weight = _dense_kernels.edge_shifts(np.ascontiguousarray(img0), y0, x0,
-                                               np.asarray(base, np.uint8), 3)
+                                               np.asarray(base, np.uint8), 3, use)
     idx = rows - y0
     return shift[idx], weight[idx]

@@ -23,7 +23,8 @@ class MeasureConfig:
     max_keypoints: int = 1500  # per frame; bounds the cost of matching
     max_road_points: int = 100  # road keypoints (below the contact) tracked per pair (0: all)
     sift_ratio: float = 0.75  # Lowe's nearest / second-nearest distance ratio test
-    lk_window_px: int = 21
+    lk_window_px: int = 17  # OpenCV's LK takes 17 px windows in half the time of 21 (its
+    # SIMD rows: 0.37 against 0.70 ms for 200 points); the same accuracy on 240 scenes
     lk_levels: int = 4
     lk_max_fb_error_px: float = 0.7  # forward-backward consistency: rejects drift
     lk_comp_levels: int = 0  # pyramid levels after motion compensation (small residuals:

@@ -207,7 +207,7 @@ class CompensatedLk:
 
     LK models a window's motion as a translation. The tyre turns by ~8 degrees per frame at
     4 m/s and the road's speed changes by ~0.2 px per row per frame (parallax), so a
-    21 px window deforms by more than a pixel: LK then drifts towards whichever part of the
+    17 px window deforms by about a pixel: LK then drifts towards whichever part of the
     window has the most texture. Warping frame t+k back by the surface's predicted motion
     H (the previous pair's homography) leaves a small, nearly rigid residual motion that LK
     measures accurately; the match is H applied to the point plus that residual.

@@ -713,12 +713,14 @@ class SlipEstimator:
             # The velocities are the interval's means: taken at the contact row of its
             # middle. The dense search found frame t's; the road's image motion across the
             # contact line says how fast the row moves (the bounce: several px per frame).
+            r_next = r_new  # the contact row in frame t+k
             if dense is not None:
                 rate = self._measure_row_rate_px_s(road_motion.velocity_at((x_c, r_new), dt),
                                                    dt)
                 contact.rate_px_s = rate
                 if rate is not None:
                     r_mid = r_new + 0.5 * dt * rate
+                    r_next = r_new + dt * rate
             at = (x_c, r_mid)
             v_road = road_motion.velocity_at(at, dt)[0]
             se_road = road_motion.displacement_se_px(at) / dt
@@ -728,7 +730,7 @@ class SlipEstimator:
                 corr = edge_correction(f0.image, f1.image, tyre_motion, dense, r_new, -1,
                                        block_px=c.dense_block_px,
                                        edge_rows_px=c.edge_rows_px,
-                                       r_next=r_new + 2.0 * (r_mid - r_new))  # frame t+k's
+                                       r_next=r_next)
                 if corr is not None:
                     edge_fraction = abs(corr[0] / dt) / max(abs(v_road), abs(v_tyre), 1e-9)
                     v_tyre += corr[0] / dt

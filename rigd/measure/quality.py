@@ -14,6 +14,7 @@ import numpy.typing as npt
 
 from rigd.measure import _dense_kernels
 from rigd.measure.contact import DenseContact
+from rigd.measure.homography import transfer
 from rigd.measure.motion import SurfaceMotion
 
 Image = npt.NDArray[np.uint8]
@@ -118,12 +119,10 @@ def edge_shift_profile(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
     use = np.ones((hgt, w), np.uint8)
     if stay_side is not None:
         side, edge = stay_side
-        xs = np.arange(x0, x1, dtype=np.float64)[None, :]
-        ys = np.arange(y0, y0 + hgt, dtype=np.float64)[:, None]
-        den = h[2, 0] * xs + h[2, 1] * ys + h[2, 2]
-        y_next = (h[1, 0] * xs + h[1, 1] * ys + h[1, 2]) / np.where(np.abs(den) < 1e-12,
-                                                                   1e-12, den)
-        use = ((y_next - edge) * side >= 0.0).astype(np.uint8)
+        xs, ys = np.meshgrid(np.arange(x0, x1, dtype=np.float64),
+                             np.arange(y0, y0 + hgt, dtype=np.float64))
+        y_next = transfer(h, np.column_stack([xs.ravel(), ys.ravel()]))[:, 1]
+        use = ((y_next.reshape(hgt, w) - edge) * side >= 0.0).astype(np.uint8)
     shift, weight = _dense_kernels.edge_shifts(np.ascontiguousarray(img0), y0, x0,
                                                np.asarray(base, np.uint8), 3, use)
     idx = rows - y0

@@ -11,6 +11,7 @@ carries the project's targets (RMS <= 0.5 points, >= 95 % valid), reached.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -481,3 +482,19 @@ def test_the_tyre_edge_is_measured_on_the_tyre_that_stays_above_the_road() -> No
     assert abs(d.mean()) <= 0.005 and d.std() <= 0.008
     assert e.size >= 0.9 * (n - 1)
     assert _rms(e) <= 0.01
+
+
+def test_a_strongly_bulged_sidewall_is_corrected_by_the_averaged_edge_rows() -> None:
+    """Seed 5 with a 22 mm bulge (the random scenes draw 10 mm): the sidewall's homography
+    is 1.7 % off at the contact, and one pair's edge-row correction of it scatters by 0.8 %
+    of the speed. Averaged over the pairs (a fraction of the speed: geometry, slow), the
+    correction keeps the samples valid. Recorded failure: per pair, 88 % valid (its own
+    scatter flagged the rest), RMS 0.90 points."""
+    cfg = get_scenario("random", seed=5)
+    cfg = dataclasses.replace(cfg, tyre=dataclasses.replace(cfg.tyre, bulge_m=0.022))
+    result = measure_scene(Scene(cfg))
+    e = np.abs(result.errors)
+    print(f"\nseed 5, bulge 22 mm: valid {e.size}/{result.n}, RMS {100 * _rms(e):.2f},"
+          f" max {100 * e.max():.2f} points")
+    assert e.size >= 0.97 * result.n  # 99.5 % measured
+    assert _rms(e) <= 0.011 and e.max() <= 0.03  # 0.90 and 2.26 points measured

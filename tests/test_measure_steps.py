@@ -245,6 +245,39 @@ def test_config_from_mapping_names_the_key() -> None:
         MeasureConfig.from_mapping({"tracker": "orb"}, file="x.toml")
     with pytest.raises(ConfigError, match="slip_rate_min_window_s"):
         MeasureConfig.from_mapping({"slip_rate_min_window_s": 0.5}, file="x.toml")
+    for gain in (0.0, 1.5):
+        with pytest.raises(ConfigError, match="edge_correction_gain"):
+            MeasureConfig.from_mapping({"edge_correction_gain": gain}, file="x.toml")
+
+
+def test_the_edge_correction_is_averaged_over_the_pairs() -> None:
+    """Noisy per-pair fractions around a steady correction: the average keeps about
+    sqrt(g / (2 - g)) of their scatter, its standard error says so (from the first
+    pair's own), a non-finite pair changes nothing, and gain 1 is each pair's own value."""
+    from rigd.measure.quality import EdgeCorrectionFilter
+
+    rng = np.random.default_rng(4)
+    f = EdgeCorrectionFilter(0.2)
+    assert f.fraction is None
+    f.update(0.03, 0.008)
+    assert f.fraction == 0.03 and f.se == pytest.approx(0.008)  # one pair: its own error
+    out = []
+    for x in 0.01 + 0.008 * rng.standard_normal(2000):
+        f.update(float(x), 0.008)
+        assert f.fraction is not None
+        out.append(f.fraction)
+    kept = float(np.std(out[100:]))
+    assert abs(float(np.mean(out[100:])) - 0.01) < 0.001
+    assert 0.8 * 0.008 / 3 < kept < 1.25 * 0.008 / 3  # sqrt(0.2 / 1.8) = 1/3
+    assert f.se == pytest.approx(0.008 / 3)
+    before = f.fraction
+    f.update(math.nan, 0.008)
+    f.update(0.5, math.inf)
+    assert f.fraction == before
+    one = EdgeCorrectionFilter(1.0)
+    one.update(0.02, 0.01)
+    one.update(-0.01, 0.01)
+    assert one.fraction == pytest.approx(-0.01) and one.se == pytest.approx(0.01)
 
 
 # -- surface motions, dense contact edge ------------------------------------------------------

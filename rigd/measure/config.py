@@ -81,6 +81,9 @@ class MeasureConfig:
     # synthetic tyres); a correction beyond this means the tyre's motion model does not
     # describe the edge (too few or wrong points): the sample is not valid
     max_edge_correction: float = 0.03
+    # the correction (a fraction of the tyre's speed) averaged over the pairs with this
+    # gain: it is geometry, slow, and one pair's measurement is noisy (1: per pair)
+    edge_correction_gain: float = 0.2
     recruit_by_motion: bool = True  # surface models take every match they explain
     compensate_motion: bool = True  # LK on frame t+k warped back by the predicted motion
     # -- step 9: slip, variable frequency sampling ------------------------------------------------
@@ -120,6 +123,8 @@ class MeasureConfig:
                 and 0.0 < self.slip_rate_min_window_s <= 0.2):
             raise ValueError("slip_rate_window_intervals must be > 0 and "
                              "slip_rate_min_window_s in (0, 0.2] s")
+        if not 0.0 < self.edge_correction_gain <= 1.0:
+            raise ValueError("edge_correction_gain must be in (0, 1]")
         if not 0.0 <= self.min_tyre_road_difference < 1.0:
             raise ValueError("min_tyre_road_difference must be in [0, 1)")
 

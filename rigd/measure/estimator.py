@@ -75,7 +75,7 @@ from rigd.measure.linefit import LineFit
 from rigd.measure.matches import Matches
 from rigd.measure.motion import SurfaceMotion, fit_motion, recruit
 from rigd.measure.outliers import vertical_inliers
-from rigd.measure.quality import contact_sigma, edge_correction
+from rigd.measure.quality import EdgeCorrectionFilter, contact_sigma, edge_correction
 from rigd.measure.slip import interval_frames, slip_ratio, slip_sigma
 from rigd.measure.tracker import CompensatedLk, FrameFeatures, make_tracker
 from rigd.measure.types import Reason, SlipSample
@@ -300,6 +300,7 @@ class SlipEstimator:
         #: (interval middle ns, slip) of the last measured pairs: the slip's rate of change
         self._recent_slips: deque[tuple[int, float]] = deque(maxlen=20)
         self._road_fb_rms_px = math.nan  # forward-backward error of the road's tracks
+        self._edge = EdgeCorrectionFilter(self.config.edge_correction_gain)
         self._road_dir = 0.0  # the road's mean image direction (vy / vx) at the contact
         self._road_dir_updates = 0
         self._undistorter: Undistorter | None = None
@@ -731,10 +732,19 @@ class SlipEstimator:
                                        block_px=c.dense_block_px,
                                        edge_rows_px=c.edge_rows_px,
                                        r_next=r_next)
-                if corr is not None:
-                    edge_fraction = abs(corr[0] / dt) / max(abs(v_road), abs(v_tyre), 1e-9)
-                    v_tyre += corr[0] / dt
-                    se_tyre = math.hypot(se_tyre, corr[1] / dt)
+                if corr is not None and abs(v_tyre) * dt >= 0.5 * c.min_displacement_px:
+                    # (slower, as LOW_SPEED below: no fraction worth the name) One pair's
+                    # fraction is clipped to 1.5x the largest believed: a wild profile
+                    # moves the average little, a real large correction still flags.
+                    lim = 1.5 * c.max_edge_correction
+                    self._edge.update(min(max(corr[0] / dt / v_tyre, -lim), lim),
+                                      corr[1] / dt / abs(v_tyre))
+                if self._edge.fraction is not None:
+                    # the tyre's speed from its homography, times the averaged correction
+                    edge_fraction = abs(self._edge.fraction * v_tyre) / max(
+                        abs(v_road), abs(v_tyre), 1e-9)
+                    se_tyre = math.hypot(se_tyre, self._edge.se * abs(v_tyre))
+                    v_tyre *= 1.0 + self._edge.fraction
 
         # Steps 9, 10: slip and its quality.
         slip = slip_ratio(v_tyre, v_road)

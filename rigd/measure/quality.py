@@ -127,3 +127,36 @@ def edge_shift_profile(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
                                                np.asarray(base, np.uint8), 3, use)
     idx = rows - y0
     return shift[idx], weight[idx]
+
+
+class EdgeCorrectionFilter:
+    """The edge-row correction as a fraction of the tyre's speed, averaged over the pairs.
+
+    The correction is geometry (the bulged sidewall's depth against the plane its
+    homography fits), so as a fraction of the speed it changes slowly, while one pair's
+    measurement of it is noisy: on a 22 mm bulge 0.8 % of the speed, more than the
+    homography's own scatter (0.4 %). An exponential average with gain `gain` keeps
+    sqrt(gain / (2 - gain)) of that noise (1: each pair's own, as measured)."""
+
+    def __init__(self, gain: float) -> None:
+        self.gain = gain
+        self.fraction: float | None = None  # the averaged correction / tyre speed
+        self._var = 0.0  # its variance, from the pairs' standard errors
+
+    def update(self, fraction: float, se: float) -> None:
+        if not (math.isfinite(fraction) and math.isfinite(se)):
+            return
+        if self.fraction is None:  # one pair: its own value and error
+            self.fraction, self._var = fraction, se * se
+            return
+        g = self.gain
+        self.fraction += g * (fraction - self.fraction)
+        # (tends to g / (2 - g) of one pair's variance: the first pairs' errors are not
+        # understated while the average still rests on a few)
+        self._var = (1.0 - g) ** 2 * self._var + g * g * se * se
+
+    @property
+    def se(self) -> float:
+        """Standard error of `fraction`."""
+        return math.sqrt(self._var)
+

@@ -110,6 +110,12 @@ class MeasureConfig:
     max_slip_sigma: float = 0.01  # standard error of the slip above this: not valid
     slip_range: tuple[float, float] = (-1.6, 0.8)  # physically plausible
 
+    @property
+    def low_speed_px(self) -> float:
+        """A pair whose road moves less than this (px) is LOW_SPEED: too short a baseline
+        for a slip, or for the quantities measured relative to the speed."""
+        return 0.5 * self.min_displacement_px
+
     def __post_init__(self) -> None:
         if self.tracker not in TRACKERS:
             raise ValueError(f"tracker must be one of {TRACKERS}, not {self.tracker!r}")

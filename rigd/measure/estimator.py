@@ -732,8 +732,8 @@ class SlipEstimator:
                                        block_px=c.dense_block_px,
                                        edge_rows_px=c.edge_rows_px,
                                        r_next=r_next)
-                if corr is not None and abs(v_tyre) * dt >= 0.5 * c.min_displacement_px:
-                    # (slower, as LOW_SPEED below: no fraction worth the name) One pair's
+                if corr is not None and abs(v_tyre) * dt >= c.low_speed_px:
+                    # (slower: no fraction worth the name) One pair's
                     # fraction is clipped to 1.5x the largest believed: a wild profile
                     # moves the average little, a real large correction still flags.
                     lim = 1.5 * c.max_edge_correction
@@ -811,7 +811,7 @@ class SlipEstimator:
         reason = Reason.OK
         if edge_fraction > c.max_edge_correction:
             reason = Reason.INCONSISTENT  # the tyre's motion does not describe its edge
-        elif abs(v_road) * dt < 0.5 * c.min_displacement_px:
+        elif abs(v_road) * dt < c.low_speed_px:
             reason = Reason.LOW_SPEED
         elif c.contact_method == "dense" and dense is None:
             reason = Reason.INCONSISTENT  # the contact row was not measured in this pair
@@ -989,7 +989,7 @@ class SlipEstimator:
         speed: a hundredth of 4000 px/s is 40 px/s.)"""
         vx, vy = v_road
         if not (math.isfinite(vx) and math.isfinite(vy)
-                and abs(vx) * dt >= 0.5 * self.config.min_displacement_px):
+                and abs(vx) * dt >= self.config.low_speed_px):
             return None
         self._road_dir_updates += 1
         gain = max(_ROAD_DIR_GAIN, 1.0 / self._road_dir_updates)

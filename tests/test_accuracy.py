@@ -498,3 +498,21 @@ def test_a_strongly_bulged_sidewall_is_corrected_by_the_averaged_edge_rows() -> 
           f" max {100 * e.max():.2f} points")
     assert e.size >= 0.97 * result.n  # 99.5 % measured
     assert _rms(e) <= 0.011 and e.max() <= 0.03  # 0.90 and 2.26 points measured
+
+
+def test_the_road_beside_the_tyre_is_not_taken_for_the_tyre_at_the_start() -> None:
+    """Seed 64 (3.8 m/s, no slip for 0.3 s) started 3 px below its contact row: the
+    first pair's tyre cluster is thin, and the fallback (the dominant motion of the
+    matches above the row that the road's motion does not explain) took the road seen
+    beside the tyre, which the road's fit below the row had not counted: it moved like
+    the road, TOO_FEW_TYRE, for the first 57 pairs (recorded failure)."""
+    scene = Scene(get_scenario("random", seed=64))
+    row = scene.truth(0).contact_y_px + 2.5
+    est = SlipEstimator(MeasureConfig(initial_contact_y_px=row),
+                        calibration=scene_lens(scene))
+    reasons = []
+    for i in range(40):
+        truth = scene.truth(i)
+        reasons.append(est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
+                       .reason)
+    assert reasons.count(Reason.OK) >= 38, reasons

@@ -500,6 +500,46 @@ def test_a_strongly_bulged_sidewall_is_corrected_by_the_averaged_edge_rows() -> 
     assert _rms(e) <= 0.011 and e.max() <= 0.03  # 0.90 and 2.26 points measured
 
 
+@pytest.mark.parametrize(("seed", "cy_px"), [(2, 170.0), (19, 320.0)],
+                         ids=["contact-high-in-the-image", "contact-low-in-the-image"])
+def test_a_contact_far_from_the_image_middle_is_located(seed: int, cy_px: float) -> None:
+    """A camera aimed lower or higher than the contact (its principal point moved: the
+    contact 70-80 px from the middle row, where the windows start). The first moving
+    pair locates the contact over the whole image (rigd.measure.locate). Recorded failure
+    before: seed 2 with the contact at row 170 never valid (TOO_FEW_TYRE: the tyre window
+    held road), seed 19 at row 320 never valid (NO_ROAD_PLANE)."""
+    scene = Scene(get_scenario("random", seed=seed, cy_px=cy_px))
+    est = SlipEstimator(calibration=scene_lens(scene))
+    errors: list[float] = []
+    n = 100
+    for i in range(n):
+        truth = scene.truth(i)
+        s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
+        if s.valid:
+            errors.append(s.slip - truth.slip)
+    assert est.located is not None
+    e = np.abs(errors)
+    print(f"\nseed {seed}, contact at row {cy_px:.0f}: located at row {est.located.y_px:.1f} "
+          f"(truth {scene.truth(0).contact_y_px:.1f}), valid {e.size}/{n - 1}, "
+          f"RMS {100 * _rms(e):.2f}, max {100 * e.max():.2f} points")
+    assert est.located.y_px == pytest.approx(scene.truth(0).contact_y_px, abs=4.0)
+    assert e.size >= 0.9 * (n - 1)
+    assert _rms(e) <= 0.01
+    assert e.max() <= MAX_VALID_ERROR
+
+
+def test_the_contact_is_not_located_on_a_still_pair() -> None:
+    """Nothing moves: the surfaces cannot be told apart, nothing is claimed (the
+    windows keep their start, a later pair tries again)."""
+    import cv2
+
+    from rigd.measure.locate import locate_contact
+
+    scene = Scene(get_scenario("random", seed=2))
+    image = scene.render(0)
+    assert locate_contact(image, image.copy(), cv2.SIFT_create(nfeatures=3000)) is None
+
+
 def test_the_road_beside_the_tyre_is_not_taken_for_the_tyre_at_the_start() -> None:
     """Seed 64 (3.8 m/s, no slip for 0.3 s) started 3 px below its contact row: the
     first pair's tyre cluster is thin, and the fallback (the dominant motion of the
@@ -508,7 +548,7 @@ def test_the_road_beside_the_tyre_is_not_taken_for_the_tyre_at_the_start() -> No
     the road, TOO_FEW_TYRE, for the first 57 pairs (recorded failure)."""
     scene = Scene(get_scenario("random", seed=64))
     row = scene.truth(0).contact_y_px + 2.5
-    est = SlipEstimator(MeasureConfig(initial_contact_y_px=row),
+    est = SlipEstimator(MeasureConfig(locate_attempts=0, initial_contact_y_px=row),
                         calibration=scene_lens(scene))
     reasons = []
     for i in range(40):

@@ -20,7 +20,7 @@ from rigd.measure.estimator import FrameFeatures, SlipEstimator
 from rigd.measure.types import Reason, SlipSample
 from rigd.runtime.measure_process import MeasureProcess
 
-N_FRAMES = 40
+N_FRAMES = 120  # 1.2 s: the first pair also locates the contact (~0.2 s here, more on a busy host)
 
 
 @pytest.fixture(scope="module")

@@ -248,6 +248,8 @@ def test_config_from_mapping_names_the_key() -> None:
     for gain in (0.0, 1.5):
         with pytest.raises(ConfigError, match="edge_correction_gain"):
             MeasureConfig.from_mapping({"edge_correction_gain": gain}, file="x.toml")
+    with pytest.raises(ConfigError, match="locate_attempts"):
+        MeasureConfig.from_mapping({"locate_attempts": -1}, file="x.toml")
 
 
 def test_the_edge_correction_is_averaged_over_the_pairs() -> None:

@@ -117,7 +117,7 @@ def _road_sift_shifts(sift: cv2.SIFT, img0: Image, img1: Image,
     off1 = np.array([0, max(0, y0 - dy - m)], np.float64)
     p0 = np.array([k.pt for k in k0], np.float64) + off0
     p1 = np.array([k.pt for k in k1], np.float64) + off1
-    i0, i1 = _ratio_matches(d0, d1, ratio)
+    i0, i1 = ratio_matches(d0, d1, ratio)
     a, b = p0[i0].reshape(-1, 2), p1[i1].reshape(-1, 2)
     along = np.abs(b[:, 1] - a[:, 1]) <= dy
     if int(along.sum()) < 6:
@@ -125,7 +125,7 @@ def _road_sift_shifts(sift: cv2.SIFT, img0: Image, img1: Image,
     return a[along, 1], b[along, 0] - a[along, 0]
 
 
-def _ratio_matches(d0: npt.NDArray[np.float32], d1: npt.NDArray[np.float32], ratio: float
+def ratio_matches(d0: npt.NDArray[np.float32], d1: npt.NDArray[np.float32], ratio: float
                    ) -> tuple[list[int], list[int]]:
     """Indices (in d0, in d1) of the nearest neighbours that pass Lowe's ratio test."""
     i0: list[int] = []
@@ -195,7 +195,7 @@ def sift_tyre_matches(sift: cv2.SIFT, img0: Image, img1: Image, rows: tuple[floa
         return Matches.empty()
     p0 = s0.points
     p1 = np.array([k.pt for k in k1], np.float64) + np.array(c1[:2], np.float64)
-    i0, i1 = _ratio_matches(d0, d1, ratio)
+    i0, i1 = ratio_matches(d0, d1, ratio)
     if not i0:
         return Matches.empty()
     a, b = p0[i0], p1[i1]

@@ -33,6 +33,13 @@ class MeasureConfig:
     # small: 10 give the accuracy of 20 on the scenes, for 13 % less LK time)
     # -- windows (steps 2, 4, 6) --------------------------------------------------------
     initial_contact_y_px: float | None = None  # None: the middle of the image
+    # without initial_contact_y_px the first moving pairs locate the contact over the
+    # whole image (rigd.measure.locate: SIFT, the road's and the tyre's motions, the dense
+    # edge; ~0.2 s once): a camera aimed higher or lower puts the contact beyond the
+    # reach of windows started mid-image (their columns stay as configured). At most
+    # this many pairs try, `locate_retry_s` apart (0: never; the windows start mid-image)
+    locate_attempts: int = 10
+    locate_retry_s: float = 0.5
     window_half_height_px: int = 70  # tyre above / road below the contact point
     window_margin_x_px: int = 16  # keep keypoints away from the left/right borders
     contact_x_px: float | None = None  # the window's centre column; None: image centre
@@ -131,6 +138,8 @@ class MeasureConfig:
                              "slip_rate_min_window_s in (0, 0.2] s")
         if not 0.0 < self.edge_correction_gain <= 1.0:
             raise ValueError("edge_correction_gain must be in (0, 1]")
+        if self.locate_attempts < 0 or self.locate_retry_s < 0:
+            raise ValueError("locate_attempts and locate_retry_s must be >= 0")
         if not 0.0 <= self.min_tyre_road_difference < 1.0:
             raise ValueError("min_tyre_road_difference must be in [0, 1)")
 

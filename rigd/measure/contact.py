@@ -90,6 +90,11 @@ class ContactPoint:
         self.t_ns = t_ns
         return self.y_px
 
+    def relocate(self, y_px: float) -> None:
+        """Start again from a row found elsewhere (`rigd.measure.locate`)."""
+        self.y_px = float(y_px)
+        self.rate_px_s = None
+
     def apply(self, estimate: float | None) -> float:
         """Eq. 7 with a new estimate made elsewhere (e.g. `dense_contact`)."""
         if estimate is None:

@@ -72,6 +72,7 @@ from rigd.measure.config import MeasureConfig
 from rigd.measure.contact import ContactPoint, DenseContact, dense_contact
 from rigd.measure.homography import fit_road_plane, transfer
 from rigd.measure.linefit import LineFit
+from rigd.measure.locate import LocatedContact, locate_contact
 from rigd.measure.matches import Matches
 from rigd.measure.motion import SurfaceMotion, fit_motion, recruit
 from rigd.measure.outliers import vertical_inliers
@@ -307,6 +308,15 @@ class SlipEstimator:
         # this frame's keypoints being detected beside its update (see `update`)
         self._incoming: tuple[FrameFeatures, _Detection] | None = None
         self._sift: cv2.SIFT | None = None  # bootstraps the tyre's motion (LK tracker)
+        # the contact located over the whole image (`locate_contact`) while no sample has
+        # been valid: attempts left, the earliest frame time of the next
+        c0 = self.config
+        self._locate_left = c0.locate_attempts if c0.initial_contact_y_px is None else 0
+        self._locate_next_ns: int | None = None
+        self._locate_sift: cv2.SIFT | None = None
+        self._ever_valid = False
+        #: what `locate_contact` found (None: not located, or not tried)
+        self.located: LocatedContact | None = None
         #: quality figures of the last measured pair (standard errors, residuals)
         self.last_quality: dict[str, float] = {}
         self.last_debug: PairDebug | None = None
@@ -377,7 +387,9 @@ class SlipEstimator:
             self._incoming = (features, _Detection(
                 lambda: self._detect_around(features, contact_y)))
         try:
-            return self._update(features, t_ns, frame)
+            sample = self._update(features, t_ns, frame)
+            self._ever_valid = self._ever_valid or sample.valid
+            return sample
         finally:
             self._start_incoming()  # if this update returned before tracking
 
@@ -493,6 +505,10 @@ class SlipEstimator:
         dt = (t_ns - past.t_ns) * 1e-9
         if dt <= 0:
             return self._sample(frame, t_ns, dt, Reason.FRAME_GAP)
+        if self._locate_left and not self._ever_valid and (
+                self._locate_next_ns is None or t_ns >= self._locate_next_ns):
+            self._locate(past.features.image, features.image, t_ns)
+            t = times.add("locate", t)
         r = contact.predict(past.t_ns)  # the row at frame t, where the dense search looks
         f0, f1 = self._keypoints(past, r), features
 
@@ -839,6 +855,26 @@ class SlipEstimator:
                             **counts)
 
     # -- helpers ---------------------------------------------------------------------------------
+    def _locate(self, img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
+                t_ns: int) -> None:
+        """One attempt to find the contact over the whole image; if found, the windows
+        move to its row. (Not to its column: the chord's centre is tens of px from the
+        point below the hub, and a window centred off the image's middle took in the road
+        beside the tyre: seeds 35 and 45 lost 17 % of their valid samples.)"""
+        c = self.config
+        self._locate_left -= 1
+        self._locate_next_ns = t_ns + round(c.locate_retry_s * 1e9)
+        if self._locate_sift is None:
+            # the whole image's keypoints (the tyre's are few among the road's)
+            self._locate_sift = cv2.SIFT_create(nfeatures=2 * c.max_keypoints)
+        found = locate_contact(img0, img1, self._locate_sift, ratio=max(c.sift_ratio, 0.8))
+        if found is None:
+            return
+        self._locate_left = 0
+        self.located = found
+        assert self.contact is not None
+        self.contact.relocate(found.y_px)
+
     def _keypoints(self, past: _Past, contact_y: float) -> FrameFeatures:
         """Frame t's features with keypoints covering the regions around `contact_y`
         (detected now if the tracker detects by region and they do not yet; kept with the

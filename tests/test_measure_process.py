@@ -15,6 +15,7 @@ import pytest
 
 from drivers.sim.scenarios import get_scenario
 from drivers.sim.scene import Scene
+from rigd.measure.config import MeasureConfig
 from rigd.measure.estimator import SlipEstimator
 from rigd.measure.types import Reason, SlipSample
 from rigd.runtime.measure_process import MeasureProcess, MeasureProcessLost
@@ -104,7 +105,8 @@ def test_preparing_the_next_pair_between_frames_changes_no_sample(
     try:
         runs: dict[bool, tuple[list[SlipSample], int]] = {}
         for prepare in (False, True):
-            est = SlipEstimator()
+            # (the contact not located: frame 0's tyre region is known ahead)
+            est = SlipEstimator(MeasureConfig(locate_attempts=0))
             spy = _CountingSift(cv2.SIFT_create(nfeatures=est.config.max_keypoints))
             est._sift = spy  # type: ignore[assignment]
             samples = [est.update(est.extract(images[0]), times[0], 0)]

@@ -413,7 +413,8 @@ class SlipEstimator:
             self._incoming[1].start()
         c = self.config
         if (sift_ahead and self._motion_pred is None and self._compensates
-                and self.contact is not None and self._history):
+                and self.contact is not None and self._history
+                and not self._locating()):  # (the region would move: SIFT for nothing)
             past = self._history[-1]
             h, w = past.features.image.shape[:2]
             win, _, cols = regions(self.contact.y_px, (h, w), c)
@@ -505,8 +506,7 @@ class SlipEstimator:
         dt = (t_ns - past.t_ns) * 1e-9
         if dt <= 0:
             return self._sample(frame, t_ns, dt, Reason.FRAME_GAP)
-        if self._locate_left and not self._ever_valid and (
-                self._locate_next_ns is None or t_ns >= self._locate_next_ns):
+        if self._locating() and (self._locate_next_ns is None or t_ns >= self._locate_next_ns):
             self._locate(past.features.image, features.image, t_ns)
             t = times.add("locate", t)
         r = contact.predict(past.t_ns)  # the row at frame t, where the dense search looks
@@ -855,6 +855,10 @@ class SlipEstimator:
                             **counts)
 
     # -- helpers ---------------------------------------------------------------------------------
+    def _locating(self) -> bool:
+        """Whether pairs still try to locate the contact (none valid yet, tries left)."""
+        return self._locate_left > 0 and not self._ever_valid
+
     def _locate(self, img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
                 t_ns: int) -> None:
         """One attempt to find the contact over the whole image; if found, the windows

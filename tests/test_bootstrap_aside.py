@@ -169,3 +169,18 @@ def test_the_measurement_process_bootstraps_aside_only_when_asked(
         else:
             assert Reason.BOOTSTRAPPING not in reasons
             assert [s.slip for s in got if s.valid] == [s.slip for s in want if s.valid]
+
+
+def test_a_pair_that_locates_the_contact_is_a_bootstrap_too(
+        frames: tuple[list[np.ndarray], list[int]]) -> None:
+    """Locating the contact (two whole frames' SIFT) takes as long as a bootstrap: such a
+    pair is run aside too, whatever the tracker; none once nothing is left to locate."""
+    from rigd.measure.config import MeasureConfig
+
+    images, times = frames
+    for config, expected in ((MeasureConfig(tracker="sift"), True),
+                             (MeasureConfig(tracker="sift", locate_attempts=0), False),
+                             (MeasureConfig(), True)):
+        est = SlipEstimator(config)
+        est.update(est.extract(images[0]), times[0], 0)
+        assert est.bootstraps_next(times[1]) is expected, config

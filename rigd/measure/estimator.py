@@ -426,10 +426,11 @@ class SlipEstimator:
     def bootstraps_next(self, t_ns: int) -> bool:
         """Whether an update with a frame at `t_ns` would bootstrap the tyre's motion (no
         motion known to predict it: the tyre-region SIFT, several frame periods of work)
-        rather than follow the motions it knows (a few ms) or start afresh (nothing)."""
-        if not self._compensates or self._motion_pred is not None or not self._history:
+        rather than follow the motions it knows (a few ms) or start afresh (nothing); or
+        would try to locate the contact (two whole frames' SIFT)."""
+        if not self._history or self._beyond_last_frame(t_ns):
             return False
-        return not self._beyond_last_frame(t_ns)
+        return self._locate_due(t_ns) or (self._compensates and self._motion_pred is None)
 
     def remember(self, features: FrameFeatures, t_ns: int, frame: int) -> None:
         """A frame kept unmeasured, as a partner for the next pairs: its sample went out
@@ -506,7 +507,7 @@ class SlipEstimator:
         dt = (t_ns - past.t_ns) * 1e-9
         if dt <= 0:
             return self._sample(frame, t_ns, dt, Reason.FRAME_GAP)
-        if self._locating() and (self._locate_next_ns is None or t_ns >= self._locate_next_ns):
+        if self._locate_due(t_ns):
             self._locate(past.features.image, features.image, t_ns)
             t = times.add("locate", t)
         r = contact.predict(past.t_ns)  # the row at frame t, where the dense search looks
@@ -858,6 +859,11 @@ class SlipEstimator:
     def _locating(self) -> bool:
         """Whether pairs still try to locate the contact (none valid yet, tries left)."""
         return self._locate_left > 0 and not self._ever_valid
+
+    def _locate_due(self, t_ns: int) -> bool:
+        """Whether the pair ending with a frame at `t_ns` tries to locate the contact."""
+        return self._locating() and (self._locate_next_ns is None
+                                     or t_ns >= self._locate_next_ns)
 
     def _locate(self, img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
                 t_ns: int) -> None:

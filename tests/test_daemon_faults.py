@@ -569,13 +569,14 @@ def test_a_camera_faster_than_the_measurement_sheds_frames_on_time(
     the frames that waited longer than `[pipeline] shed_after_s` go out at once, invalid
     with reason OVERLOAD (counted, recorded), and the measured ones stay fresh (hardly
     any STALE). With shedding off (0), the backlog makes most measured samples STALE: the
-    queue holds 16 frames, 160 ms at the measurement's pace, well past the 100 ms limit
-    (with 8, 80 ms, the share stale depended on the machine's speed: 34 % in one CI run)."""
+    queue holds 32 frames, 190-320 ms at the measurement's pace (6-10 ms a frame), well
+    past the 100 ms limit (with 16 frames and the measurement at 6 ms, 96 ms: 47 % stale
+    in one CI run; with 8, 34 %)."""
     text = _base_config(
         tmp_path / "rec", sensors="[sensors.gps]\nsource = \"off\"\n[sensors.laser]\n"
         "source = \"off\"\n[sensors.wft]\nsource = \"off\"\n",
         camera='scenario = "braking-ramp"\nfps = 300.0\n',
-        extra=f"[pipeline]\nshed_after_s = {shed_after_s}\nqueue_depth = 16\n")
+        extra=f"[pipeline]\nshed_after_s = {shed_after_s}\nqueue_depth = 32\n")
     cfg = parse_config(text, "overload.toml")
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)  # systemd's end of sd_notify
     notify.bind(str(tmp_path / "notify.sock"))

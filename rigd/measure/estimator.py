@@ -617,8 +617,7 @@ class SlipEstimator:
                 # to: the road seen beside the tyre, above the contact row, is road too
                 # (taken for the tyre, it moves like the road: seed 64 started 3 px low
                 # lost its first 57 pairs so, at zero slip)
-                explained = np.linalg.norm(transfer(road_motion.H, m.p0) - m.p1, axis=1) < thr
-                not_road = ~explained
+                not_road = ~_motion_kernels.inliers_of(road_motion.H, m.p0, m.p1, thr)
             cand = not_road & (m.p0[:, 1] < r - 0.5 * c.lk_window_px)
             alt = fit_motion(m.p0[cand], m.p1[cand], threshold_px=thr, min_points=c.min_tyre)
             if (alt is not None and not self._moves_like_road(alt, road_motion)

@@ -27,9 +27,9 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from rigd.measure._motion_kernels import inliers_of
 from rigd.measure.bootstrap import ratio_matches
 from rigd.measure.contact import dense_contact
-from rigd.measure.homography import transfer
 
 FloatArray = npt.NDArray[np.float64]
 Image = npt.NDArray[np.uint8]
@@ -57,10 +57,6 @@ class LocatedContact:
     n_tyre: int
 
 
-def _errors_px(h: FloatArray, p0: FloatArray, p1: FloatArray) -> FloatArray:
-    return np.asarray(np.linalg.norm(transfer(h, p0) - p1, axis=1))
-
-
 def _road_motion(p0: FloatArray, p1: FloatArray) -> FloatArray | None:
     """The homography of the lowest matches, grown to all it explains (refitted twice)."""
     n_seed = max(12, len(p0) * 15 // 100)
@@ -69,7 +65,7 @@ def _road_motion(p0: FloatArray, p1: FloatArray) -> FloatArray | None:
     for _ in range(2):
         if h is None:
             return None
-        road = _errors_px(h, p0, p1) < _ROAD_PX
+        road = inliers_of(h, p0, p1, _ROAD_PX)
         if road.sum() < _MIN_POINTS:
             return None
         refit, _ = cv2.findHomography(p0[road], p1[road], cv2.RANSAC, _ROAD_PX)
@@ -85,7 +81,7 @@ def _tyre_motion(p0: FloatArray, p1: FloatArray, road: npt.NDArray[np.bool_]
     if moving.sum() >= _MIN_POINTS:
         h, _ = cv2.findHomography(p0[moving], p1[moving], cv2.RANSAC, _TYRE_PX)
         if h is not None:
-            tyre = moving & (_errors_px(h, p0, p1) < _TYRE_PX)
+            tyre = moving & inliers_of(h, p0, p1, _TYRE_PX)
             # the tyre stands on the road: its matches lie above the road's
             if (tyre.sum() >= _MIN_POINTS
                     and np.median(p0[tyre, 1]) < np.median(p0[road, 1])):
@@ -127,7 +123,7 @@ def locate_contact(img0: Image, img1: Image, sift: cv2.SIFT, *, ratio: float = 0
     h_road = _road_motion(p0, p1)
     if h_road is None:
         return None
-    road = _errors_px(h_road, p0, p1) < _ROAD_PX
+    road = inliers_of(h_road, p0, p1, _ROAD_PX)
     if np.median(np.linalg.norm(p1[road] - p0[road], axis=1)) < _MIN_ROAD_SHIFT_PX:
         return None
     tyre = _tyre_motion(p0, p1, road)

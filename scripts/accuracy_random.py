@@ -1,6 +1,7 @@
 """Accuracy of the slip estimator on scenes drawn at random within the rig's envelope.
 
     python scripts/accuracy_random.py [--seeds 1-30] [--max-keypoints N]
+                                      [--set FIELD=VALUE] [--road-px-per-frame PX]
 
 Each seed is `get_scenario("random", seed=N)` (lens, camera placement and side, speed,
 slip profile, bounce, textures, exposure, JPEG; drivers/sim/scenarios.py), rendered and
@@ -22,7 +23,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from drivers.sim.scenarios import get_scenario
+from drivers.sim.scenarios import at_road_displacement, get_scenario
 from drivers.sim.scene import Scene
 from rigd.measure.config import MeasureConfig
 from rigd.sim_accuracy import measure_scene
@@ -36,9 +37,13 @@ def _seeds(text: str) -> list[int]:
     return out
 
 
-def measure(seed: int, config: MeasureConfig) -> tuple[float, float, float, str]:
+def measure(seed: int, config: MeasureConfig, road_px_per_frame: float | None = None
+            ) -> tuple[float, float, float, str]:
     """(valid fraction, RMS points, max points, a description of the scene)."""
-    scene = Scene(get_scenario("random", seed=seed))
+    cfg = get_scenario("random", seed=seed)
+    if road_px_per_frame is not None:
+        cfg = at_road_displacement(cfg, road_px_per_frame)
+    scene = Scene(cfg)
     cfg, cam = scene.config, scene.config.camera
     result = measure_scene(scene, config)
     what = (f"speed {cfg.kinematics.speed_m_s(0.0):5.2f} m/s, side {cam.side:+d}, "
@@ -54,6 +59,9 @@ def main() -> int:
                    help="override [measure] max_keypoints (corner density)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a MeasureConfig field (repeatable), e.g. lk_window_px=15")
+    p.add_argument("--road-px-per-frame", type=float, default=None, metavar="PX",
+                   help="scale each scene so the road moves PX a frame at the contact "
+                        "(speed up to 15 m/s, then a longer lens): the envelope's fast end")
     args = p.parse_args()
     try:
         seeds = _seeds(args.seeds)
@@ -81,7 +89,7 @@ def main() -> int:
     config = MeasureConfig(**overrides)  # type: ignore[arg-type]
     rows = []
     for seed in seeds:
-        valid, rms, worst, what = measure(seed, config)
+        valid, rms, worst, what = measure(seed, config, args.road_px_per_frame)
         rows.append((valid, rms, worst))
         print(f"seed {seed:3d}: {what}: valid {100 * valid:5.1f} %, RMS {rms:.2f}, "
               f"max {worst:.2f} points", flush=True)

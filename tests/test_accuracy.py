@@ -355,39 +355,58 @@ def test_a_dark_tyre_beside_a_rich_road_keeps_its_corners() -> None:
     assert e.max() <= MAX_VALID_ERROR
 
 
-def test_the_first_pairs_road_shift_at_speed_falls_back_to_sift() -> None:
-    """Seed 100 (14.8 m/s through a wide lens: the road 81 px a frame at the contact, more
-    below): phase correlation of the road's strips finds nothing in most pairs (the lower
-    strips shift by a good part of their width); the road's SIFT matches then give the
-    shift that seeds the first pair's tracking. Recorded failure: with the corners ranked
-    above and below the contact apart, no pair found the road for the first 48 frames."""
+@pytest.mark.parametrize(("seed", "px_per_frame", "sift_too"),
+                         [(100, None, True), (11, 150.0, False)])
+def test_the_first_pairs_road_motion_at_speed_is_found_by_blocks_or_sift(
+        seed: int, px_per_frame: float | None, sift_too: bool) -> None:
+    """The first pair's road motion where phase correlation of strips finds too little
+    overlap: the road's blocks matched by correlation (`road_block_motion`), or else its
+    SIFT matches (`road_sift_motion`), give the road's shift at the contact within 10 %
+    in each of the first 11 pairs. Seed 100: 14.8 m/s through a wide lens, 81 px a frame
+    (recorded failure: with no fallback, no pair found the road for the first 48 frames).
+    Seed 11 scaled to 150 px a frame at 15 m/s (a longer lens, the camera yawed 7 deg):
+    the SIFT fallback (then searching +-8 rows) found too few matches of its many alike
+    stones to pass Lowe's ratio test: 0 of 200 samples valid."""
     import cv2
 
-    from rigd.measure.bootstrap import road_shear_guess
+    from drivers.sim.scenarios import at_road_displacement
+    from rigd.measure.bootstrap import road_block_motion, road_sift_motion
+    from rigd.measure.homography import transfer
 
-    scene = Scene(get_scenario("random", seed=100))
+    cfg = get_scenario("random", seed=seed)
+    if px_per_frame is not None:
+        cfg = at_road_displacement(cfg, px_per_frame)
+    scene = Scene(cfg)
     est = SlipEstimator(calibration=scene_lens(scene))
     images = [est.extract(scene.render(i)).image for i in range(12)]
     sift = cv2.SIFT_create(nfeatures=1500)
-    fell_back = 0
     for i in range(len(images) - 1):
         truth = scene.truth(i + 1)
         cy = truth.contact_y_px
-        xs, ys = np.meshgrid(np.arange(110, 530, 20.0), np.arange(cy - 60, cy + 100, 10.0))
-        points = np.column_stack([xs.ravel(), ys.ravel()])
-        road_rows = (cy + 12, cy + 102)
         want_px = truth.v_road_contact_px_s * (truth.t_s - scene.truth(i).t_s)
-        plain = road_shear_guess(images[i], images[i + 1], points, cy, road_rows,
-                                 np.random.default_rng(0))
-        if plain is not None:
-            continue
-        fell_back += 1
-        got = road_shear_guess(images[i], images[i + 1], points, cy, road_rows,
-                               np.random.default_rng(0), sift=sift)
-        assert got is not None
-        road_h = got[1]
-        assert abs(road_h[0, 2] + road_h[0, 1] * cy - want_px) <= 0.15 * abs(want_px)
-    assert fell_back >= 5
+        at = np.array([[truth.contact_x_px, cy]])
+        found = [road_block_motion(images[i], images[i + 1], (int(cy), int(cy) + 102), 0.35)]
+        if sift_too:
+            found.append(road_sift_motion(sift, images[i], images[i + 1],
+                                          (110, int(cy), 530, int(cy) + 102), 0.75, 0.35))
+        for road_h in found:
+            assert road_h is not None
+            shift_px = float((transfer(road_h, at) - at)[0, 0])
+            assert abs(shift_px - want_px) <= 0.1 * abs(want_px)
+
+
+@pytest.mark.parametrize("seed", [11, 14])
+def test_a_road_moving_150_px_a_frame_is_measured(seed: int) -> None:
+    """The envelope's fast end: random scenes scaled to 150 px a frame at the contact
+    (15 m/s, a longer lens). Recorded failure: seeds 11 and 14 were never valid
+    (NO_ROAD_PLANE: no first-pair road motion, above); now the first pair's blocks."""
+    from drivers.sim.scenarios import at_road_displacement
+
+    scene = Scene(at_road_displacement(get_scenario("random", seed=seed), 150.0))
+    result = measure_scene(scene)
+    e = np.abs(result.errors)
+    assert e.size >= 0.9 * result.n
+    assert e.max() <= MAX_VALID_ERROR
 
 
 def test_a_pair_behind_a_fast_changing_slip_is_carried_to_its_frame() -> None:

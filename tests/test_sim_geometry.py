@@ -166,3 +166,23 @@ def test_rendered_motion_matches_the_geometry(constant_scene: Scene) -> None:
         got = _shift_px(a_rot, b, v - 10, v + 11, 290, 311, 60, min_corr=0.8)
         assert got[0] == pytest.approx(du, abs=0.4), (dy, got, du)
         assert got[1] == pytest.approx(dv, abs=0.4), (dy, got, dv)
+
+
+@pytest.mark.parametrize("px_per_frame", [30.0, 150.0, 200.0])
+def test_a_scene_scaled_to_a_road_displacement_moves_the_road_that_far(
+        px_per_frame: float) -> None:
+    """`at_road_displacement`: the road's displacement at the contact is the one asked for,
+    the speed no more than 15 m/s (the rest by the lens), the slip untouched."""
+    from drivers.sim.scenarios import at_road_displacement
+
+    base = get_scenario("random", seed=11)
+    cfg = at_road_displacement(base, px_per_frame)
+    truth = Scene(cfg).truth(0)
+    assert abs(truth.v_road_contact_px_s) / cfg.fps == pytest.approx(px_per_frame, rel=0.01)
+    assert cfg.kinematics.speed_m_s(0.0) <= 15.0 + 1e-9
+    assert truth.slip == pytest.approx(Scene(base).truth(0).slip, abs=1e-9)
+    if px_per_frame == 30.0:  # seed 11: 2.1 m/s through fx 451 px; 30 px by speed alone
+        assert cfg.camera.fx_px == base.camera.fx_px
+    else:  # at 15 m/s, and a longer lens
+        assert cfg.kinematics.speed_m_s(0.0) == pytest.approx(15.0)
+        assert cfg.camera.fx_px > base.camera.fx_px

@@ -31,6 +31,7 @@ from drivers.sim.config import (
     TyreConfig,
 )
 from drivers.sim.kinematics import Bounce, KinematicsConfig, Profile
+from drivers.sim.world import World
 
 
 def _bounce(seed_phase: float, amp_m: float = 0.004) -> tuple[Bounce, ...]:
@@ -211,6 +212,32 @@ _BUILDERS: dict[str, Callable[[], SceneConfig]] = {
 }
 
 SCENARIOS: tuple[str, ...] = tuple(_BUILDERS)
+
+
+def at_road_displacement(cfg: SceneConfig, px_per_frame: float,
+                         max_speed_m_s: float = 15.0) -> SceneConfig:
+    """`cfg` with the road moving `px_per_frame` at the contact point at its first frame:
+    the speed profile scaled, up to `max_speed_m_s` at the start, and the rest by a longer
+    lens (the focal length scaled, the field of view narrowed). RIG.md's envelope reaches
+    200 px a frame at up to 15 m/s: a close camera or a long lens at speed; the random
+    scenes draw up to 110 px."""
+    now = abs(World(cfg).truth(0).v_road_contact_px_s) / cfg.fps
+    if now <= 0 or px_per_frame <= 0:
+        raise ValueError(f"at_road_displacement: the road moves {now:.3g} px a frame, asked "
+                         f"for {px_per_frame:.3g}")
+    factor = px_per_frame / now
+    speed = cfg.kinematics.speed_m_s
+    v0 = abs(speed.keyframes[0][1])
+    by_speed = min(factor, max_speed_m_s / v0) if v0 > 0 else 1.0
+    by_lens = factor / by_speed
+    kin = dataclasses.replace(cfg.kinematics, speed_m_s=dataclasses.replace(
+        speed, keyframes=tuple((t, v * by_speed) for t, v in speed.keyframes),
+        sine_amplitude=speed.sine_amplitude * by_speed))
+    cam = dataclasses.replace(cfg.camera, fx_px=cfg.camera.fx_px * by_lens,
+                              fy_px=cfg.camera.fy_px * by_lens)
+    out = dataclasses.replace(cfg, kinematics=kin, camera=cam)
+    out.validate()
+    return out
 
 _SIZE_KEYS = {"width_px", "height_px"}
 

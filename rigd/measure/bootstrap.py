@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from rigd.measure.homography import transfer
 from rigd.measure.linefit import fit_line
 from rigd.measure.matches import Matches
 
@@ -47,7 +48,8 @@ def strip_shifts(a: npt.NDArray[np.float32], b: npt.NDArray[np.float32], strip: 
 
 def road_shear_guess(img0: Image, img1: Image, p: FloatArray, contact_y: float,
                      road_rows: tuple[float, float], rng: np.random.Generator,
-                     sift: cv2.SIFT | None = None, ratio: float = 0.75
+                     sift: cv2.SIFT | None = None, ratio: float = 0.75,
+                     max_dy_ratio: float = 0.35
                      ) -> tuple[FloatArray, FloatArray, FloatArray] | None:
     """(displacement guess per point, road motion, tyre motion) for a pair without a model:
     the road's shift in strips of rows below the contact by phase correlation of high-passed
@@ -55,8 +57,11 @@ def road_shear_guess(img0: Image, img1: Image, p: FloatArray, contact_y: float,
     zero). One shift for the whole region fails at speed: parallax shears it by tens of
     pixels. Above the contact, the paper's no-slip start: the tyre moves like the road at
     the contact row. Where fewer than three strips correlate (at speed the lower strips
-    shift by a good part of their width and blur), the shear is fitted to the road's SIFT
-    matches instead, if `sift` is given. None when the region is too small or nothing
+    shift by a good part of their width and blur, and a yawed camera sees the road move
+    down or up the image by several rows too), the road's motion is the homography of its
+    blocks matched by correlation (`road_block_motion`), or of its SIFT matches if that
+    fails and `sift` is given (`max_dy_ratio`: the vertical motion allowed a match, as a
+    fraction of its horizontal one). None when the region is too small or nothing
     correlates."""
     strip = 24
     h_img, w_img = img0.shape[:2]
@@ -77,10 +82,13 @@ def road_shear_guess(img0: Image, img1: Image, p: FloatArray, contact_y: float,
         centres, shifts = strip_shifts(a_img, b_img, strip // 2,
                                        round(float(np.median(shifts))))
     yc, sh = centres + y_lo, shifts
-    if yc.size < 3 and sift is not None:
-        matched = _road_sift_shifts(sift, img0, img1, (x0, y_lo, x1, y_hi), ratio)
-        if matched is not None:
-            yc, sh = matched
+    if yc.size < 3:
+        road_h = road_block_motion(img0, img1, (y_lo, y_hi), max_dy_ratio)
+        if road_h is None and sift is not None:
+            road_h = road_sift_motion(sift, img0, img1, (x0, y_lo, x1, y_hi), ratio,
+                                       max_dy_ratio)
+        if road_h is not None:
+            return _motions_from_road_homography(road_h, p, contact_y)
     if not yc.size:
         return None
     y = np.maximum(p[:, 1], contact_y)
@@ -96,33 +104,106 @@ def road_shear_guess(img0: Image, img1: Image, p: FloatArray, contact_y: float,
     return np.column_stack([a + b * y, np.zeros_like(y)]), road_h, tyre_h
 
 
-def _road_sift_shifts(sift: cv2.SIFT, img0: Image, img1: Image,
-                      region: tuple[int, int, int, int], ratio: float
-                      ) -> tuple[FloatArray, FloatArray] | None:
-    """(rows, horizontal shifts) of the road's SIFT matches from `region` (x0, y0, x1, y1)
-    of frame t into the same rows of frame t+k, any column (SIFT finds a match however
-    far it moved); matches that move vertically by more than a few pixels are dropped
-    (the road's motion is along the rows). None with fewer than six."""
+def road_sift_motion(sift: cv2.SIFT, img0: Image, img1: Image,
+                      region: tuple[int, int, int, int], ratio: float, max_dy_ratio: float
+                      ) -> FloatArray | None:
+    """The road's homography (frame t -> t+k) from SIFT matches of `region` (x0, y0, x1, y1)
+    of frame t, searched in frame t+k over every column (SIFT finds a match however far it
+    moved) and the rows a match may reach moving along the road (vertically up to a few px
+    plus `max_dy_ratio` of its horizontal motion: a yawed camera). RANSAC at 3 px; None
+    with fewer than eight inliers or under half the plausible matches."""
     h, w = img0.shape[:2]
     x0, y0, x1, y1 = region
     m = _SIFT_MARGIN_PX
-    dy = 8
+    dy_fixed = 8.0
+    band = int(dy_fixed + max_dy_ratio * w)
     k0, d0 = _sift_in(sift, img0, (max(0, x0 - m), max(0, y0 - m), min(w, x1 + m),
                                    min(h, y1 + m)), region)
-    k1, d1 = _sift_in(sift, img1, (0, max(0, y0 - dy - m), w, min(h, y1 + dy + m)),
-                      (0, max(0, y0 - dy), w, min(h, y1 + dy)))
-    if d0 is None or d1 is None or len(k0) < 6 or len(k1) < 2:
+    b0, b1 = max(0, y0 - band), min(h, y1 + band)
+    k1, d1 = _sift_in(sift, img1, (0, max(0, b0 - m), w, min(h, b1 + m)), (0, b0, w, b1))
+    if d0 is None or d1 is None or len(k0) < 8 or len(k1) < 2:
         return None
     off0 = np.array([max(0, x0 - m), max(0, y0 - m)], np.float64)
-    off1 = np.array([0, max(0, y0 - dy - m)], np.float64)
+    off1 = np.array([0, max(0, b0 - m)], np.float64)
     p0 = np.array([k.pt for k in k0], np.float64) + off0
     p1 = np.array([k.pt for k in k1], np.float64) + off1
-    i0, i1 = ratio_matches(d0, d1, ratio)
-    a, b = p0[i0].reshape(-1, 2), p1[i1].reshape(-1, 2)
-    along = np.abs(b[:, 1] - a[:, 1]) <= dy
-    if int(along.sum()) < 6:
+    # Lowe's ratio test among the candidates a match along the road could reach: against
+    # every keypoint of the band, the road's repeated texture fails it for most.
+    dx = p1[None, :, 0] - p0[:, None, 0]
+    dy = p1[None, :, 1] - p0[:, None, 1]
+    i0, i1 = ratio_matches_among(d0, d1, np.abs(dy) <= dy_fixed + max_dy_ratio * np.abs(dx),
+                                 ratio)
+    return _consensus_homography(p0[i0], p1[i1])
+
+
+def road_block_motion(img0: Image, img1: Image, rows: tuple[int, int], max_dy_ratio: float
+                      ) -> FloatArray | None:
+    """The road's homography (frame t -> t+k) from blocks of frame t's road rows (64 x 16
+    px, across the whole width) found in frame t+k by normalised cross-correlation, at
+    half resolution (4x fewer pixels to correlate, and the parallax shear inside a block
+    halved). A block's arrangement of several stones is unique where a single stone's
+    SIFT descriptor is not: on a road of many alike stones moving a third of the image a
+    frame, Lowe's ratio test rejects most SIFT matches, and phase correlation of strips
+    sees too little overlap. A block counts if its peak is clear (>= 0.4, and 0.1 above
+    the best away from it) and its motion runs along the road (vertically up to 8 px plus
+    `max_dy_ratio` of its horizontal motion). None with fewer than eight consistent."""
+    w = img0.shape[1]
+    a = cv2.pyrDown(img0).astype(np.float32)
+    b = cv2.pyrDown(img1).astype(np.float32)
+    bw, bh = 32, 8  # block, half-resolution px
+    band = int((8 + max_dy_ratio * w / 2) / 2)  # rows searched above and below a block
+    y_lo, y_hi = max(0, rows[0] // 2), min(a.shape[0], rows[1] // 2)
+    src: list[tuple[float, float]] = []
+    dst: list[tuple[float, float]] = []
+    for y in range(y_lo, y_hi - bh + 1, bh):
+        b0, b1 = max(0, y - band), min(b.shape[0], y + bh + band)
+        for x in range(0, a.shape[1] - bw + 1, 24):
+            block = a[y:y + bh, x:x + bw]
+            if float(block.std()) < 2.0:  # no texture to correlate
+                continue
+            ncc = cv2.matchTemplate(b[b0:b1], block, cv2.TM_CCOEFF_NORMED)
+            _, peak, _, (px, py) = cv2.minMaxLoc(ncc)
+            ncc[max(0, py - 6):py + 7, max(0, px - 12):px + 13] = -1.0
+            dx, dy = 2.0 * (px - x), 2.0 * (b0 + py - y)
+            if (peak >= 0.4 and float(ncc.max()) < peak - 0.1
+                    and abs(dy) <= 8.0 + max_dy_ratio * abs(dx)):
+                c = (2.0 * x + bw, 2.0 * y + bh)  # the block's centre, full-resolution px
+                src.append(c)
+                dst.append((c[0] + dx, c[1] + dy))
+    if len(src) < 8:
         return None
-    return a[along, 1], b[along, 0] - a[along, 0]
+    return _consensus_homography(np.asarray(src, np.float64), np.asarray(dst, np.float64))
+
+
+def _consensus_homography(a: FloatArray, b: FloatArray) -> FloatArray | None:
+    """RANSAC homography (3 px) of the correspondences a -> b (N, 2); None unless at least
+    eight and half of them agree."""
+    if a.shape[0] < 8:
+        return None
+    H, mask = cv2.findHomography(a.reshape(-1, 1, 2), b.reshape(-1, 1, 2), cv2.RANSAC, 3.0,
+                                 maxIters=500, confidence=0.995)
+    if H is None or mask is None:
+        return None
+    n_in = int(mask.sum())
+    if n_in < 8 or n_in < 0.5 * a.shape[0]:
+        return None
+    return np.asarray(H, np.float64)
+
+
+def _motions_from_road_homography(road_h: FloatArray, p: FloatArray, contact_y: float
+                                  ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(displacement guess per point, road motion, tyre motion) from the road's homography:
+    the road's points (below the contact row) move by it; the tyre (above) is shifted like
+    the road at the contact row under the points' middle column (the no-slip start)."""
+    x_mid = float(np.median(p[:, 0])) if p.shape[0] else 0.0
+    at_contact = np.array([[x_mid, contact_y]], np.float64)
+    shift = transfer(road_h, at_contact)[0] - at_contact[0]
+    tyre_h = np.array([[1.0, 0.0, shift[0]], [0.0, 1.0, shift[1]], [0.0, 0.0, 1.0]])
+    below = p[:, 1] > contact_y
+    guess = np.empty_like(p)
+    guess[below] = transfer(road_h, p[below]) - p[below]
+    guess[~below] = shift
+    return guess, road_h, tyre_h
 
 
 def ratio_matches(d0: npt.NDArray[np.float32], d1: npt.NDArray[np.float32], ratio: float
@@ -135,6 +216,25 @@ def ratio_matches(d0: npt.NDArray[np.float32], d1: npt.NDArray[np.float32], rati
             i0.append(pair[0].queryIdx)
             i1.append(pair[0].trainIdx)
     return i0, i1
+
+
+def ratio_matches_among(d0: npt.NDArray[np.float32], d1: npt.NDArray[np.float32],
+                        allowed: npt.NDArray[np.bool_], ratio: float
+                        ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
+    """Indices (in d0, in d1) of the nearest neighbours that pass Lowe's ratio test, each
+    descriptor of d0 compared only with those of d1 that `allowed` (len(d0), len(d1))
+    marks; one with a single allowed candidate passes if it has one."""
+    a = d0.astype(np.float64)
+    b = d1.astype(np.float64)
+    dist2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)
+    dist2 = np.where(allowed, np.maximum(dist2, 0.0), np.inf)
+    if dist2.shape[1] < 2:
+        return np.zeros(0, np.intp), np.zeros(0, np.intp)
+    two = np.partition(dist2, 1, axis=1)[:, :2]
+    best = np.argmin(dist2, axis=1)
+    ok = np.isfinite(two[:, 0]) & (np.sqrt(two[:, 0]) < ratio * np.sqrt(two[:, 1]))
+    i0 = np.flatnonzero(ok)
+    return i0, best[i0]
 
 
 @dataclass(frozen=True, slots=True)

@@ -1174,7 +1174,8 @@ class SlipEstimator:
         # No model yet: the road's shear from phase correlation (bootstrap.py).
         first = road_shear_guess(f0.image, f1.image, p, contact_y, road_rows, self._rng,
                                  sift=self._bootstrap_sift() if self._compensates else None,
-                                 ratio=self.config.sift_ratio)
+                                 ratio=self.config.sift_ratio,
+                                 max_dy_ratio=self.config.max_dy_ratio)
         if first is None:
             return None
         guess, road_h, tyre_h = first

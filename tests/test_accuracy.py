@@ -559,6 +559,35 @@ def test_the_contact_is_not_located_on_a_still_pair() -> None:
     assert locate_contact(image, image.copy(), cv2.SIFT_create(nfeatures=3000)) is None
 
 
+@pytest.mark.parametrize(("seed", "px_per_frame"), [(28, 150.0), (11, 200.0)])
+def test_the_contact_is_not_located_on_the_road_at_speed(seed: int,
+                                                         px_per_frame: float) -> None:
+    """At the envelope's fast end SIFT loses most of the near road's matches (alike stones
+    a third of the image apart). Recorded failures: seed 28 at 150 px a frame located the
+    contact 70 px low (the road beside the tyre taken for the road, the tyre for the
+    tyre, the chord found under both); seed 11 at 200 px 72 px low (the near road's upper
+    rows, which the lowest matches' homography did not explain, taken for the tyre). Both
+    were never valid (TOO_FEW_TYRE: the windows held road). Now the first is refused (no
+    road seen below the chord), the second's two motions are found one plane; either
+    way the windows start mid-image, where these cameras see the contact."""
+    from drivers.sim.scenarios import at_road_displacement
+
+    scene = Scene(at_road_displacement(get_scenario("random", seed=seed), px_per_frame))
+    est = SlipEstimator(calibration=scene_lens(scene))
+    errors: list[float] = []
+    n = 100
+    for i in range(n):
+        truth = scene.truth(i)
+        s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
+        if s.valid:
+            errors.append(s.slip - truth.slip)
+    if est.located is not None:
+        assert est.located.y_px == pytest.approx(scene.truth(0).contact_y_px, abs=6.0)
+    e = np.abs(errors)
+    assert e.size >= 0.9 * (n - 1)
+    assert e.max() <= MAX_VALID_ERROR
+
+
 def test_the_road_beside_the_tyre_is_not_taken_for_the_tyre_at_the_start() -> None:
     """Seed 64 (3.8 m/s, no slip for 0.3 s) started 3 px below its contact row: the
     first pair's tyre cluster is thin, and the fallback (the dominant motion of the

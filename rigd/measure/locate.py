@@ -11,12 +11,15 @@ moving pair locates the contact over the whole image:
    explains, is the road plane's motion.
 3. The tyre: the largest rigid motion (a homography of the sidewall plane) among the
    moving matches the road does not explain, lying above the road; or, if there is none,
-   the matches fixed in the image (a locked wheel).
+   the matches fixed in the image (a locked wheel). If one homography explains the road
+   and this "tyre" alike, it was road seen higher up (the lowest matches' homography
+   extrapolates poorly): the road takes it in and the tyre is looked for again.
 4. Its lowest matches per column give the edge roughly (a keypoint sits a few px above
    it); `dense_contact` with both motions, on a band from there down, gives the chord.
 
-Nothing is returned unless the road moves and the chord spans several column blocks; the
-caller then keeps its start (and may try a later pair).
+Nothing is returned unless the road moves, the chord spans several column blocks and
+road is seen below it (a chord under every road match is the road beside the tyre taken
+for the road); the caller then keeps its start (and may try a later pair).
 """
 
 from __future__ import annotations
@@ -92,6 +95,21 @@ def _tyre_motion(p0: FloatArray, p1: FloatArray, road: npt.NDArray[np.bool_]
     return None
 
 
+def _one_plane(p0: FloatArray, p1: FloatArray, road: npt.NDArray[np.bool_],
+               tyre: npt.NDArray[np.bool_]) -> FloatArray | None:
+    """The homography of road and tyre together if it explains nine in ten of each (the
+    two are one plane's motion), else None. A turning tyre and the road it rolls on move
+    alike only along the contact; over the sidewall's rows they part."""
+    both = road | tyre
+    h, _ = cv2.findHomography(p0[both], p1[both], cv2.RANSAC, _ROAD_PX)
+    if h is None:
+        return None
+    for part in (road, tyre):
+        if inliers_of(h, p0[part], p1[part], _ROAD_PX).mean() < 0.9:
+            return None
+    return np.asarray(h, np.float64)
+
+
 def _coarse_chord(tyre_p: FloatArray) -> tuple[float, tuple[float, float]] | None:
     """(row, column span) of the lowest tyre matches: per column bin the second lowest
     (one stray match does not set it), the bins within a few px of the lowest."""
@@ -127,6 +145,12 @@ def locate_contact(img0: Image, img1: Image, sift: cv2.SIFT, *, ratio: float = 0
     if np.median(np.linalg.norm(p1[road] - p0[road], axis=1)) < _MIN_ROAD_SHIFT_PX:
         return None
     tyre = _tyre_motion(p0, p1, road)
+    if tyre is not None and _one_plane(p0, p1, road, tyre[1]) is not None:
+        # the "tyre" is road seen higher up (the lowest matches' homography, from a band
+        # of rows, extrapolated poorly): the road grown by it, the tyre looked for again
+        h_road = _one_plane(p0, p1, road, tyre[1])
+        road = inliers_of(h_road, p0, p1, _ROAD_PX)
+        tyre = _tyre_motion(p0, p1, road)
     if tyre is None:
         return None
     h_tyre, on_tyre = tyre
@@ -140,6 +164,10 @@ def locate_contact(img0: Image, img1: Image, sift: cv2.SIFT, *, ratio: float = 0
                           rows=(y_low - _BAND_ABOVE_PX, y_low + _BAND_BELOW_PX),
                           cols=(x_lo - 2 * _BIN_PX, x_hi + 2 * _BIN_PX))
     if dense is None or dense.n_blocks < _MIN_CHORD_BLOCKS:
+        return None
+    if int((p0[road, 1] > dense.y_px).sum()) < _MIN_POINTS:
+        # the road is seen below the contact: a chord under the road's matches came from
+        # road beside the tyre taken for the road (the near road's matches lost at speed)
         return None
     return LocatedContact(dense.x_px, dense.y_px, dense.n_blocks, int(road.sum()),
                           int(on_tyre.sum()))

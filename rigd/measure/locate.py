@@ -145,10 +145,11 @@ def locate_contact(img0: Image, img1: Image, sift: cv2.SIFT, *, ratio: float = 0
     if np.median(np.linalg.norm(p1[road] - p0[road], axis=1)) < _MIN_ROAD_SHIFT_PX:
         return None
     tyre = _tyre_motion(p0, p1, road)
-    if tyre is not None and _one_plane(p0, p1, road, tyre[1]) is not None:
+    merged = None if tyre is None else _one_plane(p0, p1, road, tyre[1])
+    if merged is not None:
         # the "tyre" is road seen higher up (the lowest matches' homography, from a band
         # of rows, extrapolated poorly): the road grown by it, the tyre looked for again
-        h_road = _one_plane(p0, p1, road, tyre[1])
+        h_road = merged
         road = inliers_of(h_road, p0, p1, _ROAD_PX)
         tyre = _tyre_motion(p0, p1, road)
     if tyre is None:

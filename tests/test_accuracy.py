@@ -519,6 +519,18 @@ def test_a_strongly_bulged_sidewall_is_corrected_by_the_averaged_edge_rows() -> 
     assert _rms(e) <= 0.011 and e.max() <= 0.03  # 0.90 and 2.26 points measured
 
 
+def _first_frames(scene: Scene, n: int) -> tuple[SlipEstimator, np.ndarray]:
+    """The estimator after the first n frames of `scene`, and its valid samples' |error|."""
+    est = SlipEstimator(calibration=scene_lens(scene))
+    errors: list[float] = []
+    for i in range(n):
+        truth = scene.truth(i)
+        s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
+        if s.valid:
+            errors.append(s.slip - truth.slip)
+    return est, np.abs(errors)
+
+
 @pytest.mark.parametrize(("seed", "cy_px"), [(2, 170.0), (19, 320.0)],
                          ids=["contact-high-in-the-image", "contact-low-in-the-image"])
 def test_a_contact_far_from_the_image_middle_is_located(seed: int, cy_px: float) -> None:
@@ -528,16 +540,9 @@ def test_a_contact_far_from_the_image_middle_is_located(seed: int, cy_px: float)
     before: seed 2 with the contact at row 170 never valid (TOO_FEW_TYRE: the tyre window
     held road), seed 19 at row 320 never valid (NO_ROAD_PLANE)."""
     scene = Scene(get_scenario("random", seed=seed, cy_px=cy_px))
-    est = SlipEstimator(calibration=scene_lens(scene))
-    errors: list[float] = []
     n = 100
-    for i in range(n):
-        truth = scene.truth(i)
-        s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
-        if s.valid:
-            errors.append(s.slip - truth.slip)
+    est, e = _first_frames(scene, n)
     assert est.located is not None
-    e = np.abs(errors)
     print(f"\nseed {seed}, contact at row {cy_px:.0f}: located at row {est.located.y_px:.1f} "
           f"(truth {scene.truth(0).contact_y_px:.1f}), valid {e.size}/{n - 1}, "
           f"RMS {100 * _rms(e):.2f}, max {100 * e.max():.2f} points")
@@ -573,17 +578,10 @@ def test_the_contact_is_not_located_on_the_road_at_speed(seed: int,
     from drivers.sim.scenarios import at_road_displacement
 
     scene = Scene(at_road_displacement(get_scenario("random", seed=seed), px_per_frame))
-    est = SlipEstimator(calibration=scene_lens(scene))
-    errors: list[float] = []
     n = 100
-    for i in range(n):
-        truth = scene.truth(i)
-        s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
-        if s.valid:
-            errors.append(s.slip - truth.slip)
+    est, e = _first_frames(scene, n)
     if est.located is not None:
         assert est.located.y_px == pytest.approx(scene.truth(0).contact_y_px, abs=6.0)
-    e = np.abs(errors)
     assert e.size >= 0.9 * (n - 1)
     assert e.max() <= MAX_VALID_ERROR
 

@@ -2,9 +2,10 @@
 
 Motion-compensated tracking needs a predicted motion per surface. For the first pair
 there is none: the road's shift is measured by phase correlation in strips of rows below
-the contact (parallax shears it, so one shift per strip), the tyre is assumed to move like
-the road at the contact row (the paper's no-slip start), and the tyre's actual motion is
-bootstrapped from SIFT matches, which are invariant to its rotation.
+the contact (parallax shears it, so one shift per strip; at speed, where the strips
+overlap too little, its blocks are matched by correlation), the tyre is assumed to move
+like the road at the contact row (the paper's no-slip start), and the tyre's actual
+motion is bootstrapped from SIFT matches, which are invariant to its rotation.
 """
 
 from __future__ import annotations
@@ -105,8 +106,8 @@ def road_shear_guess(img0: Image, img1: Image, p: FloatArray, contact_y: float,
 
 
 def road_sift_motion(sift: cv2.SIFT, img0: Image, img1: Image,
-                      region: tuple[int, int, int, int], ratio: float, max_dy_ratio: float
-                      ) -> FloatArray | None:
+                     region: tuple[int, int, int, int], ratio: float, max_dy_ratio: float
+                     ) -> FloatArray | None:
     """The road's homography (frame t -> t+k) from SIFT matches of `region` (x0, y0, x1, y1)
     of frame t, searched in frame t+k over every column (SIFT finds a match however far it
     moved) and the rows a match may reach moving along the road (vertically up to a few px
@@ -223,7 +224,8 @@ def ratio_matches_among(d0: npt.NDArray[np.float32], d1: npt.NDArray[np.float32]
                         ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
     """Indices (in d0, in d1) of the nearest neighbours that pass Lowe's ratio test, each
     descriptor of d0 compared only with those of d1 that `allowed` (len(d0), len(d1))
-    marks; one with a single allowed candidate passes if it has one."""
+    marks; a descriptor with a single allowed candidate passes (none to confuse it with),
+    one with none is not matched."""
     a = d0.astype(np.float64)
     b = d1.astype(np.float64)
     dist2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)

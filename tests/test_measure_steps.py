@@ -284,18 +284,22 @@ def test_the_edge_correction_is_averaged_over_the_pairs() -> None:
 
 # -- surface motions, dense contact edge ------------------------------------------------------
 
-def test_motion_velocity_is_the_instantaneous_one() -> None:
-    """A wheel turning 0.43 rad per frame about (300, 100): the generator's velocity at
-    (300, 300) is omega * 200 px; the centred chord overestimates it by tan(a/2)/(a/2)."""
+@pytest.mark.parametrize(("a", "radius_px"), [(0.43, 200.0), (0.51, 500.0), (1.2, 150.0)])
+def test_motion_velocity_is_the_instantaneous_one(a: float, radius_px: float) -> None:
+    """A wheel turning `a` rad per frame about a hub `radius_px` above (300, 300): the
+    generator's velocity there is omega * radius; the centred chord overestimates it by
+    tan(a/2)/(a/2). Recorded failure: at 0.51 rad (29 degrees, 15 m/s) 500 px from the
+    hub the generator was refused (an entry of X over 0.8) and the chord's 2.2 % read
+    instead (seed 18 scaled to 190 px a frame: 2.4 slip points off on every fourth pair)."""
     from rigd.measure.motion import SurfaceMotion
 
-    a, dt = 0.43, 0.01
+    dt = 0.01
     rot = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1.0]])
-    t = np.array([[1.0, 0, 300], [0, 1.0, 100], [0, 0, 1.0]])
+    t = np.array([[1.0, 0, 300], [0, 1.0, 300 - radius_px], [0, 0, 1.0]])
     h = t @ rot @ np.linalg.inv(t)
     m = SurfaceMotion(h, np.ones(1, bool), 0.0, np.zeros((1, 2)), np.zeros((1, 2)))
     vx, vy = m.velocity_at((300.0, 300.0), dt)
-    assert vx == pytest.approx(-a / dt * 200, rel=1e-9)
+    assert vx == pytest.approx(-a / dt * radius_px, rel=1e-9)
     assert vy == pytest.approx(0.0, abs=1e-6)
     chord = m.displacement_at((300.0, 300.0))[0] / dt
     assert chord / vx == pytest.approx(math.tan(a / 2) / (a / 2), rel=1e-6)

@@ -77,7 +77,7 @@ class SurfaceMotion:
 
         L is computed once per motion (the ordered stage asks for a dozen points near the
         contact), in coordinates centred on the first point asked for and scaled to O(1)
-        (the logarithm's series needs a small motion there); the velocity of any point q
+        (the logarithm's series is best conditioned there); the velocity of any point q
         is then the projective flow (L q)_xy - q_xy (L q)_z, exactly what centring on q
         itself would give (log(T H T^-1) = T log(H) T^-1)."""
         gen = self._generator(c_xy)
@@ -105,21 +105,29 @@ class SurfaceMotion:
         out: _Generator | None = None
         if det > 0:
             x = hn / det ** (1.0 / 3.0) - np.eye(3)
-            if float(np.abs(x).max()) <= 0.8:
-                # log A = 2 sum_j Y^(2j+1) / (2j+1), Y = (A - I)(A + I)^-1 = X (X + 2I)^-1:
-                # the Mercator series' logarithm, but |Y| ~ |X| / 2 and only odd powers,
-                # so a handful of terms instead of ~15.
+            # log A = 2 sum_j Y^(2j+1) / (2j+1), Y = (A - I)(A + I)^-1 = X (X + 2I)^-1:
+            # the Mercator series' logarithm, but |Y| ~ |X| / 2 and only odd powers, so a
+            # handful of terms instead of ~15. It converges where A's eigenvalues have a
+            # positive real part: a turn under 90 degrees, however far the surface shifts
+            # (a shift's part of Y is nilpotent). Accepted only once its terms have died
+            # out: a bound on X's entries (0.8 before) refused a wheel turning 29 degrees
+            # a frame 200 px from the centre, and its chord fallback read the tyre 2.2 %
+            # fast (seed 18 at 190 px a frame: 2.4 slip points on every fourth pair).
+            try:
                 y = x @ np.linalg.inv(x + 2.0 * np.eye(3))
+            except np.linalg.LinAlgError:  # a half turn
+                y = None
+            if y is not None:
                 y2 = y @ y
                 term = y
                 log = y.copy()
-                for j in range(1, 40):
+                for j in range(1, 60):
                     term = term @ y2
                     log += term / (2 * j + 1)
                     if float(np.abs(term).max()) < 1e-13:
+                        log *= 2.0
+                        out = (log.ravel().tolist(), (cx, cy))
                         break
-                log *= 2.0
-                out = (log.ravel().tolist(), (cx, cy))
         self._cache["gen"] = out
         return out
 

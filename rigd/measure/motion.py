@@ -111,8 +111,9 @@ class SurfaceMotion:
             # positive real part: a turn under 90 degrees, however far the surface shifts
             # (a shift's part of Y is nilpotent). Accepted only once its terms have died
             # out: a bound on X's entries (0.8 before) refused a wheel turning 29 degrees
-            # a frame 200 px from the centre, and its chord fallback read the tyre 2.2 %
-            # fast (seed 18 at 190 px a frame: 2.4 slip points on every fourth pair).
+            # a frame with the point far from the hub (500 px in the test), and its chord
+            # fallback read the tyre 2.2 % fast (seed 18 at 190 px a frame: 2.4 slip
+            # points on every fourth pair).
             try:
                 y = x @ np.linalg.inv(x + 2.0 * np.eye(3))
             except np.linalg.LinAlgError:  # a half turn

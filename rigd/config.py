@@ -126,6 +126,9 @@ class CanConfig:
     #: with SlipValid=0 and reason STALE: a value that late (a host stall, a backlog) is
     #: no longer the wheel's state. 0.1 s: ten frame periods, as camera.stall_timeout_s
     max_sample_age_s: float = field(default=0.1, metadata=_range(0.001, 10.0))
+    #: socketcan only: read the controller's state and error counters from the kernel
+    #: (rtnetlink, as `ip -details link show` does) once a second, besides its error frames
+    poll_link_state: bool = True
     #: python-can log of every frame sent and received (.asc/.blf); empty: none
     log_file: str = ""
 

@@ -677,6 +677,63 @@ def test_controller_state_changes_are_reported_and_slip_goes_on(
     assert set(brake.e2e(SLIP_ID, SLIP_DATA_ID)[1:]) == {E2eStatus.OK}
 
 
+def test_the_kernels_account_of_the_controller_is_polled_and_reported(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """Once a second the daemon reads the controller's state from the kernel (here the
+    link messages the kernel would send, through the same decoding): a controller already
+    bus-off at start, with restart-ms 0, is reported as an error with the way out; its
+    going error-passive, an unreadable poll, and its return to active are each reported,
+    and the slip stream to the brake controller goes on throughout."""
+    import logging
+
+    from test_can_link_state import BUS_OFF, ERROR_ACTIVE, ERROR_PASSIVE, kernel_link
+
+    from rigd.canbus.link_state import LinkState, LinkStateError, link_state_of
+    from rigd.config import load_config
+
+    answers: list[Any] = [kernel_link("can", BUS_OFF, tx=256, rx=0, restart_ms=0),
+                          kernel_link("can", ERROR_PASSIVE, tx=130, rx=0, restart_ms=0),
+                          LinkStateError("CAN interface 'can0': netlink busy"),
+                          kernel_link("can", ERROR_ACTIVE, tx=0, rx=0, restart_ms=0)]
+    reads = 0
+
+    def reader() -> LinkState:
+        nonlocal reads
+        answer = answers[min(reads, len(answers) - 1)]
+        reads += 1
+        if isinstance(answer, LinkStateError):
+            raise answer
+        link = link_state_of(answer)
+        assert link is not None
+        return link
+
+    cfg_path, channel = _write_config(tmp_path, {"scenario": "slow-drive", "fps": 25.0},
+                                      sensors="off")
+    daemon = Daemon(load_config(cfg_path), link_reader=reader)
+    brake = BrakeController(channel)
+    with caplog.at_level(logging.INFO, logger="rigd.runtime.daemon"):
+        try:
+            summary = daemon.run(duration_s=4.5)
+        finally:
+            brake.stop()
+    assert summary.error is None and reads >= 4
+    states = [(r.levelno, r.getMessage()) for r in caplog.records
+              if re.search(r"controller \S+ \(TX errors", r.getMessage())]
+    assert [m.split("controller ")[1].split(" ")[0] for _, m in states] == [
+        "bus-off", "passive", "active"]
+    assert states[0][0] == logging.ERROR and "TX errors 256" in states[0][1]
+    assert any("restart-ms is 0" in r.getMessage() and "type can restart" in r.getMessage()
+               for r in caplog.records if r.levelno == logging.ERROR)
+    assert daemon.can_link_errors == 1
+    assert any("state unread (1 times so far): CAN interface 'can0': netlink busy"
+               in r.getMessage() for r in caplog.records)
+    assert summary.can_bus["worst"] == "BUS_OFF" and summary.can_bus["state"] == "ACTIVE"
+    assert summary.can_bus["changes"] == 3
+    # the slip stream went on through it, every sample in sequence
+    assert len(brake.decoded(SLIP_ID)) == summary.samples > 0
+    assert set(brake.e2e(SLIP_ID, SLIP_DATA_ID)[1:]) == {E2eStatus.OK}
+
+
 # -- live view ------------------------------------------------------------------------
 
 

@@ -10,6 +10,7 @@ these frames and reports every change.
 
     decode(msg) -> ErrorFrame                 what one error frame says
     BusStateTracker.update(msg) -> BusState | None   the new state, when it changed
+    BusStateTracker.observe(state, tx, rx)           the same for the kernel's account
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ class BusState(enum.IntEnum):
     WARNING = 1  # a counter >= 96
     PASSIVE = 2  # a counter >= 128: this node may no longer signal errors actively
     BUS_OFF = 3  # TX counter > 255: the controller left the bus until restarted
+    STOPPED = 4  # the interface is down or gone (the kernel says so; no error frame does)
 
     @property
     def label(self) -> str:
@@ -117,6 +119,19 @@ class BusStateTracker:
         new = frame.state
         if new is None or new is self.state:
             return None
+        return self._enter(new)
+
+    def observe(self, state: BusState, tx_errors: int | None = None,
+                rx_errors: int | None = None) -> BusState | None:
+        """Take the state the kernel reports for the link (`rigd.canbus.link_state`);
+        the new state if it changed, else None."""
+        if tx_errors is not None:
+            self.tx_errors, self.rx_errors = tx_errors, rx_errors
+        if state is self.state:
+            return None
+        return self._enter(state)
+
+    def _enter(self, new: BusState) -> BusState:
         self.state = new
         self.changes += 1
         self.worst = max(self.worst, new)

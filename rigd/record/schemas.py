@@ -204,7 +204,8 @@ _JSON_TOPICS = [
          "frame_to_can_latency_ms": _NUM, "recorder": _OBJECT, "can_bus": _OBJECT},
         required=[],
         descriptions={"stage_ms": "per-stage processing time, ms",
-                      "can_bus": "CAN controller state from its error frames",
+                      "can_bus": ("CAN controller state from its error frames and the "
+                                  "kernel's link state"),
                       "frame_to_can_latency_ms": "frame received to slip on CAN, ms"},
     ),
     _topic(

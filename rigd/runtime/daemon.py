@@ -34,6 +34,7 @@ from drivers.camera import open_camera
 from drivers.camera.base import Camera
 from drivers.camera.errors import BackendUnavailable, CameraError
 from rigd.canbus.error_frames import BusState, BusStateTracker
+from rigd.canbus.link_state import LinkState, LinkStateError, LinkStatePoller
 from rigd.config import Config, to_dict
 from rigd.errors import ConfigError, RigdError
 from rigd.runtime.health import (
@@ -221,6 +222,7 @@ class Daemon:
         extra_publishers: list[Publisher] | None = None,
         recorder_open_file: Callable[[Path], IO[bytes]] | None = None,
         bus_opener: Callable[[], can.BusABC] | None = None,
+        link_reader: Callable[[], LinkState] | None = None,
     ) -> None:
         self.config = config
         self._camera = camera
@@ -242,6 +244,10 @@ class Daemon:
         # how the CAN bus is opened (and reopened after failures); tests inject a bus
         # that fails; default: python-can from [can]
         self._bus_opener = bus_opener
+        # how the controller's state is read from the kernel once a second; default: over
+        # rtnetlink on socketcan (`[can] poll_link_state`), none on other interfaces
+        self._link_reader = link_reader
+        self._bus_lock = threading.Lock()  # error frames and link polls share the tracker
         self.health = HealthMonitor(config.health.window)
         self._stop = threading.Event()
         self._ready_sent = False
@@ -260,8 +266,11 @@ class Daemon:
         #: the receive side of the bus: frames heard, error frames among them (bus
         #: trouble the controller reported), receive calls that failed (bus-off, link down)
         self.can_rx: dict[str, int] = {"frames": 0, "error_frames": 0, "failures": 0}
-        #: the controller's fault-confinement state, as its error frames report it
+        #: the controller's fault-confinement state, as its error frames and the kernel's
+        #: link state report it
         self.can_bus = BusStateTracker()
+        #: link-state reads that failed (netlink errors), counted and logged sparsely
+        self.can_link_errors = 0
 
     # -- control ----------------------------------------------------------------------
     def request_stop(self) -> None:
@@ -323,6 +332,7 @@ class Daemon:
             return open_bus(cfg.can.interface, cfg.can.channel, cfg.can.bitrate)
 
         self._bus = opener()
+        self._start_link_polling()
         can_log = CanLog(self._can_log_path) if self._can_log_path else None
         self._sender = CanSender(self._bus, can_log, opener=opener)
         # closers run in reverse: the sender (bus) closes before the log flushes
@@ -534,15 +544,55 @@ class Daemon:
                     log.exception("CAN frame %r not handled", msg)
 
     def _bus_state(self, msg: can.Message) -> None:
-        """An error frame: the controller's state, each change logged (bus-off as an error:
-        no slip reaches the brake controller until the controller restarts)."""
-        new = self.can_bus.update(msg)
-        if new is None:
-            return
-        level = (logging.ERROR if new is BusState.BUS_OFF
+        """An error frame: the controller's state, each change logged."""
+        with self._bus_lock:
+            new = self.can_bus.update(msg)
+            if new is not None:
+                self._log_bus_state(new)
+
+    def _log_bus_state(self, new: BusState) -> None:
+        """A change of the controller's state, logged (bus-off and stopped as errors: no
+        slip reaches the brake controller until the controller is back)."""
+        level = (logging.ERROR if new >= BusState.BUS_OFF
                  else logging.INFO if new is BusState.ACTIVE else logging.WARNING)
         log.log(level, "CAN %s:%s controller %s", self.config.can.interface,
                 self.config.can.channel, self.can_bus.describe())
+
+    def _start_link_polling(self) -> None:
+        """On SocketCAN, the kernel's account of the controller, read once a second:
+        error frames miss a state that was there before the daemon started, a driver that
+        reports no changes, and an interface taken down or unplugged."""
+        cfg = self.config.can
+        if self._link_reader is None and cfg.interface == "socketcan" and cfg.poll_link_state:
+            try:
+                poller = LinkStatePoller(cfg.channel)
+            except LinkStateError as err:
+                log.warning("CAN controller state not read from the kernel: %s", err)
+                return
+            self._closers.append(("can link state", poller.close))
+            self._link_reader = poller.read
+        self._poll_link_state()
+
+    def _poll_link_state(self) -> None:
+        reader = self._link_reader
+        if reader is None:
+            return
+        try:
+            link = reader()
+        except LinkStateError as err:
+            self.can_link_errors += 1
+            n = self.can_link_errors
+            if n in (1, 10, 100) or n % 1000 == 0:
+                log.warning("CAN controller state unread (%d times so far): %s", n, err)
+            return
+        with self._bus_lock:
+            new = self.can_bus.observe(link.state, link.tx_errors, link.rx_errors)
+            if new is not None:
+                self._log_bus_state(new)
+        if new is BusState.BUS_OFF and link.restart_ms == 0:
+            log.error("CAN %s: restart-ms is 0, so the controller stays bus-off until "
+                      "`ip link set %s type can restart` (systemd/rigd-can.service sets 100)",
+                      self.config.can.channel, self.config.can.channel)
 
     # -- health loop: status on CAN, sd_notify, readout, diagnostics --------------------
     def _health_loop(self) -> None:
@@ -579,6 +629,7 @@ class Daemon:
         return s.since_frame_s <= limit and s.since_can_ok_s <= limit
 
     def _every_second(self, snap: HealthSnapshot) -> None:
+        self._poll_link_state()
         line = status_text(snap)
         alarm = self.recorder.alarm if self.recorder is not None else None
         if alarm:

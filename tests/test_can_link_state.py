@@ -11,7 +11,7 @@ import pytest
 from pyroute2.netlink.rtnl.ifinfmsg import ifinfmsg
 
 from rigd.canbus.error_frames import BusState, BusStateTracker
-from rigd.canbus.link_state import LinkStateError, LinkStatePoller, link_state_of
+from rigd.canbus.link_state import LinkStateError, LinkStatePoller, describe, link_state_of
 
 RTM_NEWLINK = 16
 # enum can_state (linux/can/netlink.h)
@@ -104,3 +104,16 @@ def test_the_tracker_follows_the_kernels_account() -> None:
     assert tracker.observe(BusState.ACTIVE, 0, 0) is BusState.ACTIVE
     assert tracker.changes == 3 and tracker.worst is BusState.STOPPED
     assert tracker.describe() == "active (TX errors 0, RX errors 0)"
+
+
+def test_a_link_is_described_as_ip_details_would() -> None:
+    passive = link_state_of(kernel_link("can", ERROR_PASSIVE, tx=130, rx=0, restart_ms=100))
+    stuck = link_state_of(kernel_link("can", BUS_OFF, restart_ms=0))
+    assert passive is not None and stuck is not None
+    assert describe(passive) == "error-passive, TX errors 130, RX errors 0, restart-ms 100"
+    assert describe(stuck) == "bus-off, restart-ms 0 (stays bus-off until restarted by hand)"
+    poller = LinkStatePoller("rigdnocan0")
+    try:
+        assert describe(poller.read()) == "absent"
+    finally:
+        poller.close()

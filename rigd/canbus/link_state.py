@@ -12,6 +12,7 @@ netlink protocol and decodes the CAN attributes.
     read_link_state(channel)  -> LinkState (STOPPED, "ABSENT" for no such interface), or
                                  LinkStateError naming the interface (not a CAN device)
     link_state_of(msg)        -> LinkState of one RTM_NEWLINK message; None: not CAN
+    describe(link)            -> "error-passive, TX errors 130, RX errors 0, restart-ms 100"
     LinkStatePoller(channel)  -> read() on one netlink socket kept open; close()
 """
 
@@ -100,6 +101,21 @@ class LinkStatePoller:
 
     def close(self) -> None:
         self._ipr.close()
+
+
+def describe(link: LinkState) -> str:
+    """As `rigd devices` shows it: "error-passive, TX errors 130, RX errors 0, restart-ms
+    100"; an absent interface reads "absent"."""
+    if link.kernel_state == "ABSENT":
+        return "absent"
+    parts = [link.kernel_state.lower().replace("_", "-")]
+    if link.tx_errors is not None:
+        parts.append(f"TX errors {link.tx_errors}, RX errors {link.rx_errors}")
+    if link.restart_ms is not None:
+        parts.append(f"restart-ms {link.restart_ms}"
+                     + (" (stays bus-off until restarted by hand)" if link.restart_ms == 0
+                        else ""))
+    return ", ".join(parts)
 
 
 def read_link_state(channel: str) -> LinkState:

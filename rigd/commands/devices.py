@@ -49,9 +49,21 @@ def _can(timeout_s: float) -> list[str]:
         configs = can.detect_available_configs(interfaces=["socketcan"], timeout=timeout_s)
     except Exception as err:  # a plugin failing to probe must not hide the other devices
         return [f"  (CAN detection failed: {err})"]
-    lines = [f"  {c.get('interface')}: {c.get('channel')}" for c in configs]
+    lines = [f"  {c.get('interface')}: {c.get('channel')}{_link(str(c.get('channel')))}"
+             for c in configs]
     lines.append("  virtual: any channel name (in-process bus, used by the simulated rig)")
     return lines
+
+
+def _link(channel: str) -> str:
+    """The controller's state as the kernel reports it, e.g. " (error-active, TX errors 0,
+    RX errors 0, restart-ms 100)"; empty where it cannot be read."""
+    from rigd.canbus.link_state import LinkStateError, describe, read_link_state
+
+    try:
+        return f" ({describe(read_link_state(channel))})"
+    except LinkStateError:
+        return ""
 
 
 def _serial() -> list[str]:

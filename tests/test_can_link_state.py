@@ -94,6 +94,13 @@ def test_the_kernel_is_asked_about_real_interfaces() -> None:
         poller.close()
 
 
+def test_a_netlink_failure_is_an_error_naming_the_interface() -> None:
+    poller = LinkStatePoller("lo")
+    poller.close()  # its socket gone: what a read gets when netlink fails under it
+    with pytest.raises(LinkStateError, match="CAN interface 'lo': .*Bad file descriptor"):
+        poller.read()
+
+
 def test_the_tracker_follows_the_kernels_account() -> None:
     tracker = BusStateTracker()
     assert tracker.observe(BusState.ACTIVE, 0, 0) is None  # already so: no change

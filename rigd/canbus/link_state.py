@@ -18,6 +18,7 @@ netlink protocol and decodes the CAN attributes.
 
 from __future__ import annotations
 
+import errno
 from dataclasses import dataclass
 from typing import Any
 
@@ -87,8 +88,11 @@ class LinkStatePoller:
     def read(self) -> LinkState:
         try:
             links = self._ipr.get_links(ifname=self.channel)
-        except Exception as err:  # pyroute2's NetlinkError (ENODEV) and socket errors
-            raise LinkStateError(f"CAN interface {self.channel!r}: {err}") from err
+        except Exception as err:  # pyroute2's NetlinkError and socket errors
+            if getattr(err, "code", None) == errno.ENODEV:  # how some versions say "none"
+                links = ()
+            else:
+                raise LinkStateError(f"CAN interface {self.channel!r}: {err}") from err
         if not links:  # unplugged (a USB adapter) or never there: nothing can be sent
             return LinkState(BusState.STOPPED, "ABSENT")
         state = link_state_of(links[0])

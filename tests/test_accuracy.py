@@ -409,6 +409,20 @@ def test_a_road_moving_150_px_a_frame_is_measured(seed: int) -> None:
     assert e.max() <= MAX_VALID_ERROR
 
 
+def test_a_blurred_sidewall_turning_29_degrees_a_frame_is_bootstrapped_at_once() -> None:
+    """Seed 10 at 150 px a frame (the tyre turning 29 degrees a frame, 7 px of motion
+    blur, a plain sidewall near the tread): SIFT matched 0-5 points in the window's rows,
+    too few to agree on a motion. Recorded failure: TOO_FEW_TYRE for the first 42 frames;
+    now the sidewall higher up (lettering, rim) predicts the tyre from the first pair."""
+    from drivers.sim.scenarios import at_road_displacement
+
+    scene = Scene(at_road_displacement(get_scenario("random", seed=10), 150.0))
+    n = 20
+    _, e = _first_frames(scene, n)
+    assert e.size >= 15  # of the 19 pairs
+    assert e.max() <= MAX_VALID_ERROR
+
+
 def test_a_pair_behind_a_fast_changing_slip_is_carried_to_its_frame() -> None:
     """Seed 120 (0.6 m/s, so pairs three frames long; the slip ramps from -45 to -87 % in
     0.35 s): a pair's slip is its interval's mean, 15 ms behind the later frame it is sent

@@ -97,7 +97,7 @@ def test_the_kernel_is_asked_about_real_interfaces() -> None:
 def test_a_netlink_failure_is_an_error_naming_the_interface() -> None:
     poller = LinkStatePoller("lo")
     poller.close()  # its socket gone: what a read gets when netlink fails under it
-    with pytest.raises(LinkStateError, match="CAN interface 'lo': .*Bad file descriptor"):
+    with pytest.raises(LinkStateError, match=r"CAN interface 'lo': .*Bad file descriptor"):
         poller.read()
 
 

@@ -227,6 +227,9 @@ _ROAD_DIR_GAIN = 0.02
 _ROAD_DIR_MIN_PAIRS = 10
 
 
+_TALL_BOOTSTRAP = 3.0  # the taller bootstrap region's height, in window heights (above)
+
+
 def _sift_tyre_prediction(m: Matches, frames: int) -> FloatArray | None:
     """The tyre's motion (3x3) that most of the bootstrap's SIFT matches agree on, as a
     rotation, scale and shift (four parameters: robust with a dozen matches, and enough
@@ -541,11 +544,26 @@ class SlipEstimator:
             sift_m = sift_tyre_matches(self._bootstrap_sift(), f0.image, f1.image,
                                        (win[0], r), (x_lo, x_hi), max_dy, c.sift_ratio,
                                        first=past.sift)
+            tyre_prediction = _sift_tyre_prediction(sift_m, k)
+            if tyre_prediction is None:
+                # Too few agree in the window's rows (a plain or blurred sidewall near the
+                # tread, turning 30 degrees a frame at speed): the sidewall higher up, to
+                # three window heights above the contact (its lettering, the rim, which
+                # turn with it), gives SIFT more to match; only here: it costs ~3x more.
+                top = max(0.0, r - _TALL_BOOTSTRAP * (r - win[0]))
+                tall = sift_tyre_matches(self._bootstrap_sift(), f0.image, f1.image,
+                                         (top, r), (x_lo, x_hi), max_dy, c.sift_ratio)
+                tall_prediction = _sift_tyre_prediction(tall, k)
+                if tall_prediction is not None:
+                    # the prediction from all of them; into the measurement only those in
+                    # the window's rows (higher up, the rim is another plane)
+                    tyre_prediction = tall_prediction
+                    sift_m = tall.select(tall.p0[:, 1] >= win[0])
             # The first motions are coarse (a shear from phase correlation, SIFT's few
             # matches): their residuals at speed are beyond one level's reach, so the
             # warped frame is tracked with the plain tracker's pyramid.
             m = self._track_compensated(f0, f1, select, r, self._initial_motion[0],
-                                        _sift_tyre_prediction(sift_m, k), levels=c.lk_levels)
+                                        tyre_prediction, levels=c.lk_levels)
             m = _concat(m, sift_m)
         else:
             track = self.tracker.match(f0, f1, select, guess, max_dy)

@@ -423,6 +423,23 @@ def test_a_blurred_sidewall_turning_29_degrees_a_frame_is_bootstrapped_at_once()
     assert e.max() <= MAX_VALID_ERROR
 
 
+def test_a_locked_wheel_at_speed_is_valid_though_its_contact_row_wanders() -> None:
+    """Seed 12 at 200 px a frame brakes to a locked wheel (slip -1) from frame ~80: a still
+    tyre on a road moving 200 px a frame, where the contact row is hard to pin down (its
+    estimate jumps 20-30 px a pair) and does not matter (the slip is -1 on every row).
+    Recorded failure: every other pair of the lock INCONSISTENT (the row's innovation over
+    its limit), though within 0.01 points; now the limit holds only where the row changes
+    the slip."""
+    from drivers.sim.scenarios import at_road_displacement
+
+    scene = Scene(at_road_displacement(get_scenario("random", seed=12), 200.0))
+    n = 110
+    assert scene.truth(85).slip == pytest.approx(-1.0, abs=1e-3)  # locked by then
+    _, e = _first_frames(scene, n)
+    assert e.size >= 0.97 * (n - 1)
+    assert e.max() <= MAX_VALID_ERROR
+
+
 def test_a_pair_behind_a_fast_changing_slip_is_carried_to_its_frame() -> None:
     """Seed 120 (0.6 m/s, so pairs three frames long; the slip ramps from -45 to -87 % in
     0.35 s): a pair's slip is its interval's mean, 15 ms behind the later frame it is sent

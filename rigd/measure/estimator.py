@@ -861,8 +861,13 @@ class SlipEstimator:
             reason = Reason.TOO_FEW_TYRE
         elif not (c.slip_range[0] <= slip <= c.slip_range[1]) or not sigma <= c.max_slip_sigma:
             reason = Reason.INCONSISTENT
-        elif abs(contact.last_innovation_px) > c.contact_max_innovation_px:
-            reason = Reason.INCONSISTENT  # the contact point is not where the data says
+        elif (abs(contact.last_innovation_px) > c.contact_max_innovation_px
+              and not sens * abs(contact.last_innovation_px) <= c.max_slip_sigma):
+            # The contact point is not where the data says, and that matters: at the row
+            # the data says, the slip would differ by more than the limit. (A locked
+            # wheel's slip is -1 on every row; its contact, where a still tyre meets a
+            # moving road, is hard to pin down and need not be.)
+            reason = Reason.INCONSISTENT
         if reason is Reason.OK:
             self._recent_slips.append((t_mid_ns, mean_slip))
         times.add("slip", t)

@@ -2,6 +2,7 @@
 
     python scripts/accuracy_random.py [--seeds 1-30] [--max-keypoints N]
                                       [--set FIELD=VALUE] [--road-px-per-frame PX]
+                                      [--scene SECTION.FIELD=VALUE]
 
 Each seed is `get_scenario("random", seed=N)` (lens, camera placement and side, speed,
 slip profile, bounce, textures, exposure, JPEG; drivers/sim/scenarios.py), rendered and
@@ -9,7 +10,9 @@ measured frame by frame with the scene's own lens as calibration (what a good
 checkerboard calibration of that camera gives). Prints one line per seed (the scene's
 main parameters, valid fraction, RMS and max error of the valid samples in slip points)
 and a summary: the method is judged on scenes it was not tuned on, and a valid sample
-more than 5 points off would be a defect (the summary counts them).
+more than 5 points off would be a defect (the summary counts them). `--scene` sets a
+scene parameter outside the drawn ranges (e.g. texture.road_stone_grey_std=10, a road of
+low contrast; imaging.exposure_s=0.001): how the method fares on scenes unlike its own.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from drivers.sim.config import SceneConfig
 from drivers.sim.scenarios import at_road_displacement, get_scenario
 from drivers.sim.scene import Scene
 from rigd.measure.config import MeasureConfig
@@ -37,10 +41,29 @@ def _seeds(text: str) -> list[int]:
     return out
 
 
-def measure(seed: int, config: MeasureConfig, road_px_per_frame: float | None = None
-            ) -> tuple[float, float, float, str]:
+def scene_override(cfg: SceneConfig, item: str) -> SceneConfig:
+    """`cfg` with one SECTION.FIELD=VALUE set (section: camera, tyre, imaging, texture);
+    ValueError naming the item when there is no such field."""
+    path, _, text = item.partition("=")
+    section, _, name = path.partition(".")
+    part = getattr(cfg, section, None)
+    if not text or not dataclasses.is_dataclass(part) or name not in {
+            f.name for f in dataclasses.fields(part)}:
+        raise ValueError(f"--scene {item!r}: expected SECTION.FIELD=VALUE, e.g. "
+                         "texture.road_stone_grey_std=10")
+    try:
+        value = type(getattr(part, name))(float(text))
+    except ValueError:
+        raise ValueError(f"--scene {item!r}: {text!r} is not a number") from None
+    return dataclasses.replace(cfg, **{section: dataclasses.replace(part, **{name: value})})
+
+
+def measure(seed: int, config: MeasureConfig, road_px_per_frame: float | None = None,
+            scene_items: tuple[str, ...] = ()) -> tuple[float, float, float, str]:
     """(valid fraction, RMS points, max points, a description of the scene)."""
     cfg = get_scenario("random", seed=seed)
+    for item in scene_items:
+        cfg = scene_override(cfg, item)
     if road_px_per_frame is not None:
         cfg = at_road_displacement(cfg, road_px_per_frame)
     scene = Scene(cfg)
@@ -62,7 +85,16 @@ def main() -> int:
     p.add_argument("--road-px-per-frame", type=float, default=None, metavar="PX",
                    help="scale each scene so the road moves PX a frame at the contact "
                         "(speed up to 15 m/s, then a longer lens): the envelope's fast end")
+    p.add_argument("--scene", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="set a scene parameter (repeatable), e.g. "
+                        "texture.road_stone_grey_std=10 or imaging.exposure_s=0.001")
     args = p.parse_args()
+    try:
+        for item in args.scene:
+            scene_override(get_scenario("random", seed=1), item)
+    except ValueError as err:
+        print(f"accuracy_random: {err}", file=sys.stderr)
+        return 2
     try:
         seeds = _seeds(args.seeds)
     except ValueError:
@@ -89,7 +121,8 @@ def main() -> int:
     config = MeasureConfig(**overrides)  # type: ignore[arg-type]
     rows = []
     for seed in seeds:
-        valid, rms, worst, what = measure(seed, config, args.road_px_per_frame)
+        valid, rms, worst, what = measure(seed, config, args.road_px_per_frame,
+                                          tuple(args.scene))
         rows.append((valid, rms, worst))
         print(f"seed {seed:3d}: {what}: valid {100 * valid:5.1f} %, RMS {rms:.2f}, "
               f"max {worst:.2f} points", flush=True)

@@ -440,6 +440,25 @@ def test_a_locked_wheel_at_speed_is_valid_though_its_contact_row_wanders() -> No
     assert e.max() <= MAX_VALID_ERROR
 
 
+def test_a_plain_sidewalls_outline_is_not_taken_for_the_tyre() -> None:
+    """Seed 4 with a plain sidewall (no lettering, a tenth of the dust: outside the drawn
+    textures). The bootstrap's SIFT prediction of the tyre's turn was the road's shift
+    (the road beside the tyre in the region's rows won its consensus: 0.07 degrees for
+    7.1), the sidewall's few corners near the contact went with the road, and the corners
+    of the tyre's outline (its tread seen edge-on, sliding along the silhouette at a
+    quarter of the turn) were taken for the tyre. Recorded failure: every valid sample
+    64-72 points off (slip -0.7 for -0.06), with standard errors under a point. Now the
+    prediction leaves out the matches the road's first motion explains. (Later in this
+    scene one pair still reads 6.4 points off: open.)"""
+    cfg = get_scenario("random", seed=4)
+    cfg = dataclasses.replace(cfg, texture=dataclasses.replace(
+        cfg.texture, tyre_lettering=0.0, tyre_dust=0.1))
+    n = 40
+    _, e = _first_frames(Scene(cfg), n)
+    assert e.size >= 0.9 * (n - 1)
+    assert e.max() <= MAX_VALID_ERROR
+
+
 def test_a_pair_behind_a_fast_changing_slip_is_carried_to_its_frame() -> None:
     """Seed 120 (0.6 m/s, so pairs three frames long; the slip ramps from -45 to -87 % in
     0.35 s): a pair's slip is its interval's mean, 15 ms behind the later frame it is sent

@@ -230,10 +230,16 @@ _ROAD_DIR_MIN_PAIRS = 10
 _TALL_BOOTSTRAP = 3.0  # the taller bootstrap region's height, in window heights (above)
 
 
-def _sift_tyre_prediction(m: Matches, frames: int) -> FloatArray | None:
+def _sift_tyre_prediction(m: Matches, frames: int, road_h: FloatArray | None = None
+                          ) -> FloatArray | None:
     """The tyre's motion (3x3) that most of the bootstrap's SIFT matches agree on, as a
     rotation, scale and shift (four parameters: robust with a dozen matches, and enough
-    to predict the tracking); None with fewer than six in agreement."""
+    to predict the tracking); None with fewer than six in agreement. Matches the road's
+    first motion `road_h` explains are left out: the road seen beside the tyre in the
+    region's rows would otherwise win the consensus with its shift (no turn)."""
+    if road_h is not None and len(m):
+        m = m.select(~_motion_kernels.inliers_of(road_h, m.p0, m.p1,
+                                                 2.0 * math.sqrt(frames)))
     if len(m) < 6:
         return None
     a, inl = cv2.estimateAffinePartial2D(
@@ -544,7 +550,8 @@ class SlipEstimator:
             sift_m = sift_tyre_matches(self._bootstrap_sift(), f0.image, f1.image,
                                        (win[0], r), (x_lo, x_hi), max_dy, c.sift_ratio,
                                        first=past.sift)
-            tyre_prediction = _sift_tyre_prediction(sift_m, k)
+            road_h0 = self._initial_motion[0]
+            tyre_prediction = _sift_tyre_prediction(sift_m, k, road_h0)
             if tyre_prediction is None:
                 # Too few agree in the window's rows (a plain or blurred sidewall near the
                 # tread, turning 30 degrees a frame at speed): the sidewall higher up, to
@@ -553,7 +560,7 @@ class SlipEstimator:
                 top = max(0.0, r - _TALL_BOOTSTRAP * (r - win[0]))
                 tall = sift_tyre_matches(self._bootstrap_sift(), f0.image, f1.image,
                                          (top, r), (x_lo, x_hi), max_dy, c.sift_ratio)
-                tall_prediction = _sift_tyre_prediction(tall, k)
+                tall_prediction = _sift_tyre_prediction(tall, k, road_h0)
                 if tall_prediction is not None:
                     # the prediction from all of them; into the measurement only those in
                     # the window's rows (higher up, the rim is another plane)

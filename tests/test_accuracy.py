@@ -448,12 +448,15 @@ def test_a_plain_sidewalls_outline_is_not_taken_for_the_tyre() -> None:
     of the tyre's outline (its tread seen edge-on, sliding along the silhouette at a
     quarter of the turn) were taken for the tyre. Recorded failure: every valid sample
     64-72 points off (slip -0.7 for -0.06), with standard errors under a point. Now the
-    prediction leaves out the matches the road's first motion explains. (Later in this
-    scene one pair still reads 6.4 points off: open.)"""
+    prediction leaves out the matches the road's first motion explains. Later (frame 47)
+    the tyre's few weakly textured corners near the contact erred by half a pixel
+    together, under the crisp ones of the rim's edge that set the RMS: recorded failure,
+    6.4 points off with a parametric standard error of 0.8; the sandwich standard error
+    (each point's own residual) flags it."""
     cfg = get_scenario("random", seed=4)
     cfg = dataclasses.replace(cfg, texture=dataclasses.replace(
         cfg.texture, tyre_lettering=0.0, tyre_dust=0.1))
-    n = 40
+    n = 60
     _, e = _first_frames(Scene(cfg), n)
     assert e.size >= 0.9 * (n - 1)
     assert e.max() <= MAX_VALID_ERROR

@@ -161,6 +161,110 @@ def displacement_se_px(h: FloatArray, p0: FloatArray, rms_px: float, cx: float,
     return math.sqrt(max(var, 0.0)) * scale
 
 
+@numba.njit(cache=True, nogil=True)
+def displacement_se_sandwich_px(h: FloatArray, p0: FloatArray, d: FloatArray, cx: float,
+                                cy: float) -> float:
+    """Standard error (px) of the horizontal displacement at (cx, cy) from each point's own
+    residual: the sandwich (HC3, the jackknife's linearisation) estimate. A point's
+    influence on the value at c is g (J^T J)^-1 J_i^T (I - H_ii)^-1 e_i (J_i its 2x8
+    Jacobian, H_ii its 2x2 leverage block, e_i its residual); the variance is the sum of
+    their squares. Unlike the parametric covariance it does not assume every point is as
+    noisy as the RMS says: a few weakly textured points near c (with the leverage over the
+    extrapolation) that err together show here, where the RMS of many crisp ones hides
+    them. inf when it is not determined."""
+    n = p0.shape[0]
+    if n < 9:
+        return math.inf
+    mx = 0.0
+    my = 0.0
+    for i in range(n):
+        mx += p0[i, 0]
+        my += p0[i, 1]
+    mx /= n
+    my /= n
+    scale = 0.0
+    for i in range(n):
+        scale = max(scale, abs(p0[i, 0] - mx), abs(p0[i, 1] - my))
+    scale = max(scale, 1.0)
+    t = np.zeros((3, 3))
+    t[0, 0] = t[1, 1] = 1.0 / scale
+    t[0, 2], t[1, 2], t[2, 2] = -mx / scale, -my / scale, 1.0
+    t_inv = np.zeros((3, 3))
+    t_inv[0, 0] = t_inv[1, 1] = scale
+    t_inv[0, 2], t_inv[1, 2], t_inv[2, 2] = mx, my, 1.0
+    hn = _mul3(_mul3(t, h), t_inv)
+    hn /= hn[2, 2]
+    eps = 1e-6
+    jx = np.empty((n, 8))
+    jy = np.empty((n, 8))
+    ex = np.empty(n)
+    ey = np.empty(n)
+    g = np.empty(8)
+    jtj = np.zeros((8, 8))
+    hp = hn.copy()
+    for i in range(n + 1):
+        if i < n:
+            u, v = (p0[i, 0] - mx) / scale, (p0[i, 1] - my) / scale
+        else:
+            u, v = (cx - mx) / scale, (cy - my) / scale
+        x0, y0 = _apply(hn, u, v)
+        for j in range(8):
+            r, c = j // 3, j % 3
+            hp[r, c] = hn[r, c] + eps
+            x1, y1 = _apply(hp, u, v)
+            hp[r, c] = hn[r, c]
+            if i < n:
+                jx[i, j] = (x1 - x0) / eps
+                jy[i, j] = (y1 - y0) / eps
+            else:
+                g[j] = (x1 - x0) / eps
+        if i < n:
+            ex[i] = x0 - (p0[i, 0] + d[i, 0] - mx) / scale
+            ey[i] = y0 - (p0[i, 1] + d[i, 1] - my) / scale
+            for a in range(8):
+                for b in range(8):
+                    jtj[a, b] += jx[i, a] * jx[i, b] + jy[i, a] * jy[i, b]
+    # (J^T J)^-1 column by column (8 small solves), then A = (J^T J)^-1 g
+    inv = np.empty((8, 8))
+    col = np.empty(8)
+    work = np.empty((8, 8))
+    for k in range(8):
+        work[:, :] = jtj
+        col[:] = 0.0
+        col[k] = 1.0
+        if not _solve_in_place(work, col):
+            return math.inf
+        inv[:, k] = col
+    a_vec = np.zeros(8)
+    for r in range(8):
+        for c in range(8):
+            a_vec[r] += inv[r, c] * g[c]
+    var = 0.0
+    for i in range(n):
+        # H_ii = J_i inv J_i^T (2x2), then (I - H_ii)^-1 e_i (numba's @ needs scipy)
+        hxx = hxy = hyy = 0.0
+        ax = ay = 0.0
+        for r in range(8):
+            ix = iy = 0.0
+            for c in range(8):
+                ix += inv[r, c] * jx[i, c]
+                iy += inv[r, c] * jy[i, c]
+            hxx += jx[i, r] * ix
+            hxy += jx[i, r] * iy
+            hyy += jy[i, r] * iy
+            ax += a_vec[r] * jx[i, r]
+            ay += a_vec[r] * jy[i, r]
+        m00, m01, m11 = 1.0 - hxx, -hxy, 1.0 - hyy
+        det = m00 * m11 - m01 * m01
+        if det < 1e-3:  # a point the fit passes through (leverage ~1): no residual to read
+            return math.inf
+        fx = (m11 * ex[i] - m01 * ey[i]) / det
+        fy = (m00 * ey[i] - m01 * ex[i]) / det
+        w = ax * fx + ay * fy
+        var += w * w
+    return math.sqrt(var) * scale
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) before the first frame."""
     p = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [0.5, 0.3], [0.2, 0.9]])
@@ -169,3 +273,4 @@ def warm_up() -> None:
     inl = inliers_of(h, p, p + 0.1, 1.0)
     refine_motion(h, inl, p, p + 0.1, 1.0, 4, 1)
     displacement_se_px(h, p, 0.1, 0.5, 0.5)
+    displacement_se_sandwich_px(h, np.vstack((p, p + 0.3)), np.full((12, 2), 0.1), 0.5, 0.5)

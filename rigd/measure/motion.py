@@ -133,12 +133,20 @@ class SurfaceMotion:
         return out
 
     def displacement_se_px(self, c_xy: tuple[float, float]) -> float:
-        """Standard error of the horizontal displacement at c, from the homography's own
-        parameter covariance (Gauss-Newton: sigma^2 (J^T J)^-1 over the inliers) carried
-        to c. With few points or points far from c, the perspective terms are poorly
-        determined and this grows, as it should; an affine leverage would not show it."""
-        return float(_kernels.displacement_se_px(self.H, self.p0, self.rms_px,
-                                                 float(c_xy[0]), float(c_xy[1])))
+        """Standard error of the horizontal displacement at c: the larger of the
+        homography's parameter covariance (Gauss-Newton: sigma^2 (J^T J)^-1 over the
+        inliers, sigma their RMS) carried to c, and the sandwich estimate from each
+        point's own residual. With few points or points far from c, the perspective terms
+        are poorly determined and both grow, as they should (an affine leverage would not
+        show it). The second is there because the points are not equally noisy: on a
+        plain sidewall the crisp corners of the rim's edge set the RMS, while the few
+        weakly textured ones near the contact, which the extrapolation to it rests on, err
+        by half a pixel together (seed 4 with a plain sidewall: one pair 6.4 slip points
+        off with a parametric error of 0.8)."""
+        cx, cy = float(c_xy[0]), float(c_xy[1])
+        parametric = float(_kernels.displacement_se_px(self.H, self.p0, self.rms_px, cx, cy))
+        sandwich = float(_kernels.displacement_se_sandwich_px(self.H, self.p0, self.d, cx, cy))
+        return max(parametric, sandwich)
 
 
 def recruit(motion: SurfaceMotion, p0: FloatArray, p1: FloatArray,

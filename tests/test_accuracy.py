@@ -474,6 +474,51 @@ def test_a_pair_behind_a_fast_changing_slip_is_carried_to_its_frame() -> None:
     assert e.max() <= MAX_VALID_ERROR
 
 
+def _cycling(seed: int, freq_hz: float, amplitude: float, mean: float) -> Scene:
+    """Seed's scene with its slip cycling as under an ABS-like controller."""
+    from drivers.sim.kinematics import Profile
+
+    cfg = get_scenario("random", seed=seed)
+    slip = Profile(((0.0, mean),), sine_amplitude=amplitude, sine_freq_hz=freq_hz)
+    return Scene(dataclasses.replace(cfg, kinematics=dataclasses.replace(cfg.kinematics,
+                                                                         slip=slip)))
+
+
+def test_a_slip_cycling_at_8_hz_is_carried_to_its_frame_by_the_rate_of_now() -> None:
+    """Seed 12 (10.9 m/s, pairs one frame long) with the slip cycling at 8 Hz by +-0.15
+    about -0.2 (up to 7.5 slip per second: half a 10 ms pair is 3.7 points). Recorded
+    failure: the rate came from a line over the last 100 ms, the rate of 50 ms ago, and
+    carried the pairs' means the wrong way at every turn: RMS 3.5, max 5.3 points, every
+    sample valid. The ICI rule takes the short lines there."""
+    scene = _cycling(12, 8.0, 0.15, -0.2)
+    n = 120
+    _, e = _first_frames(scene, n)
+    assert e.size >= 0.95 * (n - 1)
+    assert _rms(e) < 0.015
+    assert e.max() <= MAX_VALID_ERROR
+
+
+def test_a_slip_cycling_faster_than_long_pairs_resolve_is_flagged() -> None:
+    """Seed 1 at 0.79 m/s (pairs three frames long, 30 ms) with the slip cycling at 8 Hz by
+    +-0.15: a line cannot carry a pair's mean over 15 ms of such a cycle. Recorded
+    failure: RMS 10, max 16 slip points, all valid. The curvature's part of the lag's
+    error (where the ICI's lines disagree, or the rate changes from pair to pair beyond
+    its noise) flags them now; only the run's first pairs, before any rate is known, go
+    out as measured."""
+    scene = _cycling(1, 8.0, 0.15, -0.2)
+    est = SlipEstimator(calibration=scene_lens(scene))
+    n, valid, wrong = 80, 0, []
+    for i in range(n):
+        truth = scene.truth(i)
+        s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
+        if s.valid:
+            valid += 1
+            if abs(s.slip - truth.slip) > MAX_VALID_ERROR:
+                wrong.append(i)
+    assert valid <= 0.1 * (n - 1)
+    assert all(i <= 6 for i in wrong), wrong
+
+
 def _rms(values: list[float] | np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(values))))
 

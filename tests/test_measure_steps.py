@@ -243,8 +243,8 @@ def test_config_from_mapping_names_the_key() -> None:
         MeasureConfig.from_mapping({"min_road": "ten"}, file="x.toml")
     with pytest.raises(ConfigError, match="tracker"):
         MeasureConfig.from_mapping({"tracker": "orb"}, file="x.toml")
-    with pytest.raises(ConfigError, match="slip_rate_min_window_s"):
-        MeasureConfig.from_mapping({"slip_rate_min_window_s": 0.5}, file="x.toml")
+    with pytest.raises(ConfigError, match="slip_rate_window_s"):
+        MeasureConfig.from_mapping({"slip_rate_window_s": 0.8}, file="x.toml")
     for gain in (0.0, 1.5):
         with pytest.raises(ConfigError, match="edge_correction_gain"):
             MeasureConfig.from_mapping({"edge_correction_gain": gain}, file="x.toml")

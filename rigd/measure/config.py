@@ -100,9 +100,8 @@ class MeasureConfig:
     max_interval_frames: int = 8
     max_pair_dt_s: float = 0.2  # older partners are a gap, not a measurement
     # the slip's rate (which carries a pair's mean slip to its later frame) is fitted to
-    # the valid pairs of the last this many pair intervals, within [min, 0.2 s]
-    slip_rate_window_intervals: float = 3.0
-    slip_rate_min_window_s: float = 0.1
+    # the well-measured pairs of at most this long ago (the ICI rule picks how many)
+    slip_rate_window_s: float = 0.2
     # -- step 10: validity ------------------------------------------------------------
     min_matches: int = 20
     min_road: int = 10
@@ -132,10 +131,8 @@ class MeasureConfig:
             raise ValueError(f"velocity_method must be one of {VELOCITY_METHODS}")
         if not 0.0 < self.contact_gain <= 1.0:
             raise ValueError("contact_gain (eq. 7's c) must be in (0, 1]")
-        if not (self.slip_rate_window_intervals > 0.0
-                and 0.0 < self.slip_rate_min_window_s <= 0.2):
-            raise ValueError("slip_rate_window_intervals must be > 0 and "
-                             "slip_rate_min_window_s in (0, 0.2] s")
+        if not 0.0 < self.slip_rate_window_s <= 0.5:
+            raise ValueError("slip_rate_window_s must be in (0, 0.5] s")
         if not 0.0 < self.edge_correction_gain <= 1.0:
             raise ValueError("edge_correction_gain must be in (0, 1]")
         if self.locate_attempts < 0 or self.locate_retry_s < 0:

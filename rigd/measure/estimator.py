@@ -40,6 +40,7 @@ scenes (tests/test_accuracy.py):
 
 from __future__ import annotations
 
+import itertools
 import math
 import threading
 import time
@@ -207,6 +208,14 @@ class StepTimes:
         return now
 
 
+#: the least standard error a pair's slip is taken to have when the slip's rate is fitted
+#: (the pairs' own figures at speed, 0.05-0.2 points, leave out what pairs share)
+_SLIP_NOISE_FLOOR = 0.002
+#: the pairs in the candidate lines of `_slip_lag`'s ICI rule, and its interval half-width
+_ICI_SIZES = (2, 3, 4, 6, 8, 12, 16, 20)
+_ICI_GAMMA = 2.0
+
+
 def _slip_per_column_px(road: SurfaceMotion, tyre: SurfaceMotion, at_xy: tuple[float, float],
                         dt: float) -> float:
     """How much the slip measured at `at_xy` changes per pixel of contact column (a
@@ -308,7 +317,10 @@ class SlipEstimator:
         self._pred_age = 0  # pairs since both surfaces' motions were last measured
         self._x_innovation_px = 0.0  # last new contact column minus the filtered one
         #: (interval middle ns, slip) of the last measured pairs: the slip's rate of change
-        self._recent_slips: deque[tuple[int, float]] = deque(maxlen=20)
+        # (mid time ns, interval-mean slip, its standard error) of the last valid pairs
+        self._recent_slips: deque[tuple[int, float, float]] = deque(maxlen=20)
+        # (mid time ns, the slip's rate 1/s, its standard error) of the last pairs
+        self._slip_rates: deque[tuple[int, float, float]] = deque(maxlen=8)
         self._road_fb_rms_px = math.nan  # forward-backward error of the road's tracks
         self._edge = EdgeCorrectionFilter(self.config.edge_correction_gain)
         self._road_dir = 0.0  # the road's mean image direction (vy / vx) at the contact
@@ -829,14 +841,6 @@ class SlipEstimator:
             sens = (abs(tyre_v.line.slope * v_road - road_v.line.slope * v_tyre) / v_road**2
                     if tyre_v is not None else math.inf)
         sigma = math.hypot(sigma_v, sens * sigma_r)
-        # The pair's slip is its interval's mean, the slip half an interval before the
-        # later frame it is sent for: while the slip changes (a wheel locking fast, long
-        # pairs at low speed) it is behind by the change over that half interval, an
-        # error no residual shows. Carried forward by the slip's rate over the last pairs.
-        # (The rate from valid pairs only: a flagged pair's slip may be far off.)
-        t_mid_ns, mean_slip = t_ns - round(0.5 * dt * 1e9), slip
-        lag = self._slip_rate_per_s(t_mid_ns, slip, dt) * 0.5 * dt
-        slip += lag
         with_motions = road_motion is not None and tyre_motion is not None
         if with_motions and c.velocity_method == "homography":
             assert road_motion is not None and tyre_motion is not None
@@ -846,7 +850,18 @@ class SlipEstimator:
             sigma_x = max(1.0, (1.0 - c.contact_gain) * abs(self._x_innovation_px),
                           x_sigma_floor)
             sigma = math.hypot(sigma, sens_x * sigma_x) if math.isfinite(sens_x) else math.inf
+        # The pair's slip is its interval's mean, the slip half an interval before the
+        # later frame it is sent for: while the slip changes (a wheel locking fast, long
+        # pairs at low speed) it is behind by the change over that half interval, an
+        # error no residual shows. Carried forward by the slip's rate over the last pairs
+        # (`_slip_lag`), whose uncertainty joins the sample's. (The rate from pairs whose
+        # own measurement was good only: a flagged pair's slip may be far off.)
+        t_mid_ns, mean_slip, mean_sigma = t_ns - round(0.5 * dt * 1e9), slip, sigma
+        lag, sigma_lag = self._slip_lag(t_mid_ns, slip, sigma, dt)
+        slip += lag
+        sigma = math.hypot(sigma, sigma_lag)
         self.last_quality = {"sigma_slip": sigma, "sigma_velocity": sigma_v, "slip_lag": lag,
+                             "sigma_slip_lag": sigma_lag,
                              "sigma_contact_px": sigma_r, "slip_per_px": sens,
                              "innovation_px": contact.last_innovation_px,
                              "tyre_motion_rms_px": tyre_motion.rms_px if tyre_motion else math.nan,
@@ -866,7 +881,8 @@ class SlipEstimator:
         elif n_tyre < c.min_tyre or (tyre_motion is not None
                                      and tyre_motion.n < c.min_motion_inliers):
             reason = Reason.TOO_FEW_TYRE
-        elif not (c.slip_range[0] <= slip <= c.slip_range[1]) or not sigma <= c.max_slip_sigma:
+        elif (not (c.slip_range[0] <= mean_slip <= c.slip_range[1])
+              or not mean_sigma <= c.max_slip_sigma):
             reason = Reason.INCONSISTENT
         elif (abs(contact.last_innovation_px) > c.contact_max_innovation_px
               and not sens * abs(contact.last_innovation_px) <= c.max_slip_sigma):
@@ -876,7 +892,12 @@ class SlipEstimator:
             # moving road, is hard to pin down and need not be.)
             reason = Reason.INCONSISTENT
         if reason is Reason.OK:
-            self._recent_slips.append((t_mid_ns, mean_slip))
+            # the pair's own measurement is good: its mean slip enters the slip's rate,
+            # though carrying it to the later frame may be too uncertain to send it valid
+            # (left out, a fast-turning slip would be followed by stale rates)
+            self._recent_slips.append((t_mid_ns, mean_slip, mean_sigma))
+            if not (c.slip_range[0] <= slip <= c.slip_range[1]) or not sigma <= c.max_slip_sigma:
+                reason = Reason.INCONSISTENT
         times.add("slip", t)
         return self._sample(frame, t_ns, dt, reason, slip=slip, v_tyre=v_tyre,
                             v_road=v_road, road_rms=road_v.rms_px_s,
@@ -1108,30 +1129,67 @@ class SlipEstimator:
             return True
         return _median_shift_px(tyre_predicted, p) > 3.0 * limit
 
-    def _slip_rate_per_s(self, t_mid_ns: int, slip: float, dt: float) -> float:
-        """The slip's rate of change (1/s): the least-squares slope through this pair's
-        slip and the valid ones of the last `slip_rate_window_intervals` pair intervals
-        (within [`slip_rate_min_window_s`, 200 ms]: long enough to average the pairs'
-        noise, short enough to follow an oscillating slip); 0 with fewer than four, or
-        where the slope is within two of its standard errors of none (the samples' noise:
-        at low speed, carried over half a long pair, it would be amplified, not
-        corrected)."""
-        c = self.config
-        window_s = min(0.2, max(c.slip_rate_min_window_s, c.slip_rate_window_intervals * dt))
-        window_ns = round(window_s * 1e9)
-        pts = [(t, s) for t, s in self._recent_slips if 0 < t_mid_ns - t <= window_ns]
-        if len(pts) < 3 or not math.isfinite(slip):
-            return 0.0
-        t = np.array([p[0] for p in pts] + [t_mid_ns], np.float64) * 1e-9
+    def _slip_lag(self, t_mid_ns: int, slip: float, sigma: float, dt: float
+                  ) -> tuple[float, float]:
+        """(the slip's change from the pair's middle to its later frame, its standard
+        error), from the slip's rate over the last well-measured pairs: a weighted line
+        through this pair's mean slip and the last m others (each weighted by its standard
+        error, at least `_SLIP_NOISE_FLOOR`), m chosen by the intersection of confidence
+        intervals (ICI): of the lines through 2, 3, 4, 6, ... pairs up to
+        `slip_rate_window_s` (200 ms) back, the longest whose change (within `_ICI_GAMMA`
+        standard errors) agrees with every shorter one's. A steady or slowly changing slip
+        takes the longest (its noise averaged: carried over half a long pair at low speed
+        it would be amplified, not corrected); one that turns (a lock-up, an ABS-like cycle
+        at 5-10 Hz) the short ones, whose slope is the rate of now rather than of the
+        window's middle (a line over the last 100-200 ms was 3-4 slip points off under an
+        8 Hz cycle). (0, 0) without another well-measured pair in that window (the first
+        of a run: its lag is not known)."""
+        window_ns = round(self.config.slip_rate_window_s * 1e9)
+        pts = [p for p in self._recent_slips if 0 < t_mid_ns - p[0] <= window_ns]
+        if not pts or not (math.isfinite(slip) and math.isfinite(sigma)):
+            return 0.0, 0.0
+        t = (np.array([p[0] for p in pts] + [t_mid_ns], np.float64) - t_mid_ns) * 1e-9
         v = np.array([p[1] for p in pts] + [slip], np.float64)
-        t -= t.mean()
-        s_tt = float(np.dot(t, t))
-        if s_tt <= 0.0:
-            return 0.0
-        slope = float(np.dot(t, v - v.mean())) / s_tt
-        residuals = v - v.mean() - slope * t
-        se = math.sqrt(float(np.dot(residuals, residuals)) / (v.size - 2) / s_tt)
-        return slope if abs(slope) > 2.0 * se else 0.0
+        w = 1.0 / np.maximum(np.array([p[2] for p in pts] + [sigma], np.float64),
+                             _SLIP_NOISE_FLOOR) ** 2
+        lo, hi = -math.inf, math.inf
+        best = (0.0, 0.0, 0.0)  # change, its standard error, the line's centre (s)
+        curvature = 0.0  # 1/s^2, where a longer line disagrees
+        for m in _ICI_SIZES:
+            if m > v.size:
+                break
+            tm, vm, wm = t[-m:], v[-m:], w[-m:]
+            sw = float(wm.sum())
+            t_bar = float(wm @ tm) / sw
+            s_tt = float(wm @ (tm - t_bar) ** 2)
+            if s_tt <= 0.0:
+                continue
+            slope = float(wm @ ((tm - t_bar) * (vm - float(wm @ vm) / sw))) / s_tt
+            change, se = slope * 0.5 * dt, 0.5 * dt / math.sqrt(s_tt)
+            lo, hi = max(lo, change - _ICI_GAMMA * se), min(hi, change + _ICI_GAMMA * se)
+            if lo > hi:
+                # the slip curves: the longer line's slope is the rate at its centre, the
+                # shorter one's at its own; their difference over the centres' distance
+                # is the slip's second derivative at the scale that matters here
+                if best[2] > t_bar:
+                    curvature = (best[0] / (0.5 * dt) - slope) / (best[2] - t_bar)
+                break
+            best = (change, se, t_bar)
+        change, se, _ = best
+        # Where the lines agreed (too few pairs yet to show it, or by chance at a turn),
+        # the rate's change from pair to pair shows the curve: its part beyond two of the
+        # two rates' standard errors, over the last 60 ms (so a steady slip pays nothing).
+        rate, rate_se = change / (0.5 * dt), se / (0.5 * dt)
+        rates = self._slip_rates
+        rates.append((t_mid_ns, rate, rate_se))
+        for (t0, r0, e0), (t1, r1, e1) in itertools.pairwise(rates):
+            if t1 > t0 and t_mid_ns - t0 <= 60_000_000:
+                excess = abs(r1 - r0) - 2.0 * math.hypot(e0, e1)
+                curvature = max(abs(curvature), excess / ((t1 - t0) * 1e-9))
+        # A line carries a slip that curves badly over a long pair (low speed: 30-40 ms)
+        # and the pair's mean is off the slip at its middle by s'' dt^2 / 24: together
+        # ~ s'' dt^2 / 6.
+        return change, math.hypot(se, curvature * dt * dt / 6.0)
 
     def _chord_span_px(self, dense: DenseContact) -> float:
         """The columns `_below_hub` searches: the chord's extent, at least two blocks."""

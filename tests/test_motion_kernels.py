@@ -20,10 +20,11 @@ def _points(seed: int = 3, n: int = 150) -> tuple[np.ndarray, np.ndarray, np.nda
     return p0, p1, h
 
 
-def _se_reference(h: np.ndarray, p0: np.ndarray, rms_px: float, c: tuple[float, float]
-                  ) -> float:
-    """The numpy implementation the kernel replaced (forward differences, inverse)."""
-    n = p0.shape[0]
+def _centred_jacobian(h: np.ndarray, p0: np.ndarray, c: tuple[float, float]
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """In coordinates centred on the points and scaled to O(1): the forward-difference
+    derivatives (8, n + 1, 2) of the points' and c's transfers by the 8 parameters, the
+    transfers, the centre and the scale."""
     centre = p0.mean(axis=0)
     scale = max(float(np.abs(p0 - centre).max()), 1.0)
     t = np.array([[1 / scale, 0, -centre[0] / scale], [0, 1 / scale, -centre[1] / scale],
@@ -38,7 +39,14 @@ def _se_reference(h: np.ndarray, p0: np.ndarray, rms_px: float, c: tuple[float, 
         hp = hn.copy()
         hp.flat[j] += eps
         cols.append((transfer(hp, pts) - base) / eps)
-    diff = np.stack(cols)  # (8, n + 1, 2)
+    return np.stack(cols), base, centre, scale
+
+
+def _se_reference(h: np.ndarray, p0: np.ndarray, rms_px: float, c: tuple[float, float]
+                  ) -> float:
+    """The numpy implementation the kernel replaced (forward differences, inverse)."""
+    n = p0.shape[0]
+    diff, _, _, scale = _centred_jacobian(h, p0, c)
     jac = diff[:, :n].reshape(8, 2 * n).T
     grad = diff[:, n, 0]
     var = (rms_px / scale) ** 2 * n / (2 * n - 8) * float(grad @ np.linalg.inv(jac.T @ jac)
@@ -73,11 +81,19 @@ def test_refine_motion_keeps_the_inliers_and_drops_the_outliers() -> None:
     assert 0.1 < m.rms_px < 0.3  # the noise: 0.15 px per coordinate
 
 
-def test_displacement_se_is_the_numpy_covariance() -> None:
-    p0, p1, h = _points(seed=5)
+_AT = ((320.0, 300.0), (100.0, 470.0), (600.0, 150.0))  # inside, below, beyond the points
+
+
+def _fitted(seed: int = 5) -> tuple[SurfaceMotion, np.ndarray, np.ndarray, np.ndarray]:
+    p0, p1, h = _points(seed=seed)
     m = fit_motion(p0, p1, threshold_px=1.0, guess=h)
     assert m is not None
-    for c in ((320.0, 300.0), (100.0, 470.0), (600.0, 150.0)):
+    return m, p0, p1, h
+
+
+def test_displacement_se_is_the_numpy_covariance() -> None:
+    m, p0, p1, h = _fitted()
+    for c in _AT:
         got = k.displacement_se_px(m.H, m.p0, m.rms_px, *c)
         ref = _se_reference(m.H, m.p0, m.rms_px, c)
         assert abs(got / ref - 1.0) < 1e-6
@@ -95,21 +111,7 @@ def _sandwich_reference(h: np.ndarray, p0: np.ndarray, d: np.ndarray,
     """Each point's influence on the displacement at c, g (J^T J)^-1 J_i^T (I - H_ii)^-1
     e_i, in numpy (the leverage blocks from the full hat matrix)."""
     n = p0.shape[0]
-    centre = p0.mean(axis=0)
-    scale = max(float(np.abs(p0 - centre).max()), 1.0)
-    t = np.array([[1 / scale, 0, -centre[0] / scale], [0, 1 / scale, -centre[1] / scale],
-                  [0, 0, 1.0]])
-    hn = t @ h @ np.linalg.inv(t)
-    hn = hn / hn[2, 2]
-    pts = np.concatenate([(p0 - centre) / scale, (np.array([c]) - centre) / scale])
-    eps = 1e-6
-    base = transfer(hn, pts)
-    cols = []
-    for j in range(8):
-        hp = hn.copy()
-        hp.flat[j] += eps
-        cols.append((transfer(hp, pts) - base) / eps)
-    diff = np.stack(cols)  # (8, n + 1, 2)
+    diff, base, centre, scale = _centred_jacobian(h, p0, c)
     jac = diff[:, :n].transpose(1, 2, 0)  # (n, 2, 8)
     grad = diff[:, n, 0]
     res = base[:n] - (p0 + d - centre) / scale
@@ -121,13 +123,10 @@ def _sandwich_reference(h: np.ndarray, p0: np.ndarray, d: np.ndarray,
 
 
 def test_the_sandwich_se_is_the_numpy_influence_sum() -> None:
-    p0, p1, h = _points(seed=5)
-    m = fit_motion(p0, p1, threshold_px=1.0, guess=h)
-    assert m is not None
-    for c in ((320.0, 300.0), (100.0, 470.0), (600.0, 150.0)):
-        got = k.displacement_se_sandwich_px(m.H, m.p0, m.d, *c)
-        ref = _sandwich_reference(m.H, m.p0, m.d, c)
-        assert abs(got / ref - 1.0) < 1e-6
+    m = _fitted()[0]
+    errors = [k.displacement_se_sandwich_px(m.H, m.p0, m.d, *c)
+              / _sandwich_reference(m.H, m.p0, m.d, c) - 1.0 for c in _AT]
+    assert max(abs(e) for e in errors) < 1e-6
     assert math.isinf(k.displacement_se_sandwich_px(m.H, m.p0[:8], m.d[:8], 320.0, 300.0))
 
 

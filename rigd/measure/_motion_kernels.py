@@ -96,14 +96,10 @@ def _apply(h: FloatArray, u: float, v: float) -> tuple[float, float]:
 
 
 @numba.njit(cache=True, nogil=True)
-def displacement_se_px(h: FloatArray, p0: FloatArray, rms_px: float, cx: float,
-                       cy: float) -> float:
-    """Standard error (px) of the horizontal displacement at (cx, cy) from the
-    homography's Gauss-Newton parameter covariance over the points p0 (motion.py's
-    `SurfaceMotion.displacement_se_px`; inf when it is not determined)."""
+def _centred_model(h: FloatArray, p0: FloatArray) -> tuple[FloatArray, float, float, float]:
+    """H in coordinates centred on the points and scaled to O(1) (T H T^-1, h22 = 1),
+    and that centre and scale: the standard errors' Jacobians are conditioned there."""
     n = p0.shape[0]
-    if n < 5:
-        return math.inf
     mx = 0.0
     my = 0.0
     for i in range(n):
@@ -115,7 +111,6 @@ def displacement_se_px(h: FloatArray, p0: FloatArray, rms_px: float, cx: float,
     for i in range(n):
         scale = max(scale, abs(p0[i, 0] - mx), abs(p0[i, 1] - my))
     scale = max(scale, 1.0)
-    # the model in coordinates centred on the points and scaled to O(1): T H T^-1
     t = np.zeros((3, 3))
     t[0, 0] = t[1, 1] = 1.0 / scale
     t[0, 2], t[1, 2], t[2, 2] = -mx / scale, -my / scale, 1.0
@@ -124,31 +119,55 @@ def displacement_se_px(h: FloatArray, p0: FloatArray, rms_px: float, cx: float,
     t_inv[0, 2], t_inv[1, 2], t_inv[2, 2] = mx, my, 1.0
     hn = _mul3(_mul3(t, h), t_inv)
     hn /= hn[2, 2]
+    return hn, mx, my, scale
+
+
+@numba.njit(cache=True, nogil=True)
+def _jacobian(hn: FloatArray, p0: FloatArray, mx: float, my: float, scale: float,
+              cx: float, cy: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Forward-difference derivatives of each point's transfer (x: (n, 8), y: (n, 8)) and
+    of c's x (8) by the centred model's 8 row-major parameters (h22 fixed)."""
+    n = p0.shape[0]
     eps = 1e-6
-    jtj = np.zeros((8, 8))
-    g = np.empty(8)  # d x / d h_j at the evaluation point
-    jx = np.empty(8)
-    jy = np.empty(8)
-    hp = hn.copy()  # the model with one parameter moved by eps (forward differences)
+    jx = np.empty((n, 8))
+    jy = np.empty((n, 8))
+    g = np.empty(8)
+    hp = hn.copy()  # the model with one parameter moved by eps
     for i in range(n + 1):
         if i < n:
             u, v = (p0[i, 0] - mx) / scale, (p0[i, 1] - my) / scale
         else:
             u, v = (cx - mx) / scale, (cy - my) / scale
         x0, y0 = _apply(hn, u, v)
-        for j in range(8):  # row-major parameters, h22 fixed
+        for j in range(8):
             r, c = j // 3, j % 3
             hp[r, c] = hn[r, c] + eps
             x1, y1 = _apply(hp, u, v)
             hp[r, c] = hn[r, c]
-            jx[j] = (x1 - x0) / eps
-            jy[j] = (y1 - y0) / eps
-        if i < n:
-            for a in range(8):
-                for b in range(8):
-                    jtj[a, b] += jx[a] * jx[b] + jy[a] * jy[b]
-        else:
-            g[:] = jx
+            if i < n:
+                jx[i, j] = (x1 - x0) / eps
+                jy[i, j] = (y1 - y0) / eps
+            else:
+                g[j] = (x1 - x0) / eps
+    return jx, jy, g
+
+
+@numba.njit(cache=True, nogil=True)
+def displacement_se_px(h: FloatArray, p0: FloatArray, rms_px: float, cx: float,
+                       cy: float) -> float:
+    """Standard error (px) of the horizontal displacement at (cx, cy) from the
+    homography's Gauss-Newton parameter covariance over the points p0 (motion.py's
+    `SurfaceMotion.displacement_se_px`; inf when it is not determined)."""
+    n = p0.shape[0]
+    if n < 5:
+        return math.inf
+    hn, mx, my, scale = _centred_model(h, p0)
+    jx, jy, g = _jacobian(hn, p0, mx, my, scale, cx, cy)
+    jtj = np.zeros((8, 8))
+    for i in range(n):
+        for a in range(8):
+            for b in range(8):
+                jtj[a, b] += jx[i, a] * jx[i, b] + jy[i, a] * jy[i, b]
     sol = g.copy()
     if not _solve_in_place(jtj, sol):
         return math.inf
@@ -175,55 +194,18 @@ def displacement_se_sandwich_px(h: FloatArray, p0: FloatArray, d: FloatArray, cx
     n = p0.shape[0]
     if n < 9:
         return math.inf
-    mx = 0.0
-    my = 0.0
-    for i in range(n):
-        mx += p0[i, 0]
-        my += p0[i, 1]
-    mx /= n
-    my /= n
-    scale = 0.0
-    for i in range(n):
-        scale = max(scale, abs(p0[i, 0] - mx), abs(p0[i, 1] - my))
-    scale = max(scale, 1.0)
-    t = np.zeros((3, 3))
-    t[0, 0] = t[1, 1] = 1.0 / scale
-    t[0, 2], t[1, 2], t[2, 2] = -mx / scale, -my / scale, 1.0
-    t_inv = np.zeros((3, 3))
-    t_inv[0, 0] = t_inv[1, 1] = scale
-    t_inv[0, 2], t_inv[1, 2], t_inv[2, 2] = mx, my, 1.0
-    hn = _mul3(_mul3(t, h), t_inv)
-    hn /= hn[2, 2]
-    eps = 1e-6
-    jx = np.empty((n, 8))
-    jy = np.empty((n, 8))
+    hn, mx, my, scale = _centred_model(h, p0)
+    jx, jy, g = _jacobian(hn, p0, mx, my, scale, cx, cy)
     ex = np.empty(n)
     ey = np.empty(n)
-    g = np.empty(8)
     jtj = np.zeros((8, 8))
-    hp = hn.copy()
-    for i in range(n + 1):
-        if i < n:
-            u, v = (p0[i, 0] - mx) / scale, (p0[i, 1] - my) / scale
-        else:
-            u, v = (cx - mx) / scale, (cy - my) / scale
-        x0, y0 = _apply(hn, u, v)
-        for j in range(8):
-            r, c = j // 3, j % 3
-            hp[r, c] = hn[r, c] + eps
-            x1, y1 = _apply(hp, u, v)
-            hp[r, c] = hn[r, c]
-            if i < n:
-                jx[i, j] = (x1 - x0) / eps
-                jy[i, j] = (y1 - y0) / eps
-            else:
-                g[j] = (x1 - x0) / eps
-        if i < n:
-            ex[i] = x0 - (p0[i, 0] + d[i, 0] - mx) / scale
-            ey[i] = y0 - (p0[i, 1] + d[i, 1] - my) / scale
-            for a in range(8):
-                for b in range(8):
-                    jtj[a, b] += jx[i, a] * jx[i, b] + jy[i, a] * jy[i, b]
+    for i in range(n):
+        x0, y0 = _apply(hn, (p0[i, 0] - mx) / scale, (p0[i, 1] - my) / scale)
+        ex[i] = x0 - (p0[i, 0] + d[i, 0] - mx) / scale
+        ey[i] = y0 - (p0[i, 1] + d[i, 1] - my) / scale
+        for a in range(8):
+            for b in range(8):
+                jtj[a, b] += jx[i, a] * jx[i, b] + jy[i, a] * jy[i, b]
     # (J^T J)^-1 column by column (8 small solves), then A = (J^T J)^-1 g
     inv = np.empty((8, 8))
     col = np.empty(8)

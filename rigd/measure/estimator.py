@@ -212,8 +212,9 @@ class StepTimes:
 #: (the pairs' own figures at speed, 0.05-0.2 points, leave out what pairs share)
 _SLIP_NOISE_FLOOR = 0.002
 #: the pairs in the candidate lines of `_slip_lag`'s ICI rule, and its interval half-width
+#: in standard errors (2 let a line through two pairs follow one 2 points off: seed 114)
 _ICI_SIZES = (2, 3, 4, 6, 8, 12, 16, 20)
-_ICI_GAMMA = 2.0
+_ICI_GAMMA = 2.5
 
 
 def _slip_per_column_px(road: SurfaceMotion, tyre: SurfaceMotion, at_xy: tuple[float, float],
@@ -321,6 +322,7 @@ class SlipEstimator:
         self._recent_slips: deque[tuple[int, float, float]] = deque(maxlen=20)
         # (mid time ns, the slip's rate 1/s, its standard error) of the last pairs
         self._slip_rates: deque[tuple[int, float, float]] = deque(maxlen=8)
+        self._pending_rate: tuple[int, float, float] | None = None  # this pair's
         self._road_fb_rms_px = math.nan  # forward-backward error of the road's tracks
         self._edge = EdgeCorrectionFilter(self.config.edge_correction_gain)
         self._road_dir = 0.0  # the road's mean image direction (vy / vx) at the contact
@@ -896,6 +898,8 @@ class SlipEstimator:
             # though carrying it to the later frame may be too uncertain to send it valid
             # (left out, a fast-turning slip would be followed by stale rates)
             self._recent_slips.append((t_mid_ns, mean_slip, mean_sigma))
+            if self._pending_rate is not None:
+                self._slip_rates.append(self._pending_rate)
             if not (c.slip_range[0] <= slip <= c.slip_range[1]) or not sigma <= c.max_slip_sigma:
                 reason = Reason.INCONSISTENT
         times.add("slip", t)
@@ -1144,6 +1148,7 @@ class SlipEstimator:
         window's middle (a line over the last 100-200 ms was 3-4 slip points off under an
         8 Hz cycle). (0, 0) without another well-measured pair in that window (the first
         of a run: its lag is not known)."""
+        self._pending_rate = None
         window_ns = round(self.config.slip_rate_window_s * 1e9)
         pts = [p for p in self._recent_slips if 0 < t_mid_ns - p[0] <= window_ns]
         if not pts or not (math.isfinite(slip) and math.isfinite(sigma)):
@@ -1180,9 +1185,9 @@ class SlipEstimator:
         # the rate's change from pair to pair shows the curve: its part beyond two of the
         # two rates' standard errors, over the last 60 ms (so a steady slip pays nothing).
         rate, rate_se = change / (0.5 * dt), se / (0.5 * dt)
-        rates = self._slip_rates
-        rates.append((t_mid_ns, rate, rate_se))
-        for (t0, r0, e0), (t1, r1, e1) in itertools.pairwise(rates):
+        self._pending_rate = (t_mid_ns, rate, rate_se)  # kept if this pair is good
+        for (t0, r0, e0), (t1, r1, e1) in itertools.pairwise([*self._slip_rates,
+                                                              self._pending_rate]):
             if t1 > t0 and t_mid_ns - t0 <= 60_000_000:
                 excess = abs(r1 - r0) - 2.0 * math.hypot(e0, e1)
                 curvature = max(abs(curvature), excess / ((t1 - t0) * 1e-9))

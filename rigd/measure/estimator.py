@@ -317,10 +317,9 @@ class SlipEstimator:
         self._initial_motion: tuple[FloatArray, FloatArray] | None = None  # no model yet
         self._pred_age = 0  # pairs since both surfaces' motions were last measured
         self._x_innovation_px = 0.0  # last new contact column minus the filtered one
-        #: (interval middle ns, slip) of the last measured pairs: the slip's rate of change
-        # (mid time ns, interval-mean slip, its standard error) of the last valid pairs
+        # (mid time ns, interval-mean slip, its standard error) of the last well-measured
+        # pairs, and their slip's rates (mid ns, 1/s, its standard error): `_slip_lag`
         self._recent_slips: deque[tuple[int, float, float]] = deque(maxlen=20)
-        # (mid time ns, the slip's rate 1/s, its standard error) of the last pairs
         self._slip_rates: deque[tuple[int, float, float]] = deque(maxlen=8)
         self._pending_rate: tuple[int, float, float] | None = None  # this pair's
         self._road_fb_rms_px = math.nan  # forward-backward error of the road's tracks

@@ -124,9 +124,10 @@ def _centred_model(h: FloatArray, p0: FloatArray) -> tuple[FloatArray, float, fl
 
 @numba.njit(cache=True, nogil=True)
 def _jacobian(hn: FloatArray, p0: FloatArray, mx: float, my: float, scale: float,
-              cx: float, cy: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+              cx: float, cy: float
+              ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """Forward-difference derivatives of each point's transfer (x: (n, 8), y: (n, 8)) and
-    of c's x (8) by the centred model's 8 row-major parameters (h22 fixed)."""
+    of c's x (8) by the centred model's 8 row-major parameters (h22 fixed), and J^T J."""
     n = p0.shape[0]
     eps = 1e-6
     jx = np.empty((n, 8))
@@ -149,7 +150,12 @@ def _jacobian(hn: FloatArray, p0: FloatArray, mx: float, my: float, scale: float
                 jy[i, j] = (y1 - y0) / eps
             else:
                 g[j] = (x1 - x0) / eps
-    return jx, jy, g
+    jtj = np.zeros((8, 8))
+    for i in range(n):
+        for a in range(8):
+            for b in range(8):
+                jtj[a, b] += jx[i, a] * jx[i, b] + jy[i, a] * jy[i, b]
+    return jx, jy, g, jtj
 
 
 @numba.njit(cache=True, nogil=True)
@@ -162,12 +168,7 @@ def displacement_se_px(h: FloatArray, p0: FloatArray, rms_px: float, cx: float,
     if n < 5:
         return math.inf
     hn, mx, my, scale = _centred_model(h, p0)
-    jx, jy, g = _jacobian(hn, p0, mx, my, scale, cx, cy)
-    jtj = np.zeros((8, 8))
-    for i in range(n):
-        for a in range(8):
-            for b in range(8):
-                jtj[a, b] += jx[i, a] * jx[i, b] + jy[i, a] * jy[i, b]
+    _, _, g, jtj = _jacobian(hn, p0, mx, my, scale, cx, cy)
     sol = g.copy()
     if not _solve_in_place(jtj, sol):
         return math.inf
@@ -195,17 +196,13 @@ def displacement_se_sandwich_px(h: FloatArray, p0: FloatArray, d: FloatArray, cx
     if n < 9:
         return math.inf
     hn, mx, my, scale = _centred_model(h, p0)
-    jx, jy, g = _jacobian(hn, p0, mx, my, scale, cx, cy)
+    jx, jy, g, jtj = _jacobian(hn, p0, mx, my, scale, cx, cy)
     ex = np.empty(n)
     ey = np.empty(n)
-    jtj = np.zeros((8, 8))
     for i in range(n):
         x0, y0 = _apply(hn, (p0[i, 0] - mx) / scale, (p0[i, 1] - my) / scale)
         ex[i] = x0 - (p0[i, 0] + d[i, 0] - mx) / scale
         ey[i] = y0 - (p0[i, 1] + d[i, 1] - my) / scale
-        for a in range(8):
-            for b in range(8):
-                jtj[a, b] += jx[i, a] * jx[i, b] + jy[i, a] * jy[i, b]
     # (J^T J)^-1 column by column (8 small solves), then A = (J^T J)^-1 g
     inv = np.empty((8, 8))
     col = np.empty(8)

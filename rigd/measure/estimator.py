@@ -321,7 +321,6 @@ class SlipEstimator:
         # pairs, and their slip's rates (mid ns, 1/s, its standard error): `_slip_lag`
         self._recent_slips: deque[tuple[int, float, float]] = deque(maxlen=20)
         self._slip_rates: deque[tuple[int, float, float]] = deque(maxlen=8)
-        self._pending_rate: tuple[int, float, float] | None = None  # this pair's
         self._road_fb_rms_px = math.nan  # forward-backward error of the road's tracks
         self._edge = EdgeCorrectionFilter(self.config.edge_correction_gain)
         self._road_dir = 0.0  # the road's mean image direction (vy / vx) at the contact
@@ -858,7 +857,7 @@ class SlipEstimator:
         # (`_slip_lag`), whose uncertainty joins the sample's. (The rate from pairs whose
         # own measurement was good only: a flagged pair's slip may be far off.)
         t_mid_ns, mean_slip, mean_sigma = t_ns - round(0.5 * dt * 1e9), slip, sigma
-        lag, sigma_lag = self._slip_lag(t_mid_ns, slip, sigma, dt)
+        lag, sigma_lag, rate_entry = self._slip_lag(t_mid_ns, slip, sigma, dt)
         slip += lag
         sigma = math.hypot(sigma, sigma_lag)
         self.last_quality = {"sigma_slip": sigma, "sigma_velocity": sigma_v, "slip_lag": lag,
@@ -897,8 +896,8 @@ class SlipEstimator:
             # though carrying it to the later frame may be too uncertain to send it valid
             # (left out, a fast-turning slip would be followed by stale rates)
             self._recent_slips.append((t_mid_ns, mean_slip, mean_sigma))
-            if self._pending_rate is not None:
-                self._slip_rates.append(self._pending_rate)
+            if rate_entry is not None:
+                self._slip_rates.append(rate_entry)
             if not (c.slip_range[0] <= slip <= c.slip_range[1]) or not sigma <= c.max_slip_sigma:
                 reason = Reason.INCONSISTENT
         times.add("slip", t)
@@ -1133,25 +1132,25 @@ class SlipEstimator:
         return _median_shift_px(tyre_predicted, p) > 3.0 * limit
 
     def _slip_lag(self, t_mid_ns: int, slip: float, sigma: float, dt: float
-                  ) -> tuple[float, float]:
-        """(the slip's change from the pair's middle to its later frame, its standard
-        error), from the slip's rate over the last well-measured pairs: a weighted line
-        through this pair's mean slip and the last m others (each weighted by its standard
-        error, at least `_SLIP_NOISE_FLOOR`), m chosen by the intersection of confidence
-        intervals (ICI): of the lines through 2, 3, 4, 6, ... pairs up to
+                  ) -> tuple[float, float, tuple[int, float, float] | None]:
+        """(the slip's change from the pair's middle to its later frame, its standard error,
+        this pair's rate entry (mid ns, 1/s, its standard error) for `_slip_rates` if the
+        pair proves good), from the slip's rate over the last well-measured pairs: a
+        weighted line through this pair's mean slip and the last m others (each weighted by
+        its standard error, at least `_SLIP_NOISE_FLOOR`), m chosen by the intersection of
+        confidence intervals (ICI): of the lines through 2, 3, 4, 6, ... pairs up to
         `slip_rate_window_s` (200 ms) back, the longest whose change (within `_ICI_GAMMA`
         standard errors) agrees with every shorter one's. A steady or slowly changing slip
-        takes the longest (its noise averaged: carried over half a long pair at low speed
-        it would be amplified, not corrected); one that turns (a lock-up, an ABS-like cycle
-        at 5-10 Hz) the short ones, whose slope is the rate of now rather than of the
-        window's middle (a line over the last 100-200 ms was 3-4 slip points off under an
-        8 Hz cycle). (0, 0) without another well-measured pair in that window (the first
-        of a run: its lag is not known)."""
-        self._pending_rate = None
+        takes the longest (its noise averaged: carried over half a long pair at low speed it
+        would be amplified, not corrected); one that turns (a lock-up, an ABS-like cycle at
+        5-10 Hz) the short ones, whose slope is the rate of now rather than of the window's
+        middle (a line over the last 100-200 ms was 3-4 slip points off under an 8 Hz
+        cycle). (0, 0, None) without another well-measured pair in that window (the first of
+        a run: its lag is not known)."""
         window_ns = round(self.config.slip_rate_window_s * 1e9)
         pts = [p for p in self._recent_slips if 0 < t_mid_ns - p[0] <= window_ns]
         if not pts or not (math.isfinite(slip) and math.isfinite(sigma)):
-            return 0.0, 0.0
+            return 0.0, 0.0, None
         t = (np.array([p[0] for p in pts] + [t_mid_ns], np.float64) - t_mid_ns) * 1e-9
         v = np.array([p[1] for p in pts] + [slip], np.float64)
         w = 1.0 / np.maximum(np.array([p[2] for p in pts] + [sigma], np.float64),
@@ -1184,16 +1183,15 @@ class SlipEstimator:
         # the rate's change from pair to pair shows the curve: its part beyond two of the
         # two rates' standard errors, over the last 60 ms (so a steady slip pays nothing).
         rate, rate_se = change / (0.5 * dt), se / (0.5 * dt)
-        self._pending_rate = (t_mid_ns, rate, rate_se)  # kept if this pair is good
-        for (t0, r0, e0), (t1, r1, e1) in itertools.pairwise([*self._slip_rates,
-                                                              self._pending_rate]):
+        entry = (t_mid_ns, rate, rate_se)
+        for (t0, r0, e0), (t1, r1, e1) in itertools.pairwise([*self._slip_rates, entry]):
             if t1 > t0 and t_mid_ns - t0 <= 60_000_000:
                 excess = abs(r1 - r0) - 2.0 * math.hypot(e0, e1)
                 curvature = max(abs(curvature), excess / ((t1 - t0) * 1e-9))
         # A line carries a slip that curves badly over a long pair (low speed: 30-40 ms)
         # and the pair's mean is off the slip at its middle by s'' dt^2 / 24: together
         # ~ s'' dt^2 / 6.
-        return change, math.hypot(se, curvature * dt * dt / 6.0)
+        return change, math.hypot(se, curvature * dt * dt / 6.0), entry
 
     def _chord_span_px(self, dense: DenseContact) -> float:
         """The columns `_below_hub` searches: the chord's extent, at least two blocks."""

@@ -140,7 +140,7 @@ def test_scenario_accuracy(frames: dict[tuple[str, float], tuple[Scene, list[np.
                            name: str) -> None:
     duration, cal, min_valid, max_rms = CASES[name]
     run = _run(frames, name, duration, calibration=_calibration(cal, name))
-    assert run.valid_fraction >= min_valid
+    assert run.valid >= min_valid * (run.n - 2)  # (the run's first two pairs: RATE_UNKNOWN)
     assert run.rms_points <= max_rms
     # honesty: no valid sample more than 5 points off, in any scene
     assert run.max_points <= 100 * MAX_VALID_ERROR
@@ -298,14 +298,19 @@ def test_a_tyre_with_few_sift_matches_bootstraps_at_once(seed: int) -> None:
     scene = Scene(get_scenario("random", seed=seed))
     est = SlipEstimator(calibration=scene_lens(scene))
     valid: list[int] = []
+    measured: list[int] = []
     errors: list[float] = []
     for i in range(scene.n_frames):
         truth = scene.truth(i)
         s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
+        if s.reason in (Reason.OK, Reason.RATE_UNKNOWN):
+            measured.append(i)
         if s.valid:
             valid.append(i)
             errors.append(abs(s.slip - truth.slip))
-    assert valid and valid[0] <= 2  # the first pair (frames 0-1) or the next
+    # the first pair (frames 0-1) or the next measures (sent RATE_UNKNOWN, as a run's
+    # first pairs are: no rate yet to carry its slip to its frame); valid two pairs on
+    assert measured and measured[0] <= 2 and valid and valid[0] <= measured[0] + 2
     assert len(valid) >= 0.95 * (scene.n_frames - 1)
     assert max(errors) <= MAX_VALID_ERROR
 
@@ -458,7 +463,7 @@ def test_a_plain_sidewalls_outline_is_not_taken_for_the_tyre() -> None:
         cfg.texture, tyre_lettering=0.0, tyre_dust=0.1))
     n = 60
     _, e = _first_frames(Scene(cfg), n)
-    assert e.size >= 0.9 * (n - 1)
+    assert e.size >= 0.9 * (n - 1) - 2  # (the run's first two pairs: RATE_UNKNOWN)
     assert e.max() <= MAX_VALID_ERROR
 
 
@@ -501,10 +506,11 @@ def test_a_slip_cycling_at_8_hz_is_carried_to_its_frame_by_the_rate_of_now() -> 
 def test_a_slip_cycling_faster_than_long_pairs_resolve_is_flagged() -> None:
     """Seed 1 at 0.79 m/s (pairs three frames long, 30 ms) with the slip cycling at 8 Hz by
     +-0.15: a line cannot carry a pair's mean over 15 ms of such a cycle. Recorded
-    failure: RMS 10, max 16 slip points, all valid. The curvature's part of the lag's
-    error (where the ICI's lines disagree, or the rate changes from pair to pair beyond
-    its noise) flags them now; only the run's first pairs, before any rate is known, go
-    out as measured."""
+    failures: RMS 10, max 16 slip points, all valid; then, with the curvature's part of
+    the lag's error only where the rate's change was beyond its noise, the run's first
+    pairs (frames 2, 4, 5: 5.2, 6.6 and 10.7 points off), sent before the rate, or how
+    fast it changes, was known. Those are RATE_UNKNOWN now, and a rate too noisy to show
+    the curve leaves it unknown (its error joins the sample's): none is valid."""
     scene = _cycling(1, 8.0, 0.15, -0.2)
     est = SlipEstimator(calibration=scene_lens(scene))
     n, valid, wrong = 80, 0, []
@@ -516,7 +522,31 @@ def test_a_slip_cycling_faster_than_long_pairs_resolve_is_flagged() -> None:
             if abs(s.slip - truth.slip) > MAX_VALID_ERROR:
                 wrong.append(i)
     assert valid <= 0.1 * (n - 1)
-    assert all(i <= 6 for i in wrong), wrong
+    assert wrong == []
+
+
+def test_a_runs_first_pairs_wait_for_the_slips_rate() -> None:
+    """A pair's slip is its interval's mean; carried to its later frame by the slip's rate
+    over the last pairs. The run's first pair has no rate to go by, the second no earlier
+    rate to show how fast the rate changes: both go out RATE_UNKNOWN (not valid); from the
+    third the slip is measured (seed 12, 10.9 m/s, a steady braking ramp). And after a
+    gap longer than the rate's window (200 ms) the run starts again."""
+    scene = Scene(get_scenario("random", seed=12))
+    est = SlipEstimator(calibration=scene_lens(scene))
+    frames = [*range(12), *range(40, 52)]  # 280 ms unseen between frames 11 and 40
+    reasons = []
+    for i in frames:
+        truth = scene.truth(i)
+        s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
+        reasons.append(s.reason)
+        if s.valid:
+            assert abs(s.slip - truth.slip) <= MAX_VALID_ERROR
+    assert reasons[:3] == [Reason.STARTING, Reason.RATE_UNKNOWN, Reason.RATE_UNKNOWN]
+    assert reasons[3:12].count(Reason.OK) >= 8
+    resumed = reasons[12:]
+    assert Reason.OK in resumed
+    first_ok = resumed.index(Reason.OK)
+    assert resumed[first_ok - 2:first_ok] == [Reason.RATE_UNKNOWN] * 2, resumed
 
 
 def _rms(values: list[float] | np.ndarray) -> float:
@@ -699,4 +729,5 @@ def test_the_road_beside_the_tyre_is_not_taken_for_the_tyre_at_the_start() -> No
         truth = scene.truth(i)
         reasons.append(est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
                        .reason)
-    assert reasons.count(Reason.OK) >= 38, reasons
+    assert reasons[1:3] == [Reason.RATE_UNKNOWN] * 2, reasons  # the run's first pairs
+    assert reasons.count(Reason.OK) >= 36, reasons

@@ -67,6 +67,12 @@ class _HeldBootstrap(SlipEstimator):
         return super().update(features, t_ns, frame)
 
 
+def _first_measured(samples: list[SlipSample]) -> int:
+    """The index of the first sample after the bootstrap's (measured: its slip known)."""
+    return next(i for i, s in enumerate(samples)
+                if i > 0 and s.reason is not Reason.BOOTSTRAPPING)
+
+
 def test_frames_during_the_bootstrap_are_answered_at_once_then_measured_from(
         scene: Scene, frames: tuple[list[np.ndarray], list[int]]) -> None:
     images, times = frames
@@ -90,11 +96,13 @@ def test_frames_during_the_bootstrap_are_answered_at_once_then_measured_from(
         got.append(aside.update(feats[i], times[i], i))
         aside.prepare_next()
     # measured from frame 4 on, paired with frame 3 (kept), not with the bootstrap's frame 1
-    assert got[4].valid and got[4].dt_s == pytest.approx((times[4] - times[3]) * 1e-9)
+    # (RATE_UNKNOWN: no earlier rate yet to show how fast the slip's rate changes)
+    assert got[4].reason is Reason.RATE_UNKNOWN and math.isfinite(got[4].slip)
+    assert got[4].dt_s == pytest.approx((times[4] - times[3]) * 1e-9)
     assert aside.unmeasured == 3 and aside.bootstraps == 1
-    later = got[4:]
+    later = got[6:]
     assert sum(s.valid for s in later) >= len(later) - 2
-    for s in later:
+    for s in got[4:]:
         if s.valid:
             assert abs(s.slip - scene.truth(s.frame).slip) < 0.03, s
 
@@ -111,10 +119,10 @@ def test_in_turn_and_aside_agree_on_the_slip(
     for i, (im, t) in enumerate(_paced(images, times)):
         got.append(aside.update(est.extract(im), t, i))
         aside.prepare_next()
-    first = next(i for i, s in enumerate(got) if s.valid)
+    first = _first_measured(got)
     assert all(s.reason is Reason.BOOTSTRAPPING for s in got[1:first])
     both = [(a, b) for a, b in zip(want[first:], got[first:], strict=True) if a.valid and b.valid]
-    assert len(both) >= len(images) - first - 2
+    assert len(both) >= len(images) - first - 4  # (the first one or two: RATE_UNKNOWN)
     diffs = [abs(a.slip - b.slip) for a, b in both]
     assert max(diffs) < 0.02, diffs
 
@@ -163,9 +171,10 @@ def test_the_measurement_process_bootstraps_aside_only_when_asked(
         reasons = [s.reason for s in got]
         if aside:
             assert reasons[0] is Reason.STARTING and reasons[1] is Reason.BOOTSTRAPPING
-            first = next(i for i, s in enumerate(got) if s.valid)
+            first = _first_measured(got)
             assert set(reasons[1:first]) == {Reason.BOOTSTRAPPING}
-            assert sum(s.valid for s in got[first:]) >= len(got) - first - 2
+            assert reasons[first] is Reason.RATE_UNKNOWN
+            assert sum(s.valid for s in got[first:]) >= len(got) - first - 4
         else:
             assert Reason.BOOTSTRAPPING not in reasons
             assert [s.slip for s in got if s.valid] == [s.slip for s in want if s.valid]

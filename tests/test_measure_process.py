@@ -124,7 +124,9 @@ def test_preparing_the_next_pair_between_frames_changes_no_sample(
     finally:
         estimator.set_step_overlap(True)
     (plain, plain_calls), (prepared, prepared_calls) = runs[False], runs[True]
-    assert plain[1].valid and sum(s.valid for s in plain) >= N_FRAMES - 5
+    # the first pair is measured (sent RATE_UNKNOWN: no rate yet to carry it to its frame)
+    assert plain[1].reason is Reason.RATE_UNKNOWN and math.isfinite(plain[1].slip)
+    assert sum(s.valid for s in plain) >= N_FRAMES - 5
     assert all(_same(a, b) for a, b in zip(plain, prepared, strict=True))
     assert (plain_calls, prepared_calls) == (2, 1)
 

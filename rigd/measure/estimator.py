@@ -40,7 +40,6 @@ scenes (tests/test_accuracy.py):
 
 from __future__ import annotations
 
-import itertools
 import math
 import threading
 import time
@@ -258,6 +257,19 @@ def _sift_tyre_prediction(m: Matches, frames: int, road_h: FloatArray | None = N
     if a is None or inl is None or int(inl.sum()) < 6:
         return None
     return np.vstack([np.asarray(a, np.float64), [0.0, 0.0, 1.0]])
+
+
+def _weighted_slope(t: FloatArray, v: FloatArray, w: FloatArray
+                    ) -> tuple[float, float, float] | None:
+    """(slope, its standard error, the weighted centre of t) of the line through (t, v)
+    weighted by w (1 / each value's variance); None where the times do not spread (a
+    single point)."""
+    sw = float(w.sum())
+    t_bar = float(w @ t) / sw
+    s_tt = float(w @ (t - t_bar) ** 2)
+    if s_tt <= 0.0:
+        return None
+    return float(w @ ((t - t_bar) * (v - float(w @ v) / sw))) / s_tt, 1.0 / math.sqrt(s_tt), t_bar
 
 
 def _concat(a: Matches, b: Matches) -> Matches:
@@ -898,7 +910,10 @@ class SlipEstimator:
             self._recent_slips.append((t_mid_ns, mean_slip, mean_sigma))
             if rate_entry is not None:
                 self._slip_rates.append(rate_entry)
-            if not (c.slip_range[0] <= slip <= c.slip_range[1]) or not sigma <= c.max_slip_sigma:
+            if not math.isfinite(sigma_lag):
+                reason = Reason.RATE_UNKNOWN
+            elif (not (c.slip_range[0] <= slip <= c.slip_range[1])
+                  or not sigma <= c.max_slip_sigma):
                 reason = Reason.INCONSISTENT
         times.add("slip", t)
         return self._sample(frame, t_ns, dt, reason, slip=slip, v_tyre=v_tyre,
@@ -1145,12 +1160,13 @@ class SlipEstimator:
         would be amplified, not corrected); one that turns (a lock-up, an ABS-like cycle at
         5-10 Hz) the short ones, whose slope is the rate of now rather than of the window's
         middle (a line over the last 100-200 ms was 3-4 slip points off under an 8 Hz
-        cycle). (0, 0, None) without another well-measured pair in that window (the first of
-        a run: its lag is not known)."""
+        cycle). The standard error is infinite while the lag cannot be known: without another
+        well-measured pair in that window (the first of a run: (0, inf, None)), or without a
+        rate from the last 60 ms to show how fast the rate changes (the next ones)."""
         window_ns = round(self.config.slip_rate_window_s * 1e9)
         pts = [p for p in self._recent_slips if 0 < t_mid_ns - p[0] <= window_ns]
         if not pts or not (math.isfinite(slip) and math.isfinite(sigma)):
-            return 0.0, 0.0, None
+            return 0.0, math.inf, None
         t = (np.array([p[0] for p in pts] + [t_mid_ns], np.float64) - t_mid_ns) * 1e-9
         v = np.array([p[1] for p in pts] + [slip], np.float64)
         w = 1.0 / np.maximum(np.array([p[2] for p in pts] + [sigma], np.float64),
@@ -1161,14 +1177,11 @@ class SlipEstimator:
         for m in _ICI_SIZES:
             if m > v.size:
                 break
-            tm, vm, wm = t[-m:], v[-m:], w[-m:]
-            sw = float(wm.sum())
-            t_bar = float(wm @ tm) / sw
-            s_tt = float(wm @ (tm - t_bar) ** 2)
-            if s_tt <= 0.0:
+            line = _weighted_slope(t[-m:], v[-m:], w[-m:])
+            if line is None:
                 continue
-            slope = float(wm @ ((tm - t_bar) * (vm - float(wm @ vm) / sw))) / s_tt
-            change, se = slope * 0.5 * dt, 0.5 * dt / math.sqrt(s_tt)
+            slope, slope_se, t_bar = line
+            change, se = slope * 0.5 * dt, slope_se * 0.5 * dt
             lo, hi = max(lo, change - _ICI_GAMMA * se), min(hi, change + _ICI_GAMMA * se)
             if lo > hi:
                 # the slip curves: the longer line's slope is the rate at its centre, the
@@ -1180,17 +1193,26 @@ class SlipEstimator:
             best = (change, se, t_bar)
         change, se, _ = best
         # Where the lines agreed (too few pairs yet to show it, or by chance at a turn),
-        # the rate's change from pair to pair shows the curve: its part beyond two of the
-        # two rates' standard errors, over the last 60 ms (so a steady slip pays nothing).
+        # the rates of the last 60 ms show the curve: the slope of a weighted line through
+        # them, with its standard error (the curvature's expected magnitude: rates too
+        # noisy to show it leave it unknown, and a long pair at low speed is not carried
+        # over a turn it cannot see; a steady slip's long lines pay almost nothing). With
+        # no earlier rate in that time (a run's first pairs), the curve is not known at all.
         rate, rate_se = change / (0.5 * dt), se / (0.5 * dt)
         entry = (t_mid_ns, rate, rate_se)
-        for (t0, r0, e0), (t1, r1, e1) in itertools.pairwise([*self._slip_rates, entry]):
-            if t1 > t0 and t_mid_ns - t0 <= 60_000_000:
-                excess = abs(r1 - r0) - 2.0 * math.hypot(e0, e1)
-                curvature = max(abs(curvature), excess / ((t1 - t0) * 1e-9))
-        # A line carries a slip that curves badly over a long pair (low speed: 30-40 ms)
-        # and the pair's mean is off the slip at its middle by s'' dt^2 / 24: together
-        # ~ s'' dt^2 / 6.
+        rates = [e for e in self._slip_rates if 0 < t_mid_ns - e[0] <= 60_000_000] + [entry]
+        rate_line = _weighted_slope(
+            np.array([e[0] - t_mid_ns for e in rates], np.float64) * 1e-9,
+            np.array([e[1] for e in rates], np.float64),
+            1.0 / np.maximum(np.array([e[2] for e in rates], np.float64), 1e-6) ** 2)
+        if rate_line is None:
+            return change, math.inf, entry
+        curvature = max(abs(curvature), math.hypot(rate_line[0], rate_line[1]))
+        # Where the slip curves, a line carries it badly over a long pair (low speed:
+        # 30-40 ms): over the half pair the slip leaves the line by s'' dt^2 / 8, less the
+        # pair's mean's offset from its middle, s'' dt^2 / 24; and the line's slope is the
+        # rate at its centre, before the pair's middle (two pairs 10 ms apart: 5 ms, another
+        # s'' dt^2 / 12 for a 30 ms pair). ~ s'' dt^2 / 6 in all.
         return change, math.hypot(se, curvature * dt * dt / 6.0), entry
 
     def _chord_span_px(self, dense: DenseContact) -> float:

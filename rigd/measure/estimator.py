@@ -1207,7 +1207,8 @@ class SlipEstimator:
             1.0 / np.maximum(np.array([e[2] for e in rates], np.float64), 1e-6) ** 2)
         if rate_line is None:
             return change, math.inf, entry
-        curvature = max(abs(curvature), math.hypot(rate_line[0], rate_line[1]))
+        d2, d2_se, _ = rate_line  # 1/s^2
+        curvature = max(abs(curvature), math.hypot(d2, d2_se))
         # Where the slip curves, a line carries it badly over a long pair (low speed:
         # 30-40 ms): over the half pair the slip leaves the line by s'' dt^2 / 8, less the
         # pair's mean's offset from its middle, s'' dt^2 / 24; and the line's slope is the

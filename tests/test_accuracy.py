@@ -445,6 +445,35 @@ def test_a_locked_wheel_at_speed_is_valid_though_its_contact_row_wanders() -> No
     assert e.max() <= MAX_VALID_ERROR
 
 
+def test_a_sidewall_turning_29_degrees_a_frame_through_a_long_lens_keeps_its_points() -> None:
+    """Seed 21 at 200 px a frame (15 m/s, a 915 px lens): the sidewall's points beside the
+    contact move over half as much vertically as horizontally. Recorded failure: step 3
+    took 40 % of the matches for mismatches (allowing a vertical motion of a third of the
+    horizontal), TOO_FEW_TYRE for two pairs in three; now judged against the motion
+    predicted for each point's surface."""
+    from drivers.sim.scenarios import at_road_displacement
+
+    scene = Scene(at_road_displacement(get_scenario("random", seed=21), 200.0))
+    n = 60
+    _, e = _first_frames(scene, n)
+    assert e.size >= 0.9 * (n - 1)
+    assert e.max() <= MAX_VALID_ERROR
+
+
+def test_a_slowly_turning_sidewall_keeps_its_matches_near_the_hubs_vertical() -> None:
+    """Seed 206 (2.2 m/s, the tyre turning 4 degrees a frame): step 3's cone about the
+    horizontal keeps the tyre's matches near the hub's vertical, where one plane's motion
+    fits the sidewall best. Recorded failure of judging every pair's matches against the
+    predicted motion (as the fast-turning tyre above needs): the far ones joined the fit,
+    the tyre's inliers swung between 40 and 140 and 9 of the first 59 pairs were
+    INCONSISTENT."""
+    scene = Scene(get_scenario("random", seed=206))
+    n = 60
+    _, e = _first_frames(scene, n)
+    assert e.size >= 0.93 * (n - 1)  # all but the two start pairs (RATE_UNKNOWN)
+    assert e.max() <= MAX_VALID_ERROR
+
+
 def test_a_plain_sidewalls_outline_is_not_taken_for_the_tyre() -> None:
     """Seed 4 with a plain sidewall (no lettering, a tenth of the dust: outside the drawn
     textures). The bootstrap's SIFT prediction of the tyre's turn was the road's shift

@@ -18,6 +18,7 @@ from rigd.measure.outliers import vertical_inliers
 from rigd.measure.slip import interval_frames, slip_ratio, slip_sigma
 from rigd.measure.tracker import LkTracker, SiftTracker, Tracker
 from rigd.measure.velocity import road_velocity, tyre_velocity
+from rigd.measure.windows import select_keypoints
 
 
 def texture(h: int = 240, w: int = 320, seed: int = 1) -> np.ndarray:
@@ -70,6 +71,23 @@ def test_corners_above_and_below_the_contact_row_are_ranked_apart() -> None:
     assert len(apart) - n_above(apart) >= 0.5 * (len(together) - n_above(together))
 
 
+def test_the_road_quota_goes_to_points_that_stay_in_view() -> None:
+    """At the fast end the road moves up to a third of the image a frame: of the road's
+    keypoints, only those predicted to stay in the image fill its quota."""
+    xs, ys = np.meshgrid(np.arange(110.0, 530.0, 10.0), np.arange(250.0, 400.0, 10.0))
+    tyre = np.column_stack([np.arange(120.0, 520.0, 20.0), np.full(20, 200.0)])
+    points = np.vstack([tyre, np.column_stack([xs.ravel(), ys.ravel()])])
+    lands = points[:, 0] >= 320.0  # the rest leave the image on the left
+    c = MeasureConfig(max_road_points=100)
+    plain = select_keypoints(points, 240.0, (480, 640), c).select
+    kept = select_keypoints(points, 240.0, (480, 640), c, lands=lands).select
+    road = points[:, 1] > 240.0
+    assert road[plain].sum() == road[kept].sum() == 100
+    assert lands[plain][road[plain]].mean() < 0.6  # unfiltered: half would be lost
+    assert lands[kept].all()
+    assert (~road[kept]).sum() == (lands & ~road).sum()  # the tyre's: all that stay
+
+
 # -- step 3: vertical outliers ---------------------------------------------------------------
 
 def test_vertical_outliers_allow_rotation_and_reject_jumps() -> None:
@@ -80,6 +98,25 @@ def test_vertical_outliers_allow_rotation_and_reject_jumps() -> None:
     assert keep.tolist() == [True, True, False, False]
     # over two frame intervals the fixed allowance doubles
     assert vertical_inliers(m, max_dy_px=3.0, max_dy_ratio=0.35, frames=2)[3]
+
+
+def test_vertical_outliers_follow_a_fast_turning_sidewalls_predicted_motion() -> None:
+    """A sidewall turning 30 degrees a frame about a hub 500 px above the contact: points
+    beside it move over half as much vertically as horizontally. Judged against the motion
+    predicted for them, they stay and a jump away from it still goes."""
+    hub = np.array([320.0, -260.0])
+    turn = math.radians(30.0)
+    rot = np.array([[math.cos(turn), -math.sin(turn)], [math.sin(turn), math.cos(turn)]])
+    p0 = np.array([[320.0, 240.0], [220.0, 210.0], [180.0, 230.0], [320.0, 240.0]])
+    p1 = (p0 - hub) @ rot.T + hub
+    p1[3, 1] += 120.0  # a mismatch: 120 px below where the turn puts it
+    m = Matches(p0, p1)
+    plain = vertical_inliers(m, max_dy_px=3.0, max_dy_ratio=0.35)
+    expected_dy = ((p0 - hub) @ rot.T + hub - p0)[:, 1]
+    judged = vertical_inliers(m, max_dy_px=3.0, max_dy_ratio=0.35, expected_dy_px=expected_dy)
+    # about the horizontal, the turn's own points beside the contact go, the mismatch stays
+    assert plain.tolist() == [True, False, False, True]
+    assert judged.tolist() == [True, True, True, False]
 
 
 # -- step 4: homography ----------------------------------------------------------------------

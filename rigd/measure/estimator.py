@@ -281,6 +281,17 @@ def _median_shift_px(h: FloatArray, p: FloatArray) -> float:
     return float(np.median(np.linalg.norm(transfer(h, p) - p, axis=1)))
 
 
+def _predicted_px(points: FloatArray, contact_y: float, road_h: FloatArray,
+                  tyre_h: FloatArray) -> FloatArray:
+    """Where each point (N, 2) of frame t goes in frame t+k by its surface's predicted
+    motion: the tyre's above the contact row, the road's below (as the compensated
+    tracking takes them)."""
+    above = points[:, 1] < contact_y
+    q = np.empty_like(points)
+    q[above], q[~above] = transfer(tyre_h, points[above]), transfer(road_h, points[~above])
+    return q
+
+
 def _scaled(h: FloatArray, factor: float) -> FloatArray:
     """A homography's motion scaled to another interval: the matrix power H^f (the same
     motion continued for f times as long; a turning tyre's rotation grows with it),
@@ -546,23 +557,29 @@ class SlipEstimator:
         r = contact.predict(past.t_ns)  # the row at frame t, where the dense search looks
         f0, f1 = self._keypoints(past, r), features
 
-        # Step 2: keypoints of frame t in the window and the road region, matched in t+k.
-        hh = c.window_half_height_px
-        win_sel = select_keypoints(f0.points, r, (h_img, w_img), c)
-        win, road = win_sel.window_rows_px, win_sel.road_rows_px
-        (x_lo, x_hi), select = win_sel.cols_px, win_sel.select
-        p = f0.points
-        self._initial_motion = None
-        guess = self._predict_displacement(f0, f1, p[select], dt, r, road)
-        max_dy = c.max_dy_px * k + c.max_dy_ratio * (
-            float(np.max(np.abs(guess[:, 0]))) if guess is not None and guess.size else w_img / 4)
-        compensate = self._compensates
         # the previous pair's motions continued over this interval (both surfaces move
         # steadily over a few frames): they seed the tracking and the motion fits
         predicted: tuple[FloatArray, FloatArray] | None = None
         if self._motion_pred is not None:
             pred_road, pred_tyre, dt_prev = self._motion_pred
             predicted = (_scaled(pred_road.H, dt / dt_prev), _scaled(pred_tyre.H, dt / dt_prev))
+        compensate = self._compensates
+
+        # Step 2: keypoints of frame t in the window and the road region, matched in t+k.
+        hh = c.window_half_height_px
+        p = f0.points
+        lands = None
+        if compensate and predicted is not None:
+            # a point predicted out of the image cannot be tracked (CompensatedLk refuses it)
+            q = _predicted_px(p, r, *predicted)
+            lands = (q[:, 0] >= 0) & (q[:, 0] < w_img) & (q[:, 1] >= 0) & (q[:, 1] < h_img)
+        win_sel = select_keypoints(p, r, (h_img, w_img), c, lands=lands)
+        win, road = win_sel.window_rows_px, win_sel.road_rows_px
+        (x_lo, x_hi), select = win_sel.cols_px, win_sel.select
+        self._initial_motion = None
+        guess = self._predict_displacement(f0, f1, p[select], dt, r, road)
+        max_dy = c.max_dy_px * k + c.max_dy_ratio * (
+            float(np.max(np.abs(guess[:, 0]))) if guess is not None and guess.size else w_img / 4)
         if compensate and predicted is not None:
             m = self._track_compensated(f0, f1, select, r, *predicted)
         elif compensate and self._initial_motion is not None:
@@ -605,7 +622,11 @@ class SlipEstimator:
             return self._sample(frame, t_ns, dt, Reason.TOO_FEW_MATCHES, n_outlier=len(m))
 
         # Step 3: vertical outliers.
-        keep = vertical_inliers(m, max_dy_px=c.max_dy_px, max_dy_ratio=c.max_dy_ratio, frames=k)
+        expected_dy = None
+        if compensate and predicted is not None and self._turns_steeply(predicted[1], r, w_img):
+            expected_dy = _predicted_px(m.p0, r, *predicted)[:, 1] - m.p0[:, 1]
+        keep = vertical_inliers(m, max_dy_px=c.max_dy_px, max_dy_ratio=c.max_dy_ratio, frames=k,
+                                expected_dy_px=expected_dy)
         n_vertical = int((~keep).sum())
         m = m.select(keep)
         if len(m) < c.min_matches:
@@ -923,6 +944,21 @@ class SlipEstimator:
                             **counts)
 
     # -- helpers ---------------------------------------------------------------------------------
+    def _turns_steeply(self, tyre_h: FloatArray, contact_y: float, width_px: int) -> bool:
+        """Whether the tyre's predicted motion leaves the contact at more than half the
+        vertical outliers' cone to the horizontal (a sidewall turning by an angle per pair
+        moves there at half that angle: ~15 degrees at speed through a long lens, turning
+        ~30 a frame). Then step 3 judges each match against its surface's predicted motion:
+        about the horizontal, the cone left out the contact's neighbours (seed 21 at 200 px
+        a frame: 40 % of the matches, TOO_FEW_TYRE for two pairs in three). Below that it
+        keeps the cone about the horizontal, which holds the tyre's matches near the hub's
+        vertical, where one plane's motion fits the sidewall best (judged against the
+        prediction there too, slow scenes lost 5-12 % of their valid samples)."""
+        x_c = self.contact_x_px if self.contact_x_px is not None else 0.5 * width_px
+        at = np.array([[x_c, contact_y]])
+        step = transfer(tyre_h, at)[0] - at[0]
+        return bool(abs(step[1]) > 0.5 * self.config.max_dy_ratio * abs(step[0]))
+
     def _locating(self) -> bool:
         """Whether pairs still try to locate the contact (none valid yet, tries left)."""
         return self._locate_left > 0 and not self._ever_valid

@@ -15,8 +15,12 @@ from rigd.measure.matches import Matches
 
 
 def vertical_inliers(matches: Matches, *, max_dy_px: float, max_dy_ratio: float,
-                     frames: int = 1) -> npt.NDArray[np.bool_]:
-    """Mask of matches whose vertical motion is plausible over `frames` frame intervals."""
+                     frames: int = 1, expected_dy_px: npt.NDArray[np.float64] | None = None
+                     ) -> npt.NDArray[np.bool_]:
+    """Mask of matches whose vertical motion is plausible over `frames` frame intervals;
+    with `expected_dy_px` (per match: the vertical motion its surface's predicted motion
+    gives it), the part beyond that."""
     d = matches.d
     limit = max_dy_px * frames + max_dy_ratio * np.abs(d[:, 0])
-    return np.asarray(np.abs(d[:, 1]) <= limit)
+    dy = d[:, 1] if expected_dy_px is None else d[:, 1] - expected_dy_px
+    return np.asarray(np.abs(dy) <= limit)

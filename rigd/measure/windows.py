@@ -43,9 +43,16 @@ def regions(contact_y: float, image_hw: tuple[int, int], c: MeasureConfig
 
 
 def select_keypoints(points: FloatArray, contact_y: float, image_hw: tuple[int, int],
-                     c: MeasureConfig) -> Windows:
-    """The regions around the contact row `contact_y` and the keypoints (N, 2) inside."""
+                     c: MeasureConfig, lands: npt.NDArray[np.bool_] | None = None) -> Windows:
+    """The regions around the contact row `contact_y` and the keypoints (N, 2) inside;
+    with `lands` (per keypoint), only those it marks: the ones predicted to stay in the
+    image (at the fast end the road moves up to a third of the image's width a frame,
+    and a quota spent on points about to leave it is spent on nothing)."""
     win, road, (x_lo, x_hi) = regions(contact_y, image_hw, c)
+    if lands is not None:
+        kept = np.flatnonzero(lands)
+        inner = select_keypoints(points[kept], contact_y, image_hw, c)
+        return Windows(win, road, (x_lo, x_hi), kept[inner.select])
     # The road below the contact is rich in keypoints, the tyre is not: only the road's are
     # thinned (evenly in the detector's order, so every part of the region keeps its
     # share), which bounds the clustering's cost. Compiled: one pass over the keypoints

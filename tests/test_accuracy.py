@@ -474,6 +474,17 @@ def test_a_slowly_turning_sidewall_keeps_its_matches_near_the_hubs_vertical() ->
     assert e.max() <= MAX_VALID_ERROR
 
 
+def test_a_larger_sensor_is_measured_as_a_vga_one() -> None:
+    """Seed 2 through a 1280 x 960 sensor (the same field of view, twice the px a metre).
+    Recorded failure: its windows (fixed in px) got a quarter of a VGA frame's corners,
+    TOO_FEW_TYRE from the second pair on (3 of seeds 1-6 1-32 % valid); now 96-99 %."""
+    scene = Scene(get_scenario("random", seed=2, width_px=1280, height_px=960))
+    n = 40
+    _, e = _first_frames(scene, n)
+    assert e.size >= 0.9 * (n - 1)
+    assert e.max() <= MAX_VALID_ERROR
+
+
 def test_a_plain_sidewalls_outline_is_not_taken_for_the_tyre() -> None:
     """Seed 4 with a plain sidewall (no lettering, a tenth of the dust: outside the drawn
     textures). The bootstrap's SIFT prediction of the tyre's turn was the road's shift

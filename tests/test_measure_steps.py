@@ -71,6 +71,21 @@ def test_corners_above_and_below_the_contact_row_are_ranked_apart() -> None:
     assert len(apart) - n_above(apart) >= 0.5 * (len(together) - n_above(together))
 
 
+def test_a_larger_sensors_window_gets_the_corners_of_a_vga_ones() -> None:
+    """The corner quota is a share of `max_keypoints` by area: of a VGA frame's, for a
+    larger frame too (its windows are as many px), not a quarter of it at 1280 x 960."""
+    tr = LkTracker(MeasureConfig())
+    patch = texture(140, 440, seed=4)
+    small = np.zeros((480, 640), np.uint8)
+    large = np.zeros((960, 1280), np.uint8)
+    small[170:310, 100:540] = patch
+    large[410:550, 420:860] = patch
+    n_small = len(tr.detect(small, region=(100, 170, 540, 310))[0])
+    n_large = len(tr.detect(large, region=(420, 410, 860, 550))[0])
+    assert n_small > 100
+    assert n_large == n_small
+
+
 def test_the_road_quota_goes_to_points_that_stay_in_view() -> None:
     """At the fast end the road moves up to a third of the image a frame: of the road's
     keypoints, only those predicted to stay in the image fill its quota."""

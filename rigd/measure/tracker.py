@@ -134,6 +134,11 @@ class SiftTracker(Tracker):
         return TrackResult(select0[i0[keep]], f1.points_raw[i1[keep]].astype(np.float32))
 
 
+# `max_keypoints` is per frame of up to this many pixels (VGA, where it was set); beyond,
+# per this much of the image
+_QUOTA_FRAME_PX = 640 * 480
+
+
 class LkTracker(Tracker):
     name = "lk"
     # Only frame t's keypoints are needed (LK finds them in t+k), and only in the window
@@ -161,9 +166,13 @@ class LkTracker(Tracker):
                     continue
                 # What a whole-frame search with `max_keypoints` would keep in the band: its
                 # area's share, and a third more (the contact patch is more textured than
-                # the frame on average: 1.2-1.4x its share of the strongest corners)
+                # the frame on average: 1.2-1.4x its share of the strongest corners). The
+                # share of a frame no larger than VGA: a larger sensor's windows (fixed in
+                # px) get the corners they get there, not fewer (at 1280 x 960 a quarter:
+                # 3 of 6 scenes lost their tyres, TOO_FEW_TYRE).
                 n_max = max(50 // len(bands),
-                            round(1.3 * c.max_keypoints * (x1 - x0) * (b1 - b0) / (w * h)))
+                            round(1.3 * c.max_keypoints * (x1 - x0) * (b1 - b0)
+                                  / min(w * h, _QUOTA_FRAME_PX)))
                 corners = cv2.goodFeaturesToTrack(np.ascontiguousarray(image[b0:b1, x0:x1]),
                                                   maxCorners=n_max, qualityLevel=0.005,
                                                   minDistance=6, blockSize=7)

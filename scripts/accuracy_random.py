@@ -51,8 +51,9 @@ def scene_override(cfg: SceneConfig, item: str) -> SceneConfig:
             f.name for f in dataclasses.fields(part)}:
         raise ValueError(f"--scene {item!r}: expected SECTION.FIELD=VALUE, e.g. "
                          "texture.road_stone_grey_std=10")
+    current = getattr(part, name)  # None: a derived default (camera.pitch_deg), a float
     try:
-        value = type(getattr(part, name))(float(text))
+        value = (float if current is None else type(current))(float(text))
     except ValueError:
         raise ValueError(f"--scene {item!r}: {text!r} is not a number") from None
     return dataclasses.replace(cfg, **{section: dataclasses.replace(part, **{name: value})})

@@ -8,6 +8,7 @@ import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -99,6 +100,8 @@ def analyze(path: Path, estimator: SlipEstimator, fps: float | None = None,
     bar = tqdm(total=total, unit="frame", desc=path.name, disable=not show, leave=False)
     try:
         for f in frames:
+            if result.frames == 0:
+                _check_calibration_size(path, f.image, estimator)
             features = estimator.extract(f.image)
             sample = estimator.update(features, f.t_ns, f.index)
             result.frames += 1
@@ -116,6 +119,16 @@ def analyze(path: Path, estimator: SlipEstimator, fps: float | None = None,
     if result.frames == 0:
         raise InputError(f"{path}: no frames")
     return result
+
+
+def _check_calibration_size(path: Path, image: Any, estimator: Any) -> None:
+    """InputError if the estimator's calibration was made for another image size (its
+    lens would be wrong: the estimator refuses every frame)."""
+    size = getattr(getattr(estimator, "calibration", None), "image_size", None)
+    h, w = image.shape[:2]
+    if size is not None and (int(size[0]), int(size[1])) != (w, h):
+        raise InputError(f"{path}: frames are {w}x{h} px, the calibration is for "
+                         f"{int(size[0])}x{int(size[1])} (calibrate at this size)")
 
 
 def write_csv(samples: list[SlipSample], out: Path) -> None:

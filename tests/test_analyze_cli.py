@@ -56,6 +56,26 @@ def test_broken_config_names_file_and_key(tmp_path: Path,
     assert str(cfg) in err and "measure.contact_gain" in err
 
 
+def test_a_calibration_for_another_image_size_exits_2(tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    """A lens calibrated at 128 x 96 px applied to 64 x 48 frames would undistort them
+    wrongly and measure a wrong slip flagged valid (recorded failure: a 640 x 480 video
+    with a calibration scaled for 1280 x 960 gave 97 % valid, 1.2 points RMS off)."""
+    from rigd.measure.undistort import Calibration
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(folder / f"{i:04d}.png"), np.zeros((48, 64), np.uint8))
+    cal = tmp_path / "cal.json"
+    k = np.array([[100.0, 0.0, 64.0], [0.0, 100.0, 48.0], [0.0, 0.0, 1.0]])
+    Calibration(k, np.zeros(5), (128, 96), 0.1).save(cal)
+    assert main(["analyze", str(folder), "-o", str(tmp_path / "o.csv"), "--calibration",
+                 str(cal)]) == 2
+    err = capsys.readouterr().err
+    assert "64x48" in err and "128x96" in err
+
+
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("sim")

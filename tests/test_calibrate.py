@@ -191,3 +191,17 @@ def test_unknown_rms_round_trips_as_nan(tmp_path: Path) -> None:
     cal.save(p)
     assert json.loads(p.read_text())["rms_px"] is None  # valid JSON, no NaN literal
     assert np.isnan(Calibration.load(p).rms_px)
+
+
+def test_the_estimator_refuses_frames_of_another_size_than_its_calibration() -> None:
+    """The live path (`rigd run` with `calibration.file`): each such frame fails its
+    extraction (a BAD_FRAME sample, never a valid one) with an error naming both sizes."""
+    from rigd.measure.estimator import SlipEstimator
+
+    k = np.array([[760.0, 0.0, 640.0], [0.0, 760.0, 480.0], [0.0, 0.0, 1.0]])
+    est = SlipEstimator(calibration=Calibration(k, np.zeros(5), (1280, 960), 0.1))
+    with pytest.raises(ValueError, match="image is 640x480, calibration is for 1280x960"):
+        est.extract(np.zeros((480, 640), np.uint8))
+    # its own size goes through
+    fine = SlipEstimator(calibration=Calibration(k, np.zeros(5), (1280, 960), 0.1))
+    assert fine.extract(np.zeros((960, 1280), np.uint8)).image.shape == (960, 1280)

@@ -88,7 +88,8 @@ FloatArray = npt.NDArray[np.float64]
 
 
 class CameraModel(Protocol):
-    """What undistortion needs of a calibration (see rigd.measure.undistort)."""
+    """What undistortion needs of a calibration (see rigd.measure.undistort); one with an
+    `image_size` (width, height) refuses frames of another size."""
 
     @property
     def camera_matrix(self) -> npt.NDArray[np.float64]: ...
@@ -378,10 +379,14 @@ class SlipEstimator:
             # are homographies only in undistorted coordinates, and the motion-compensated
             # tracking and the dense contact search warp images with them.
             if self._undistorter is None:
+                # made for another size (another camera, binning), its lens would be wrong
+                # here: the undistortion refuses every frame of another size (BAD_FRAME)
                 h, w = image.shape[:2]
+                size = getattr(self.calibration, "image_size", None)
                 self._undistorter = Undistorter(Calibration(
                     np.asarray(self.calibration.camera_matrix, np.float64),
-                    np.asarray(self.calibration.dist_coeffs, np.float64).ravel(), (w, h), 0.0))
+                    np.asarray(self.calibration.dist_coeffs, np.float64).ravel(),
+                    (w, h) if size is None else (int(size[0]), int(size[1])), 0.0))
             image = self._undistorter.undistort(image)
         if self.tracker.detects_in_region:
             # keypoints later, in the region the frame's pair needs (`_keypoints`)

@@ -131,7 +131,8 @@ class Undistorter:
         if (w, h) != self.calibration.image_size:
             raise ValueError(
                 f"image is {w}x{h}, calibration is for "
-                f"{self.calibration.image_size[0]}x{self.calibration.image_size[1]}"
+                f"{self.calibration.image_size[0]}x{self.calibration.image_size[1]} "
+                "(calibrate this camera at this size: rigd calibrate)"
             )
         out: U8 = cv2.remap(image, self._map1, self._map2, cv2.INTER_LINEAR,
                             borderMode=cv2.BORDER_CONSTANT)

@@ -58,6 +58,7 @@ import numpy as np
 import numpy.typing as npt
 
 from rigd.measure.types import Reason, SlipSample
+from rigd.runtime.rate_log import RateLimitedLog
 
 log = logging.getLogger(__name__)
 
@@ -219,6 +220,9 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
             replies.send(_Failed(f"{type(err).__name__}: {err}"))
         return
     state = _ChildState()
+    extract_errors = RateLimitedLog(log, "feature extraction failed in the measurement process")
+    update_errors = RateLimitedLog(log, "estimator update failed")
+    prepare_errors = RateLimitedLog(log, "preparing the next pair failed")
     pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="measure-extract")
     ordered: queue.SimpleQueue[_Update | _Invalid | None] = queue.SimpleQueue()
 
@@ -257,7 +261,7 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
                         raise MeasureProcessError(f"frame {msg.token} was never extracted")
                     features, extract_ms = fut.result()
                 except Exception as err:  # a bad frame costs one invalid sample
-                    log.error("feature extraction failed in the measurement process: %s", err)
+                    extract_errors(err)
                     features = None
                 wait_ms = (time.perf_counter() - t0) * 1e3
                 if features is None:
@@ -266,7 +270,7 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
                     try:
                         sample = turn.update(features, msg.t_ns, msg.frame)
                     except Exception as err:
-                        log.exception("estimator update failed: %s", err)
+                        update_errors(err)
                         sample = turn.invalid(msg.t_ns, msg.frame, Reason.INCONSISTENT)
             update_ms = (time.perf_counter() - t0) * 1e3 - wait_ms
             replies.send(_Result(sample, dict(turn.last_quality),
@@ -276,7 +280,7 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
                 # the next pair's own work, now that this sample is on its way
                 turn.prepare_next()
             except Exception as err:  # the next update does it again, and reports
-                log.warning("preparing the next pair failed: %s", err)
+                prepare_errors(err)
 
     worker = threading.Thread(target=ordered_loop, name="measure-ordered", daemon=True)
     try:

@@ -48,6 +48,7 @@ from drivers.camera.errors import CameraDisconnected, CameraError, CameraTimeout
 from rigd.measure.types import Reason, SlipSample
 from rigd.runtime.frame_queue import FrameQueue, QueueClosed
 from rigd.runtime.health import HealthMonitor, StageTimes
+from rigd.runtime.rate_log import RateLimitedLog
 
 log = logging.getLogger(__name__)
 
@@ -208,23 +209,6 @@ class Reorderer:
             return len(self._pending)
 
 
-class _RateLimitedLog:
-    """Log the first error of a kind, then one line per `interval_s` with the count."""
-
-    def __init__(self, what: str, interval_s: float = 5.0) -> None:
-        self.what = what
-        self.interval_s = interval_s
-        self.count = 0
-        self._last = -1e9
-
-    def __call__(self, err: BaseException) -> None:
-        self.count += 1
-        now = time.monotonic()
-        if now - self._last >= self.interval_s:
-            self._last = now
-            log.error("%s (%d so far): %s", self.what, self.count, err, exc_info=err)
-
-
 @dataclass(frozen=True, slots=True)
 class PipelineOptions:
     queue_depth: int = 8
@@ -281,10 +265,10 @@ class Pipeline:
         self._stop = threading.Event()
         self.done = threading.Event()  # the ordered stage has published its last output
         self._threads: list[threading.Thread] = []
-        self._extract_errors = _RateLimitedLog("feature extraction failed")
-        self._update_errors = _RateLimitedLog("estimator update failed")
-        self._publish_errors = _RateLimitedLog("publisher failed")
-        self._can_errors = _RateLimitedLog("CAN send failed")
+        self._extract_errors = RateLimitedLog(log, "feature extraction failed")
+        self._update_errors = RateLimitedLog(log, "estimator update failed")
+        self._publish_errors = RateLimitedLog(log, "publisher failed")
+        self._can_errors = RateLimitedLog(log, "CAN send failed")
         self.outputs = 0
         self.error: str | None = None  # why a pipeline thread died (a bug), if one did
         self._started = False

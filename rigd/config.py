@@ -190,6 +190,12 @@ class ReferenceSection:
     settle_samples: int = field(default=3, metadata=_range(1, 1000))
     #: eq. 1 divides by V: slower than this is invalid (LOW_SPEED)
     min_speed_m_s: float = field(default=0.5, metadata=_range(0.01, 100.0))
+    #: plausibility: a GPS speed above this is a fault (GPS_INVALID), ...
+    max_speed_m_s: float = field(default=100.0, metadata=_range(1.0, 1000.0))
+    #: ... R_e (laser distance + mount offset) above this (LASER_INVALID), ...
+    max_rolling_radius_m: float = field(default=2.0, metadata=_range(0.05, 10.0))
+    #: ... and a slip beyond +-this (IMPLAUSIBLE: a locked wheel is -1)
+    max_abs_slip: float = field(default=2.0, metadata=_range(0.5, 100.0))
 
 
 @dataclass(frozen=True, slots=True)

@@ -51,6 +51,7 @@ class ReferenceReason(enum.IntEnum):
     GPS_STALE = 8
     GPS_INVALID = 9
     LOW_SPEED = 10
+    IMPLAUSIBLE = 11  # |slip| beyond `max_abs_slip`: inputs that do not fit together
 
 
 @dataclass(frozen=True, slots=True)
@@ -64,10 +65,18 @@ class ReferenceConfig:
     max_wft_gap_s: float = 0.1
     settle_samples: int = 3  # derivative samples before omega is trusted
     min_speed_m_s: float = 0.5
+    # Plausibility: a reading beyond these is a sensor's or a line's fault (a laser
+    # reading 1e9 m, a GPS 5e7 m/s with a good checksum), never a valid reference.
+    max_speed_m_s: float = 100.0  # GPS speeds above: GPS_INVALID
+    max_rolling_radius_m: float = 2.0  # R_e (laser + offset) above: LASER_INVALID
+    max_abs_slip: float = 2.0  # above: IMPLAUSIBLE (a locked wheel is -1, backwards -1.1)
 
     def __post_init__(self) -> None:
         if not self.omega_cutoff_hz > 0.0:
             raise ValueError("omega_cutoff_hz must be positive")
+        for name in ("max_speed_m_s", "max_rolling_radius_m", "max_abs_slip"):
+            if not getattr(self, name) > 0.0:  # (NaN too)
+                raise ValueError(f"{name} must be positive")
         if self.angle_sign not in (1.0, -1.0):
             raise ValueError("angle_sign must be 1 or -1")
 
@@ -192,6 +201,9 @@ class ReferenceSlip:
         if not math.isfinite(slip):
             return ReferenceSample(t_ns, math.nan, omega, r_e, speed, False,
                                    ReferenceReason.LOW_SPEED)
+        if abs(slip) > c.max_abs_slip:
+            return ReferenceSample(t_ns, math.nan, omega, r_e, speed, False,
+                                   ReferenceReason.IMPLAUSIBLE)
         return ReferenceSample(t_ns, slip, omega, r_e, speed, True, ReferenceReason.OK)
 
     def _reason(self, t_ns: int, laser: LaserReading | None,
@@ -211,15 +223,15 @@ class ReferenceSlip:
             return ReferenceReason.NO_LASER
         if stale(laser.t_ns, c.laser_max_age_s):
             return ReferenceReason.LASER_STALE
-        if not laser.valid or not math.isfinite(laser.distance_m) or (
-            laser.distance_m + c.laser_offset_m <= 0.0
+        if not laser.valid or not math.isfinite(laser.distance_m) or not (
+            0.0 < laser.distance_m + c.laser_offset_m <= c.max_rolling_radius_m
         ):
             return ReferenceReason.LASER_INVALID
         if gps is None:
             return ReferenceReason.NO_GPS
         if stale(gps.t_ns, c.gps_max_age_s):
             return ReferenceReason.GPS_STALE
-        if not gps.valid or not math.isfinite(gps.speed_m_s):
+        if not gps.valid or not math.isfinite(gps.speed_m_s) or gps.speed_m_s > c.max_speed_m_s:
             return ReferenceReason.GPS_INVALID
         if gps.speed_m_s < c.min_speed_m_s:
             return ReferenceReason.LOW_SPEED

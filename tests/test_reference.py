@@ -152,3 +152,20 @@ def test_device_clock_beats_receive_jitter() -> None:
             errs_host.append(abs(host_only.omega_rad_s - omega))
     assert max(errs_dev) < 1e-6
     assert max(errs_host) > 0.1  # what the device clock is for
+
+
+@pytest.mark.parametrize(
+    ("omega", "v", "distance", "reason"),
+    [(40.0, 12.0, 1e9, ReferenceReason.LASER_INVALID),  # a laser line reading 1e9 m
+     (40.0, 5.1e7, 0.25, ReferenceReason.GPS_INVALID),  # RMC at 1e8 knots, good checksum
+     (40.0, 1.0, 0.25, ReferenceReason.IMPLAUSIBLE)],  # 12 m/s of tread at 1 m/s: slip 11
+    ids=["laser-1e9-m", "gps-5e7-m-s", "slip-11"])
+def test_implausible_inputs_never_give_a_valid_reference(omega: float, v: float,
+                                                         distance: float,
+                                                         reason: ReferenceReason) -> None:
+    """Recorded failure: a laser reading 1e9 m and a GPS at 99999999 knots (both well
+    formed) gave `slip 255.6, valid True` on the reference topic."""
+    ref, t = _run(omega, v, distance, 0.05, wrap="none")
+    s = ref.sample(t)
+    assert not s.valid and math.isnan(s.slip)
+    assert s.reason is reason

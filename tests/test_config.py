@@ -94,6 +94,13 @@ def test_values_are_read_and_ints_accepted_for_floats() -> None:
         ("[view]\nmode = 'save'\n", "view.file", "needs a file"),
         ("[measure]\ntrackr = 'lk'\n", "measure.trackr", "unknown key"),
         ("[measure]\nmax_keypoints = 'many'\n", "measure.max_keypoints", "expected int"),
+        # recorded failures: each ran, every frame raising (or nothing ever valid)
+        ("[measure]\nslip_range = 'x'\n", "measure.slip_range", "two numbers"),
+        ("[measure]\nslip_range = [1, -1]\n", "measure.slip_range", "low < high"),
+        ("[measure]\nlk_window_px = 0\n", "measure.lk_window_px", ">= 3"),
+        ("[measure]\nmax_keypoints = -1\n", "measure.max_keypoints", ">= 1"),
+        ("[measure]\nmin_matches = 0\n", "measure.min_matches", ">= 1"),
+        ("[measure]\nmax_slip_sigma = nan\n", "measure.max_slip_sigma", "finite"),
         ("[pipeline\n", "(syntax)", ""),
     ],
 )

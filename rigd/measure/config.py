@@ -6,6 +6,7 @@ Pixel quantities refer to the undistorted 640x480 image unless a name says other
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -123,6 +124,7 @@ class MeasureConfig:
         return 0.5 * self.min_displacement_px
 
     def __post_init__(self) -> None:
+        self._check_numbers()
         if self.tracker not in TRACKERS:
             raise ValueError(f"tracker must be one of {TRACKERS}, not {self.tracker!r}")
         if self.contact_method not in CONTACT_METHODS:
@@ -139,6 +141,29 @@ class MeasureConfig:
             raise ValueError("locate_attempts and locate_retry_s must be >= 0")
         if not 0.0 <= self.min_tyre_road_difference < 1.0:
             raise ValueError("min_tyre_road_difference must be in [0, 1)")
+
+    def _check_numbers(self) -> None:
+        """Every number finite and in its domain (a window of 0 px, NaN for a limit or a
+        slip range of text would fail every frame or pass everything)."""
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or value is None or isinstance(value, str):
+                continue
+            if f.name == "slip_range":
+                if not (len(value) == 2 and all(_is_number(v) for v in value)
+                        and math.isfinite(value[0]) and math.isfinite(value[1])
+                        and value[0] < value[1]):
+                    raise MeasureFieldError(f.name, "must be [low, high], two numbers, "
+                                            f"low < high, not {list(value)!r}")
+                continue
+            lowest = _MIN_INT.get(f.name, 0)
+            if not (_is_number(value) and math.isfinite(value) and value >= lowest):
+                raise MeasureFieldError(f.name, f"must be a finite number >= {lowest}, "
+                                        f"not {value!r}")
+        if not 0.0 < self.sift_ratio <= 1.0:
+            raise MeasureFieldError("sift_ratio", "must be in (0, 1]")
+        if not self.max_slip_sigma > 0.0:
+            raise MeasureFieldError("max_slip_sigma", "must be > 0")
 
     @classmethod
     def from_mapping(cls, values: dict[str, Any], file: str = "<config>",
@@ -161,5 +186,29 @@ class MeasureConfig:
             kwargs[key] = value
         try:
             return cls(**kwargs)
+        except MeasureFieldError as err:
+            raise ConfigError(file, f"{section}.{err.field}", err.reason) from err
         except ValueError as err:
             raise ConfigError(file, section, str(err)) from err
+
+
+class MeasureFieldError(ValueError):
+    """A `MeasureConfig` field out of its domain (`field`: its name)."""
+
+    def __init__(self, field: str, reason: str) -> None:
+        super().__init__(f"{field} {reason}")
+        self.field = field
+        self.reason = reason
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+# integer fields whose smallest sensible value is not 0 (OpenCV's LK needs a window of
+# at least 3 px; a homography 4 points; the others count things the method needs one of)
+_MIN_INT = {"max_keypoints": 1, "lk_window_px": 3, "lk_comp_iterations": 1,
+            "window_half_height_px": 1, "window_half_width_px": 1, "road_height_px": 1,
+            "tyre_seed_count": 1, "dense_block_px": 2,
+            "line_ransac_iterations": 1, "edge_rows_px": 1, "max_interval_frames": 1,
+            "min_matches": 1, "min_road": 1, "min_tyre": 1, "min_motion_inliers": 4}

@@ -456,7 +456,7 @@ def test_replay_recomputes_the_reference_slip_from_the_recorded_readings(
         capsys.readouterr()
         assert cli.main(["replay", str(original), "--fast", "--config", str(conf),
                          "-o", str(tmp_path / name)]) == 0
-        assert "0 malformed messages skipped" in capsys.readouterr().out
+        assert "0 malformed and 0 undecodable messages skipped" in capsys.readouterr().out
         outs.append(_only_recording(tmp_path / name))
     same, shifted = outs
 
@@ -497,6 +497,73 @@ def test_paced_replay_takes_the_recorded_time(tmp_path: Path) -> None:
     new_span_s = (new[-1] - new[0]) * 1e-9
     assert len(new) == len(times) and 0.95 * span_s < new_span_s < span_s + 1.0
     assert len(_slips(paced)) == len(times)
+
+def _copy_recording(src: Path, dst: Path,
+                    mutate: Callable[[str, int, bytes], bytes]) -> None:
+    """`src` written again to `dst` by the mcap library, each payload through
+    `mutate(topic, index on its topic, data)`."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with src.open("rb") as fin, dst.open("wb") as fout:
+        w = Writer(fout)
+        w.start()
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        counts: dict[str, int] = {}
+        for schema, ch, m in make_reader(fin).iter_messages(log_time_order=True):
+            if schema is not None and schema.id not in schemas:
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding,
+                                                       schema.data)
+            if ch.id not in channels:
+                channels[ch.id] = w.register_channel(
+                    ch.topic, ch.message_encoding,
+                    schemas[schema.id] if schema is not None else 0, ch.metadata)
+            i = counts[ch.topic] = counts.get(ch.topic, -1) + 1
+            w.add_message(channels[ch.id], m.log_time, mutate(ch.topic, i, m.data),
+                          m.publish_time, m.sequence)
+        w.finish()
+
+
+def test_replay_counts_and_skips_malformed_messages_and_stops_at_a_corrupt_chunk(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Recorded failures: a /gps message that was a JSON number, a /gps speed of "fast"
+    and a /camera/image payload of garbage each killed the replay's acquisition thread
+    (PIPELINE FAILED, a traceback); a flipped bit in a chunk did too. Now the first two
+    are counted (malformed, undecodable) and skipped; the corrupt chunk ends the replay
+    there, exit 2 naming it, the new recording finished with what came before."""
+    cfg, _ = _write_config(tmp_path, {"scenario": "slow-drive", "fps": 25.0})
+    assert cli.main(["run", "--config", str(cfg), "--duration", "2"]) == 0
+    original = _only_recording(tmp_path / "rec")
+    n_images = open_recording(original).message_counts()["/camera/image"]
+
+    def spoil(topic: str, i: int, data: bytes) -> bytes:
+        if topic == "/gps" and i == 2:
+            return b"5"
+        if topic == "/gps" and i == 4:
+            return data.replace(b'"speed_m_s":', b'"speed_m_s":"fast","was":')
+        if topic == "/camera/image" and i == 10:
+            return b"\xff\x13garbage"
+        return data
+
+    spoiled = tmp_path / "spoiled.mcap"
+    _copy_recording(original, spoiled, spoil)
+    capsys.readouterr()
+    assert cli.main(["replay", str(spoiled), "--fast", "--config", str(cfg),
+                     "-o", str(tmp_path / "out")]) == 0
+    assert "1 malformed and 2 undecodable messages skipped" in capsys.readouterr().out
+    assert len(_slips(_only_recording(tmp_path / "out"))) == n_images - 1
+
+    flipped = tmp_path / "flipped.mcap"
+    data = bytearray(original.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    flipped.write_bytes(bytes(data))
+    assert cli.main(["replay", str(flipped), "--fast", "--config", str(cfg),
+                     "-o", str(tmp_path / "out2")]) == 2
+    assert "corrupt recording" in capsys.readouterr().err
+    rec = _only_recording(tmp_path / "out2")
+    assert open_recording(rec).finished and 0 < len(_slips(rec)) < n_images
+
 
 def _nan_safe(d: dict[str, Any]) -> dict[str, Any]:
     return {k: ("nan" if isinstance(v, float) and math.isnan(v) else v) for k, v in d.items()}

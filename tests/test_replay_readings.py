@@ -50,6 +50,14 @@ def test_every_reading_comes_back_from_its_recording_unchanged(tmp_path: Path) -
               "seq": 0}),
     ("/laser", {"t_ns": "soon", "distance_m": 0.3, "valid": True}),
     ("/laser", [1, 2, 3]),
+    ("/laser", 5),
+    # recorded failures: each passed, then failed eq. 1 in the pipeline (replay died)
+    ("/gps", {"t_ns": 1, "speed_m_s": "fast", "fix_quality": 4, "valid": True, "source": 1,
+              "seq": 0}),
+    ("/wft", {"t_ns": 1, "fx_n": 0.0, "fy_n": 0.0, "fz_n": 0.0, "mx_nm": 0.0, "my_nm": 0.0,
+              "mz_nm": 0.0, "wheel_angle_rad": "12.5"}),
+    ("/gps", {"t_ns": 1, "speed_m_s": 3.0, "fix_quality": 4, "valid": "yes", "source": 1,
+              "seq": 0}),
     ("/slip/reference", {"t_ns": 1}),  # not a reading: recomputed, never replayed
 ])
 def test_a_message_that_is_not_a_reading_gives_none(topic: str, message: object) -> None:

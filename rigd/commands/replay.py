@@ -73,5 +73,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"replayed {camera.frames_read} frames and {n['readings']} sensor readings from "
           f"{path} (reference slip recomputed: {daemon.sensors.references} samples; "
           f"{n['recorded_references']} recorded ones left out; {n['malformed']} malformed "
-          "messages skipped)")
+          f"and {camera.undecodable} undecodable messages skipped)")
+    if camera.corrupt is not None:
+        print(f"rigd replay: stopped early: {camera.corrupt}", file=sys.stderr)
+        return 2
     return 0

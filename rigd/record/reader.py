@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from google.protobuf.message import DecodeError
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
@@ -181,11 +182,11 @@ class Recording:
         (H, W)), a dict for JSON messages, and the raw bytes for other encodings. A
         message that does not decode is skipped and counted in `last_read`.
         """
-        counters = ReadCounters()
+        counters = self.last_read = ReadCounters()  # (counted as it goes)
         for msg in self.iter_raw(topics, counters=counters):
             try:
                 obj = decode_message(msg)
-            except (ValueError, UnicodeDecodeError) as err:
+            except (ValueError, UnicodeDecodeError, DecodeError) as err:
                 counters.decode_errors += 1
                 log.warning("%s: %s message at %d not decoded: %s", self.path, msg.topic,
                             msg.log_time_ns, err)

@@ -304,8 +304,11 @@ def encode(topic_name: str, obj: Any) -> bytes:
 
 
 def decode(topic_name: str, data: bytes) -> dict[str, Any]:
-    """A JSON message back to a dict; null in a number field of a known topic -> NaN."""
+    """A JSON message back to a dict; null in a number field of a known topic -> NaN.
+    ValueError if it is not a JSON object (every topic's messages are)."""
     out: dict[str, Any] = json.loads(data)
+    if not isinstance(out, dict):
+        raise ValueError(f"{topic_name}: a JSON {type(out).__name__}, not an object")
     t = TOPICS.get(topic_name)
     if t is not None:
         for name in t.nan_fields:

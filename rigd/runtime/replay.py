@@ -61,13 +61,31 @@ def reading_from_record(topic: str, message: Any) -> Reading | None:
             if f.name not in message:
                 continue  # a field with a default may be absent from older recordings
             value = message[f.name]
-            kwargs[f.name] = _ENUMS[f.name](int(value)) if f.name in _ENUMS else value
+            if f.name in _ENUMS:
+                kwargs[f.name] = _ENUMS[f.name](_typed(value, "int"))
+            else:
+                kwargs[f.name] = _typed(value, str(f.type))
         reading = cls(**kwargs)
-    except (TypeError, ValueError):  # a missing field, an unknown enum value
-        return None
-    if not isinstance(reading.t_ns, int):
+    except (TypeError, ValueError):  # a missing or mistyped field, an unknown enum value
         return None
     return reading
+
+
+def _typed(value: Any, annotation: str) -> Any:
+    """`value` as the reading's field annotated `annotation` ("float", "int | None", ...)
+    holds it; TypeError if it is not that (a speed of "fast" would fail eq. 1 later, in
+    the middle of the pipeline)."""
+    kinds = [k.strip() for k in annotation.split("|")]
+    if value is None and "None" in kinds:
+        return None
+    numeric = isinstance(value, int | float) and not isinstance(value, bool)
+    if "float" in kinds and numeric:
+        return float(value)
+    if "int" in kinds and numeric and isinstance(value, int):
+        return value
+    if "bool" in kinds and isinstance(value, bool):
+        return value
+    raise TypeError(f"{value!r} is not {annotation}")
 
 
 class ReplayCamera(Camera):
@@ -93,6 +111,8 @@ class ReplayCamera(Camera):
         self._t0_host_ns = 0
         self.frames_read = 0
         self.messages_forwarded = 0
+        #: why the replay stopped before the recording's end (a corrupt chunk), if it did
+        self.corrupt: str | None = None
 
     def _open(self) -> None:
         if self._recording is not None:
@@ -104,6 +124,11 @@ class ReplayCamera(Camera):
 
     def _close(self) -> None:
         pass
+
+    @property
+    def undecodable(self) -> int:
+        """Recorded messages skipped so far because their payload did not decode."""
+        return 0 if self._recording is None else self._recording.last_read.decode_errors
 
     def recorded_config(self) -> dict[str, Any] | None:
         """The configuration stored in the recording's `rigd` metadata, if any."""
@@ -120,7 +145,15 @@ class ReplayCamera(Camera):
             msg, self._pending = self._pending, None
             return msg
         assert self._messages is not None
-        return next(self._messages, None)
+        try:
+            return next(self._messages, None)
+        except InputError as err:
+            # a corrupt chunk (a flipped bit, a torn write): what came before it is
+            # replayed; the stream ends there, and the caller reports it (`corrupt`)
+            self.corrupt = str(err)
+            log.error("%s", err)
+            self._messages = iter(())
+            return None
 
     def _read_internal(self, timeout_s: float) -> Frame:
         if self._messages is None:

@@ -93,6 +93,10 @@ class CameraState(enum.IntEnum):
     ERROR = 4
 
 
+#: the highest frame rate a backend takes (a Flea3 at a small ROI runs a few hundred Hz)
+MAX_FPS = 10_000.0
+
+
 class Camera(abc.ABC):
     """Base class of every backend. Not thread-safe for concurrent readers: one reader."""
 

@@ -7,6 +7,8 @@ import sys
 import tomllib
 from pathlib import Path
 
+from rigd.commands._args import FPS, count
+
 NAME = "analyze"
 HELP = "measure slip offline from a video, an image folder or a recording; write CSV"
 
@@ -14,7 +16,7 @@ HELP = "measure slip offline from a video, an image folder or a recording; write
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("input", type=Path, help="video (.avi/.mp4/.mkv), image folder or .mcap")
     p.add_argument("-o", "--output", type=Path, required=True, help="CSV file to write")
-    p.add_argument("--fps", type=float, help="frame rate when the input has none (default 100)")
+    p.add_argument("--fps", type=FPS, help="frame rate when the input has none (default 100)")
     p.add_argument("--calibration", type=Path, help="camera calibration (rigd calibrate)")
     p.add_argument("--config", type=Path, help="TOML file; its [measure] table is used")
     p.add_argument("--tracker", choices=("lk", "sift"), help="override the tracker")
@@ -24,7 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--view", nargs="?", const="", default=None, metavar="FILE.rrd",
                    help="live view with rerun: save to FILE.rrd, or with no FILE serve on "
                    "gRPC port 9876 for `rerun rerun+http://127.0.0.1:9876/proxy`")
-    p.add_argument("--view-every", type=int, default=5, metavar="N",
+    p.add_argument("--view-every", type=count(1), default=5, metavar="N",
                    help="with --view: show every N-th image (default 5)")
 
 

@@ -12,6 +12,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from rigd.commands._args import DURATION_S, count
 from rigd.commands._proc import proc_cpu_s
 
 NAME = "bench"
@@ -19,13 +20,14 @@ HELP = "run the simulated rig and print sustained fps, drops, frame-to-CAN laten
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--duration", metavar="S", type=float, default=20.0,
+    parser.add_argument("--duration", metavar="S", type=DURATION_S, default=20.0,
                         help="seconds to run (default 20; the target is shown over 60)")
     parser.add_argument("--config", metavar="FILE", default=None,
                         help="configuration (default: the embedded simulated rig)")
     parser.add_argument("--no-record", action="store_true",
                         help="without the MCAP recorder (default: record to a temp dir)")
-    parser.add_argument("--workers", type=int, default=None, help="override pipeline.workers")
+    parser.add_argument("--workers", type=count(1, 64), default=None,
+                        help="override pipeline.workers")
     parser.add_argument("--record-dir", metavar="DIR", default=None,
                         help="where the run's recording goes (deleted afterwards; default: "
                              "the system's temp directory; /dev/shm: memory, no disk I/O)")
@@ -49,9 +51,6 @@ def run(args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(
             cfg, can=dataclasses.replace(cfg.can, channel=f"bench-{uuid.uuid4().hex[:8]}"))
     if args.workers is not None:
-        if args.workers < 1:
-            print("rigd bench: --workers must be >= 1", file=sys.stderr)
-            return 2
         cfg = dataclasses.replace(
             cfg, pipeline=dataclasses.replace(cfg.pipeline, workers=args.workers))
     if args.no_record:

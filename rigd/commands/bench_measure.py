@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import sys
+
+from rigd.commands._args import count, number
 
 NAME = "bench-measure"
 HELP = "benchmark the measurement offline: frames/s and per-step ms for each tracker"
@@ -10,12 +13,16 @@ _FIRST = 2  # frames before the steady state: the first pair bootstraps the moti
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", default="braking-ramp", help="simulated scene to measure")
-    p.add_argument("--frames", type=int, default=400, help="frames per run (rendered first)")
+    from drivers.sim.scenarios import SCENARIOS
+
+    p.add_argument("--scenario", default="braking-ramp", choices=SCENARIOS,
+                   help="simulated scene to measure")
+    p.add_argument("--frames", type=count(2), default=400, help="frames per run (rendered first)")
     p.add_argument("--trackers", default="lk,sift", help="comma-separated trackers")
-    p.add_argument("--workers", type=int, default=2, help="threads running extract")
-    p.add_argument("--repeat", type=int, default=3, help="runs per tracker; medians printed")
-    p.add_argument("--process-fps", type=float, default=100.0,
+    p.add_argument("--workers", type=count(1, 64), default=2, help="threads running extract")
+    p.add_argument("--repeat", type=count(1, 1000), default=3,
+                   help="runs per tracker; medians printed")
+    p.add_argument("--process-fps", type=number(0.0, 10_000.0), default=100.0,
                    help="also feed the frames at this rate through the measurement process "
                         "as the daemon does (0: skip): its CPU per frame and latency")
 
@@ -29,9 +36,15 @@ def run(args: argparse.Namespace) -> int:
 
     from drivers.sim.scenarios import get_scenario
     from drivers.sim.scene import Scene
-    from rigd.measure.config import MeasureConfig
+    from rigd.measure.config import TRACKERS, MeasureConfig
     from rigd.measure.estimator import SlipEstimator
 
+    trackers = [t.strip() for t in args.trackers.split(",") if t.strip()]
+    unknown = [t for t in trackers if t not in TRACKERS]
+    if unknown or not trackers:
+        print(f"rigd bench-measure: --trackers {args.trackers!r}: expected a comma-separated "
+              f"list of {', '.join(TRACKERS)}", file=sys.stderr)
+        return 2
     scene = Scene(get_scenario(args.scenario))
     n = min(args.frames, scene.n_frames)
     images = [scene.render(i) for i in range(n)]
@@ -40,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"machine: {platform.machine()} {os.cpu_count()} cores, Python "
           f"{platform.python_version()}; scene {args.scenario}, {n} frames {w}x{h}, "
           f"{args.workers} extract workers, median of {args.repeat} runs")
-    for name in [t.strip() for t in args.trackers.split(",") if t.strip()]:
+    for name in trackers:
         fps_serial: list[float] = []
         fps_pipe: list[float] = []
         cpu_ms: list[float] = []

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from rigd.commands._args import number
+
 NAME = "devices"
 HELP = "list USB3 Vision cameras, CAN interfaces and serial ports"
 
@@ -13,7 +15,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--emulated", action="store_true",
                    help="list cameras on an emulated USB bus (one Flea3 twin), to demonstrate "
                    "discovery without hardware")
-    p.add_argument("--can-timeout", type=float, default=2.0, metavar="S",
+    p.add_argument("--can-timeout", type=number(0.0, 600.0), default=2.0, metavar="S",
                    help="seconds to wait for CAN interface detection (default 2)")
 
 

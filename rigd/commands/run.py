@@ -8,6 +8,7 @@ import signal
 import sys
 from types import FrameType
 
+from rigd.commands._args import DURATION_S
 from rigd.commands._view_option import add_view_argument, apply_view_option
 
 NAME = "run"
@@ -19,7 +20,7 @@ log = logging.getLogger(__name__)
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE",
                         help="TOML configuration (default: the embedded simulated rig)")
-    parser.add_argument("--duration", metavar="S", type=float, default=None,
+    parser.add_argument("--duration", metavar="S", type=DURATION_S, default=None,
                         help="stop cleanly after S seconds (default: until SIGINT/SIGTERM)")
     parser.add_argument("--can-log", metavar="FILE", default=None,
                         help="log every CAN frame sent and received (.asc, .blf, ...)")

@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from rigd.commands._args import DURATION_S, FPS, count
+
 NAME = "simulate"
 HELP = "render a synthetic tyre/road scene: video, truth.csv, scene.json, checkerboards"
 
@@ -26,16 +28,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", type=Path, required=True, help="folder to write")
     p.add_argument("--scenario", default="braking-ramp", choices=SCENARIOS,
                    help="named preset (default braking-ramp)")
-    p.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
-    p.add_argument("--fps", type=float, help="frame rate (default 100)")
+    p.add_argument("--duration", type=DURATION_S, help="seconds (default: the scenario's)")
+    p.add_argument("--fps", type=FPS, help="frame rate (default 100)")
     p.add_argument("--size", type=_size, help="WIDTHxHEIGHT (default 640x480; the field "
                    "of view is kept)")
     p.add_argument("--codec", default="ffv1", choices=("ffv1", "mjpg", "png"),
                    help="ffv1 = lossless video (default), mjpg = lossy, png = image folder")
-    p.add_argument("--checkerboards", type=int, metavar="N",
+    p.add_argument("--checkerboards", type=count(0, 1000), metavar="N",
                    help="also write N checkerboard images through the same lens "
                    "(default: the scenario's, 15 for distorted, else 0)")
-    p.add_argument("--seed", type=int, help="texture/noise seed (default 1)")
+    p.add_argument("--seed", type=count(0, 2**31), help="texture/noise seed (default 1)")
 
 
 def run(args: argparse.Namespace) -> int:

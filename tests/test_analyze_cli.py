@@ -56,6 +56,31 @@ def test_broken_config_names_file_and_key(tmp_path: Path,
     assert str(cfg) in err and "measure.contact_gain" in err
 
 
+@pytest.mark.parametrize("extra", [
+    ["-o", "/proc/rigd-nowhere/a.csv"], ["-o", "{tmp}"],
+    ["-o", "{tmp}/o.csv", "--plot", "/proc/rigd-nowhere/p.png"],
+    ["-o", "{tmp}/o.csv", "--truth", "{tmp}/missing.csv"],
+    ["-o", "{tmp}/o.csv", "--truth", "{tmp}/bad.csv"],
+    ["-o", "{tmp}/o.csv", "--truth", "{tmp}/binary.csv"],
+], ids=["output-folder-not-makeable", "output-a-folder", "plot-folder-not-makeable",
+        "truth-missing", "truth-without-its-columns", "truth-binary"])
+def test_bad_outputs_and_truth_files_exit_2_naming_them(
+        tmp_path: Path, extra: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    """Recorded failures: tracebacks (FileNotFoundError from mkdir, UnicodeDecodeError of
+    a binary truth file) or silence (a missing --truth ignored). Checked before the
+    analysis runs."""
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "0000.png"), np.zeros((48, 64), np.uint8))
+    (tmp_path / "bad.csv").write_text("a,b\n1,2\n")
+    (tmp_path / "binary.csv").write_bytes(bytes(range(256)) * 4)
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in extra]
+    assert main(["analyze", str(folder), *argv]) == 2
+    err = capsys.readouterr().err
+    named = argv[-1]
+    assert named in err and "Traceback" not in err
+
+
 def test_a_calibration_for_another_image_size_exits_2(tmp_path: Path,
                                                       capsys: pytest.CaptureFixture[str]) -> None:
     """A lens calibrated at 128 x 96 px applied to 64 x 48 frames would undistort them

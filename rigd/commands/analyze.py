@@ -49,6 +49,15 @@ def _run(args: argparse.Namespace) -> int:
     from rigd.measure.config import MeasureConfig
     from rigd.measure.estimator import SlipEstimator
 
+    # what is written and read besides the input, checked before the (long) analysis
+    _check_writable(args.output, "-o")
+    if args.plot is not None:
+        _check_writable(args.plot, "--plot")
+    if args.truth is not None and not args.truth.is_file():
+        raise InputError(f"--truth {args.truth}: no such file")
+    beside = args.input.parent if args.input.is_file() else args.input
+    truth = _load_truth(args.truth or beside / "truth.csv")
+
     config = MeasureConfig()
     if args.config is not None:
         try:
@@ -81,8 +90,6 @@ def _run(args: argparse.Namespace) -> int:
         print(f"live view: {view.target}")
     write_csv(result.samples, args.output)
 
-    beside = args.input.parent if args.input.is_file() else args.input
-    truth = _load_truth(args.truth or beside / "truth.csv")
     n = len(result.samples)
     valid = [s for s in result.samples if s.valid]
     line = (f"{args.input}: {result.frames} frames, {n} samples, {len(valid)} valid "
@@ -112,12 +119,33 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_writable(path: Path, option: str) -> None:
+    """InputError naming `option` unless `path` can be written (its folder made)."""
+    import os
+
+    from rigd.errors import InputError
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(f"{option} {path}: cannot make its folder: {err.strerror}") from err
+    if path.is_dir() or not os.access(path.parent, os.W_OK):
+        raise InputError(f"{option} {path}: cannot write there")
+
+
 def _load_truth(path: Path | None) -> dict[int, tuple[float, float]] | None:
-    """frame -> (t_s, slip) from a simulated scene's truth.csv, if there is one."""
+    """frame -> (t_s, slip) from a simulated scene's truth.csv, if there is one;
+    InputError naming it if it is not one."""
     import csv
+
+    from rigd.errors import InputError
 
     if path is None or not path.is_file():
         return None
-    with path.open() as fh:
-        return {int(row["frame"]): (float(row["t_s"]), float(row["slip"]))
-                for row in csv.DictReader(fh)}
+    try:
+        with path.open(newline="") as fh:
+            return {int(row["frame"]): (float(row["t_s"]), float(row["slip"]))
+                    for row in csv.DictReader(fh)}
+    except (OSError, KeyError, ValueError, TypeError, csv.Error) as err:
+        raise InputError(f"{path}: not a truth.csv (columns frame, t_s, slip): "
+                         f"{type(err).__name__}: {err}") from err

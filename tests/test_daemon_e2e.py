@@ -569,6 +569,23 @@ def _nan_safe(d: dict[str, Any]) -> dict[str, Any]:
     return {k: ("nan" if isinstance(v, float) and math.isnan(v) else v) for k, v in d.items()}
 
 
+def test_a_folder_of_unreadable_images_exits_2_naming_it(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Recorded failure: "ran 0.0 s: 0 frames (unreadable 2)" and exit 0."""
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for name in ("a.png", "b.png"):
+        (folder / name).write_bytes(b"not a png" * 10)
+    cfg = tmp_path / "file.toml"
+    cfg.write_text(f"[camera]\nbackend = \"file\"\n[camera.options]\npath = \"{folder}\"\n"
+                   f"[can]\ninterface = \"virtual\"\nchannel = \"e2e-{uuid.uuid4().hex}\"\n"
+                   "[recording]\nenabled = false\n"
+                   + "".join(f"[sensors.{n}]\nsource = \"off\"\n" for n in ("gps", "laser", "wft")))
+    assert cli.main(["run", "--config", str(cfg), "--duration", "5"]) == 2
+    err = capsys.readouterr().err
+    assert str(folder) in err and "2 unreadable" in err
+
+
 def test_replay_of_a_missing_file_names_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]
                                            ) -> None:
     missing = tmp_path / "nope.mcap"

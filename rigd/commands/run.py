@@ -77,4 +77,10 @@ def run(args: argparse.Namespace) -> int:
     print(format_summary(summary))
     if summary.error:
         return 1  # a pipeline thread died: systemd's Restart=on-failure must see it
+    if summary.frames == 0 and cfg.camera.backend == "file":
+        # a video or folder of nothing readable: nothing was measured, say so
+        print(f"rigd run: camera.options.path {cfg.camera.options.get('path')!r}: no "
+              f"readable frame ({summary.camera.get('unreadable', 0)} unreadable)",
+              file=sys.stderr)
+        return 2
     return 0

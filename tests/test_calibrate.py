@@ -143,7 +143,7 @@ def test_too_few_boards_names_the_images(tmp_path: Path, board_images: list[Path
     cv2.imwrite(str(blank), np.full((480, 640), 128, np.uint8))
     with pytest.raises(InputError) as err:
         calibrate_from_images([*board_images[:2], blank], BOARD, SQUARE_M)
-    assert "blank.png" in str(err.value) and "2 of 3" in str(err.value)
+    assert "blank.png" in str(err.value) and "2 distinct views of 3" in str(err.value)
 
 
 def test_cli_calibrate(tmp_path: Path, board_images: list[Path],
@@ -205,3 +205,22 @@ def test_the_estimator_refuses_frames_of_another_size_than_its_calibration() -> 
     # its own size goes through
     fine = SlipEstimator(calibration=Calibration(k, np.zeros(5), (1280, 960), 0.1))
     assert fine.extract(np.zeros((960, 1280), np.uint8)).image.shape == (960, 1280)
+
+
+def test_the_same_view_given_again_is_not_counted_as_another(
+        board_images: list[Path], tmp_path: Path) -> None:
+    """Recorded failure: one image given 6 times calibrated "from 6 of 6 images" (RMS
+    0.17 px) to a degenerate lens (fx 434 / fy 450, cx 362 against 379 / 379 / 319)."""
+    import shutil
+
+    copies = []
+    for i in range(6):
+        copies.append(tmp_path / f"copy{i}.png")
+        shutil.copy(board_images[0], copies[-1])
+    with pytest.raises(InputError, match="1 distinct views of 6 images") as info:
+        calibrate_from_images(copies, BOARD, SQUARE_M)
+    assert "copy5.png" in str(info.value)
+    # among enough distinct views a repeated one is left out and named
+    cal = calibrate_from_images([*board_images, copies[0]], BOARD, SQUARE_M)
+    assert cal.repeated == (str(copies[0]),)
+    assert cal.n_images == len(board_images) - len(cal.rejected)

@@ -60,6 +60,9 @@ def run(args: argparse.Namespace) -> int:
     k, d = cal.camera_matrix, cal.dist_coeffs
     for r in cal.rejected:
         print(f"rigd calibrate: board not found in {r} (skipped)", file=sys.stderr)
+    for r in cal.repeated:
+        print(f"rigd calibrate: {r} shows the same view as an earlier image (skipped)",
+              file=sys.stderr)
     print(f"calibrated from {cal.n_images} of {len(paths)} images, "
           f"{cal.image_size[0]}x{cal.image_size[1]}, RMS reprojection error {cal.rms_px:.3f} px")
     print(f"  fx {k[0, 0]:.2f}  fy {k[1, 1]:.2f}  cx {k[0, 2]:.2f}  cy {k[1, 2]:.2f} px")

@@ -29,6 +29,7 @@ U8 = npt.NDArray[np.uint8]
 #: errors of pixels at the corners of a strong wide-angle lens)
 _POINT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10)
 MIN_BOARD_IMAGES = 5
+_SAME_VIEW_PX = 1.0  # a board whose every corner is this close to another image's: one view
 FORMAT = "rigd-calibration-1"
 
 
@@ -44,6 +45,8 @@ class Calibration:
     n_images: int = 0
     #: images given to the calibration in which the board was not found (not saved)
     rejected: tuple[str, ...] = ()
+    #: images that showed the same view as an earlier one, left out (not saved)
+    repeated: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -190,6 +193,7 @@ def calibrate_from_images(paths: Sequence[Path | str], board: tuple[int, int],
     obj_pts: list[F32] = []
     img_pts: list[F32] = []
     missing: list[str] = []
+    repeated: list[str] = []
     size: tuple[int, int] | None = None
     for raw in paths:
         path = Path(raw)
@@ -202,12 +206,20 @@ def calibrate_from_images(paths: Sequence[Path | str], board: tuple[int, int],
         if corners is None:
             missing.append(str(path))
             continue
+        if any(float(np.abs(corners - seen).max()) < _SAME_VIEW_PX for seen in img_pts):
+            # the same view again (a file copied, a camera not moved) adds no constraint,
+            # yet counted it would let too few real views pass for enough
+            repeated.append(str(path))
+            continue
         obj_pts.append(objp)
         img_pts.append(corners)
     if len(img_pts) < MIN_BOARD_IMAGES:
+        why = [f"not found in: {', '.join(missing)}"] if missing else []
+        if repeated:
+            why.append(f"the same view as an earlier image: {', '.join(repeated)}")
         raise InputError(
-            f"board {cols}x{rows} found in {len(img_pts)} of {len(paths)} images, need at least "
-            f"{MIN_BOARD_IMAGES}; not found in: {', '.join(missing) or '-'}"
+            f"board {cols}x{rows} found in {len(img_pts)} distinct views of {len(paths)} "
+            f"images, need at least {MIN_BOARD_IMAGES}; {'; '.join(why) or '-'}"
         )
     assert size is not None
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
@@ -219,4 +231,5 @@ def calibrate_from_images(paths: Sequence[Path | str], board: tuple[int, int],
         rms_px=float(rms),
         n_images=len(img_pts),
         rejected=tuple(missing),
+        repeated=tuple(repeated),
     )

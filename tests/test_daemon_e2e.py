@@ -586,6 +586,21 @@ def test_a_folder_of_unreadable_images_exits_2_naming_it(
     assert str(folder) in err and "2 unreadable" in err
 
 
+def test_an_unusable_record_dir_or_can_log_is_named_as_given(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--record-dir was reported as the configuration file's `recording.directory`; a
+    CAN log that cannot be opened is named (and now opened before the bus)."""
+    cfg, _ = _write_config(tmp_path, {"scenario": "slow-drive", "fps": 25.0})
+    assert cli.main(["run", "--config", str(cfg), "--duration", "1",
+                     "--record-dir", "/proc/rigd-nowhere"]) == 2
+    err = capsys.readouterr().err
+    assert "recording to /proc/rigd-nowhere" in err and "recording.directory" not in err
+    assert cli.main(["run", "--config", str(cfg), "--duration", "1", "--no-record",
+                     "--can-log", "/proc/rigd-nowhere/can.asc"]) == 2
+    err = capsys.readouterr().err
+    assert "/proc/rigd-nowhere/can.asc" in err
+
+
 def test_replay_of_a_missing_file_names_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]
                                            ) -> None:
     missing = tmp_path / "nope.mcap"

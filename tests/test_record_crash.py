@@ -122,6 +122,9 @@ def test_rigd_recover_makes_a_finished_file(crashed: tuple[Path, int], tmp_path:
     # an existing output is not overwritten without --force
     assert rigd_main(["recover", str(path), "-o", str(out)]) == 2
     assert "exists" in capsys.readouterr().err
+    # an output that cannot be written: a usage error too (exit 2, as every bad input)
+    assert rigd_main(["recover", str(path), "-o", "/proc/rigd-nowhere/o.mcap"]) == 2
+    assert "/proc/rigd-nowhere/o.mcap" in capsys.readouterr().err
 
 
 def test_default_output_name() -> None:

@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     except OSError as err:
         print(f"rigd recover: {dst}: cannot write: {err}", file=sys.stderr)
-        return 1
+        return 2
     for line in report.lines():
         print(line)
     return 0

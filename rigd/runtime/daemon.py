@@ -36,7 +36,7 @@ from drivers.camera.errors import BackendUnavailable, CameraError
 from rigd.canbus.error_frames import BusState, BusStateTracker
 from rigd.canbus.link_state import LinkState, LinkStateError, LinkStatePoller
 from rigd.config import Config, to_dict
-from rigd.errors import ConfigError, RigdError
+from rigd.errors import ConfigError, InputError, RigdError
 from rigd.runtime.health import (
     HealthMonitor,
     HealthSnapshot,
@@ -313,6 +313,8 @@ class Daemon:
                     open_file=self._recorder_open_file,
                 ).start()
             except RecorderError as err:
+                if self._record_dir is not None:  # given on the command line, not the file
+                    raise InputError(f"recording to {directory}: {err}") from err
                 raise ConfigError(cfg.source, "recording.directory", str(err)) from err
             self._closers.append(("recorder", self.recorder.close))
             self._recpub = RecorderPublisher(self.recorder)
@@ -331,13 +333,14 @@ class Daemon:
                 return self._bus_opener()
             return open_bus(cfg.can.interface, cfg.can.channel, cfg.can.bitrate)
 
-        self._bus = opener()
-        self._start_link_polling()
+        # the log before the bus: a log that cannot be opened leaves no bus open behind it
         can_log = CanLog(self._can_log_path) if self._can_log_path else None
-        self._sender = CanSender(self._bus, can_log, opener=opener)
-        # closers run in reverse: the sender (bus) closes before the log flushes
         if can_log is not None:
             self._closers.append(("can log", can_log.close))
+        self._bus = opener()
+        self._start_link_polling()
+        self._sender = CanSender(self._bus, can_log, opener=opener)
+        # closers run in reverse: the sender (bus) closes before the log flushes
         self._closers.append(("can", self._sender.close))
         from rigd.runtime.sensors import SensorHub
 

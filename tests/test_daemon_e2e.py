@@ -712,6 +712,11 @@ def test_unknown_and_malformed_can_frames_are_counted_and_skipped(tmp_path: Path
     assert summary.can_rx["error_frames"] == len(rounds) > 0
     assert summary.can_rx["frames"] > 4 * len(rounds) and summary.can_rx["failures"] == 0
     assert f"({len(rounds)} error frames)" in format_summary(summary)
+    # and the summary says what the sensors' decoder skipped (it said only "received N")
+    line = next(ln for ln in format_summary(summary).splitlines()
+                if ln.startswith("can sensors:"))
+    assert f"unknown_id {counters['unknown_id']}" in line
+    assert f"wft_bad_dlc {counters['wft_bad_dlc']}" in line
 
 
 def test_controller_state_changes_are_reported_and_slip_goes_on(

@@ -717,6 +717,13 @@ def format_summary(s: RunSummary) -> str:
                               if k not in ("bytes", "readings", "sentences", "messages") and v)
             lines.append(f"{name}: {c.get('readings', 0)} readings from {c.get('bytes', 0)} "
                          f"bytes ({other or 'nothing skipped'})")
+    can_in = s.sensors.get("can")
+    if can_in:  # the CAN sensors' decoder: what it could not use (unknown ids, bad DLC, ...)
+        readings = sum(v for k, v in can_in.items() if k.endswith("_readings"))
+        skipped = ", ".join(f"{k} {v}" for k, v in can_in.items()
+                            if v and not k.endswith(("_readings", "_frames")))
+        lines.append(f"can sensors: {readings} readings"
+                     + (f" (skipped: {skipped})" if skipped else " (nothing skipped)"))
     if s.recorder.get("alarm"):
         lines.append(f"RECORDING ALARM: {s.recorder['alarm']}")
     if s.error:

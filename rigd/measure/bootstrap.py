@@ -139,15 +139,24 @@ def road_sift_motion(sift: cv2.SIFT, img0: Image, img1: Image,
 
 def road_block_motion(img0: Image, img1: Image, rows: tuple[int, int], max_dy_ratio: float
                       ) -> FloatArray | None:
-    """The road's homography (frame t -> t+k) from blocks of frame t's road rows (64 x 16
-    px, across the whole width) found in frame t+k by normalised cross-correlation, at
-    half resolution (4x fewer pixels to correlate, and the parallax shear inside a block
-    halved). A block's arrangement of several stones is unique where a single stone's
-    SIFT descriptor is not: on a road of many alike stones moving a third of the image a
-    frame, Lowe's ratio test rejects most SIFT matches, and phase correlation of strips
-    sees too little overlap. A block counts if its peak is clear (>= 0.4, and 0.1 above
-    the best away from it) and its motion runs along the road (vertically up to 8 px plus
-    `max_dy_ratio` of its horizontal motion). None with fewer than eight consistent."""
+    """The road's homography (frame t -> t+k) from blocks of frame t's road rows
+    (`road_block_matches`). None with fewer than eight consistent."""
+    src, dst = road_block_matches(img0, img1, rows, max_dy_ratio)
+    return _consensus_homography(src, dst)
+
+
+def road_block_matches(img0: Image, img1: Image, rows: tuple[int, int], max_dy_ratio: float
+                       ) -> tuple[FloatArray, FloatArray]:
+    """(centres in frame t, where they are in frame t+k), (N, 2) full-resolution px, of
+    blocks of frame t's road rows (64 x 16 px, across the whole width) found in frame t+k
+    by normalised cross-correlation, at half resolution (4x fewer pixels to correlate, and
+    the parallax shear inside a block halved; positions to 2 px). A block's arrangement
+    of several stones is unique where a single stone's SIFT descriptor is not: on a road
+    of many alike stones moving a third of the image a frame, Lowe's ratio test rejects
+    most SIFT matches, and phase correlation of strips sees too little overlap. A block
+    counts if its peak is clear (>= 0.4, and 0.1 above the best away from it) and its
+    motion runs along the road (vertically up to 8 px plus `max_dy_ratio` of its
+    horizontal motion)."""
     w = img0.shape[1]
     a = cv2.pyrDown(img0).astype(np.float32)
     b = cv2.pyrDown(img1).astype(np.float32)
@@ -171,9 +180,8 @@ def road_block_motion(img0: Image, img1: Image, rows: tuple[int, int], max_dy_ra
                 c = (2.0 * x + bw, 2.0 * y + bh)  # the block's centre, full-resolution px
                 src.append(c)
                 dst.append((c[0] + dx, c[1] + dy))
-    if len(src) < 8:
-        return None
-    return _consensus_homography(np.asarray(src, np.float64), np.asarray(dst, np.float64))
+    return (np.asarray(src, np.float64).reshape(-1, 2),
+            np.asarray(dst, np.float64).reshape(-1, 2))
 
 
 def _consensus_homography(a: FloatArray, b: FloatArray) -> FloatArray | None:

@@ -985,7 +985,8 @@ class SlipEstimator:
         if self._locate_sift is None:
             # the whole image's keypoints (the tyre's are few among the road's)
             self._locate_sift = cv2.SIFT_create(nfeatures=2 * c.max_keypoints)
-        found = locate_contact(img0, img1, self._locate_sift, ratio=max(c.sift_ratio, 0.8))
+        found = locate_contact(img0, img1, self._locate_sift, ratio=max(c.sift_ratio, 0.8),
+                               max_dy_ratio=c.max_dy_ratio)
         if found is None:
             return
         self._locate_left = 0

@@ -5,21 +5,26 @@ higher or lower than the image's middle) they hold only road, or only tyre, and 
 eq. 7 update (a few px a frame) cannot walk them to a contact 70 px away. So the first
 moving pair locates the contact over the whole image:
 
-1. SIFT over both frames, matched with Lowe's ratio test (invariant to the tyre's turn).
+1. SIFT over both frames, matched with Lowe's ratio test (invariant to the tyre's turn);
+   and blocks of the image's lower half matched by correlation (`road_block_matches`):
+   at speed the ratio test rejects most of the near road's SIFT matches (alike stones a
+   third of the image apart), and the lowest SIFT matches left were the tyre's. (Blocks
+   of the lowest third only gave a road motion that, extrapolated up to the contact, did
+   not explain the road there: the chord was found 60 px low.)
 2. The road: the image's lowest matches are road in any placement that sees the contact
    patch from above; the homography they agree on (RANSAC), grown to every match it
    explains, is the road plane's motion.
 3. The tyre: the largest rigid motion (a homography of the sidewall plane) among the
    moving matches the road does not explain, lying above the road; or, if there is none,
    the matches fixed in the image (a locked wheel). If one homography explains the road
-   and this "tyre" alike, it was road seen higher up (the lowest matches' homography
-   extrapolates poorly): the road takes it in and the tyre is looked for again.
+   and this "tyre" alike, the pair cannot tell them apart (too slow): nothing is found.
 4. Its lowest matches per column give the edge roughly (a keypoint sits a few px above
    it); `dense_contact` with both motions, on a band from there down, gives the chord.
 
-Nothing is returned unless the road moves, the chord spans several column blocks and
-road is seen below it (a chord under every road match is the road beside the tyre taken
-for the road); the caller then keeps its start (and may try a later pair).
+Nothing is returned unless the road moves, tyre and road move apart, the chord spans
+several column blocks and road is seen below it (a chord under every road match is the
+road beside the tyre taken for the road); the caller then keeps its start (and may try a
+later pair).
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ import numpy as np
 import numpy.typing as npt
 
 from rigd.measure._motion_kernels import inliers_of
-from rigd.measure.bootstrap import ratio_matches
+from rigd.measure.bootstrap import ratio_matches, road_block_matches
 from rigd.measure.contact import dense_contact
 
 FloatArray = npt.NDArray[np.float64]
@@ -47,6 +52,7 @@ _CHORD_TOL_PX = 8.0  # bins whose lowest tyre match is this close to the lowest:
 _BAND_ABOVE_PX = 16  # the dense band: from this far above the lowest tyre match ...
 _BAND_BELOW_PX = 160  # ... to this far below it (a keypoint may sit far above the edge)
 _MIN_CHORD_BLOCKS = 3  # fewer agreeing column blocks: not believed
+_BLOCK_ROWS_FRACTION = 0.5  # the image's lower half: road blocks matched by correlation
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,11 +82,13 @@ def _road_motion(p0: FloatArray, p1: FloatArray) -> FloatArray | None:
     return None if h is None else np.asarray(h, np.float64)
 
 
-def _tyre_motion(p0: FloatArray, p1: FloatArray, road: npt.NDArray[np.bool_]
+def _tyre_motion(p0: FloatArray, p1: FloatArray, road: npt.NDArray[np.bool_],
+                 not_tyre: npt.NDArray[np.bool_]
                  ) -> tuple[FloatArray, npt.NDArray[np.bool_]] | None:
-    """(homography, its matches) of the tyre among the matches the road does not explain."""
+    """(homography, its matches) of the tyre among the matches the road does not explain
+    (and that are not `not_tyre`: the road's blocks)."""
     shift = np.linalg.norm(p1 - p0, axis=1)
-    moving = ~road & (shift >= _STILL_PX)
+    moving = ~road & ~not_tyre & (shift >= _STILL_PX)
     if moving.sum() >= _MIN_POINTS:
         h, _ = cv2.findHomography(p0[moving], p1[moving], cv2.RANSAC, _TYRE_PX)
         if h is not None:
@@ -89,7 +97,7 @@ def _tyre_motion(p0: FloatArray, p1: FloatArray, road: npt.NDArray[np.bool_]
             if (tyre.sum() >= _MIN_POINTS
                     and np.median(p0[tyre, 1]) < np.median(p0[road, 1])):
                 return np.asarray(h, np.float64), tyre
-    still = ~road & (shift < _STILL_PX)
+    still = ~road & ~not_tyre & (shift < _STILL_PX)
     if still.sum() >= _MIN_POINTS:  # a locked wheel (or nothing but the background)
         return np.eye(3), still
     return None
@@ -126,32 +134,41 @@ def _coarse_chord(tyre_p: FloatArray) -> tuple[float, tuple[float, float]] | Non
     return y_low, (float(min(chord) * _BIN_PX), float((max(chord) + 1) * _BIN_PX))
 
 
-def locate_contact(img0: Image, img1: Image, sift: cv2.SIFT, *, ratio: float = 0.8
-                   ) -> LocatedContact | None:
-    """The contact chord of frame t from the pair (img0, img1) of undistorted frames."""
+def locate_contact(img0: Image, img1: Image, sift: cv2.SIFT, *, ratio: float = 0.8,
+                   max_dy_ratio: float = 0.35) -> LocatedContact | None:
+    """The contact chord of frame t from the pair (img0, img1) of undistorted frames
+    (`max_dy_ratio`: the road blocks' vertical motion allowed, as a fraction of their
+    horizontal one)."""
     k0, d0 = sift.detectAndCompute(img0, None)
     k1, d1 = sift.detectAndCompute(img1, None)
     if d0 is None or d1 is None or len(k0) < 2 or len(k1) < 2:
         return None
     i0, i1 = ratio_matches(d0, d1, ratio)
-    if len(i0) < 3 * _MIN_POINTS:
+    h = img0.shape[0]
+    b0, b1 = road_block_matches(img0, img1, (h - round(_BLOCK_ROWS_FRACTION * h), h),
+                                max_dy_ratio)
+    if len(i0) + len(b0) < 3 * _MIN_POINTS:
         return None
-    p0 = np.array([k0[i].pt for i in i0], np.float64)
-    p1 = np.array([k1[i].pt for i in i1], np.float64)
+    p0 = np.vstack([np.array([k0[i].pt for i in i0], np.float64).reshape(-1, 2), b0])
+    p1 = np.vstack([np.array([k1[i].pt for i in i1], np.float64).reshape(-1, 2), b1])
+    # the blocks are the road's evidence only: positioned to 2 px, the few the road's
+    # motion leaves out (a slow pair's road and tyre move alike) joined the tyre's and
+    # set its lowest row 180 px below the contact (seed 20, pitched 8 degrees down)
+    block = np.arange(len(p0)) >= len(i0)
     h_road = _road_motion(p0, p1)
     if h_road is None:
         return None
     road = inliers_of(h_road, p0, p1, _ROAD_PX)
     if np.median(np.linalg.norm(p1[road] - p0[road], axis=1)) < _MIN_ROAD_SHIFT_PX:
         return None
-    tyre = _tyre_motion(p0, p1, road)
-    merged = None if tyre is None else _one_plane(p0, p1, road, tyre[1])
-    if merged is not None:
-        # the "tyre" is road seen higher up (the lowest matches' homography, from a band
-        # of rows, extrapolated poorly): the road grown by it, the tyre looked for again
-        h_road = merged
-        road = inliers_of(h_road, p0, p1, _ROAD_PX)
-        tyre = _tyre_motion(p0, p1, road)
+    tyre = _tyre_motion(p0, p1, road, block)
+    if tyre is not None and _one_plane(p0, p1, road, tyre[1]) is not None:
+        # one plane's motion explains the "tyre" and the road alike: with the road's
+        # blocks over the lower half this is no longer road higher up that the lowest
+        # matches' motion did not reach (that "tyre" was taken into the road, and the tyre
+        # looked for again: at 0.5 m/s the second search took 19 stray matches for it and
+        # put the chord 35 px low, seed 162), but a pair too slow to tell them apart
+        return None
     if tyre is None:
         return None
     h_tyre, on_tyre = tyre

@@ -750,10 +750,17 @@ def test_a_pair_too_slow_to_tell_tyre_from_road_locates_nothing_wrong() -> None:
     matches at the image's edge were taken for it and the chord put 35 px low: the first
     13 pairs INCONSISTENT while the contact filter walked back (recorded failure). Now
     such a pair locates nothing (the windows keep their start; a later pair may try)."""
-    scene = Scene(get_scenario("random", seed=162))
-    n = 100
+    _located_right_or_not_at_all(Scene(get_scenario("random", seed=162)))
+
+
+def _located_right_or_not_at_all(scene: Scene, n: int = 100) -> None:
+    """The first `n` frames: the contact located within 8 px of the truth, or not at all
+    (the windows kept their start), and nine in ten samples valid, none far off."""
     est, e = _first_frames(scene, n)
     if est.located is not None:
+        # (seed 28's chord at 150 px, found with the road's blocks, lies 6.3 px below the
+        # truth: the windows' 70 px and the contact filter take that in; the failures
+        # were 35-72 px)
         assert est.located.y_px == pytest.approx(scene.truth(0).contact_y_px, abs=8.0)
     assert e.size >= 0.9 * (n - 1)
     assert e.max() <= MAX_VALID_ERROR
@@ -787,15 +794,8 @@ def test_the_contact_is_not_located_on_the_road_at_speed(seed: int,
     60 px low (0 % valid)."""
     from drivers.sim.scenarios import at_road_displacement
 
-    scene = Scene(at_road_displacement(get_scenario("random", seed=seed), px_per_frame))
-    n = 100
-    est, e = _first_frames(scene, n)
-    if est.located is not None:
-        # (seed 28's chord, found with the road's blocks, lies 6.3 px below the truth: the
-        # windows' 70 px and the contact filter take that in; the failures were 60-72 px)
-        assert est.located.y_px == pytest.approx(scene.truth(0).contact_y_px, abs=8.0)
-    assert e.size >= 0.9 * (n - 1)
-    assert e.max() <= MAX_VALID_ERROR
+    _located_right_or_not_at_all(
+        Scene(at_road_displacement(get_scenario("random", seed=seed), px_per_frame)))
 
 
 def test_the_road_beside_the_tyre_is_not_taken_for_the_tyre_at_the_start() -> None:

@@ -97,6 +97,16 @@ class CameraState(enum.IntEnum):
 MAX_FPS = 10_000.0
 
 
+def check_fps(fps: object, backend: str) -> float:
+    """`fps` as a float, or CameraError naming `backend` unless it is a number in
+    (0, MAX_FPS] (1e9 ran nothing but overruns; a string failed a comparison inside)."""
+    if not (isinstance(fps, int | float) and not isinstance(fps, bool)
+            and 0 < fps <= MAX_FPS):
+        raise CameraError(f"{backend} camera: fps must be a number in (0, {MAX_FPS:g}], "
+                          f"got {fps!r}")
+    return float(fps)
+
+
 class Camera(abc.ABC):
     """Base class of every backend. Not thread-safe for concurrent readers: one reader."""
 

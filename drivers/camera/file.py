@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from drivers.camera.base import MAX_FPS, Camera, Frame, host_now_ns
+from drivers.camera.base import Camera, Frame, check_fps, host_now_ns
 from drivers.camera.errors import CameraError, CameraNotFound, EndOfStream
 
 IMAGE_SUFFIXES = (".png", ".pgm", ".ppm", ".bmp", ".tif", ".tiff", ".jpg", ".jpeg")
@@ -27,10 +27,8 @@ class FileCamera(Camera):
     def __init__(self, path: str | Path, fps: float | None = None, realtime: bool = False,
                  loop: bool = False) -> None:
         super().__init__()
-        if fps is not None and not (isinstance(fps, int | float) and not isinstance(fps, bool)
-                                    and 0 < fps <= MAX_FPS):
-            raise CameraError(f"file camera: fps must be a number in (0, {MAX_FPS:g}], "
-                              f"got {fps!r}")
+        if fps is not None:
+            check_fps(fps, "file")
         self.path = Path(path)
         self._fps_override = fps
         self.realtime = realtime

@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from drivers.camera.base import MAX_FPS, Camera, CameraState, Frame, FrameStatus, host_now_ns
+from drivers.camera.base import Camera, CameraState, Frame, FrameStatus, check_fps, host_now_ns
 from drivers.camera.errors import CameraDisconnected, CameraError, CameraTimeout
 from drivers.sim.render_process import RenderProcessError, RenderServer
 from drivers.sim.scenarios import get_scenario
@@ -121,11 +121,7 @@ class SimCamera(Camera):
                 "incomplete_seqs, stall_s, disconnect_s, "
                 "jitter_s, buffer_frames, transfer_latency_s, realtime, render_process)"
             )
-        if not (isinstance(fps, int | float) and not isinstance(fps, bool)
-                and 0 < fps <= MAX_FPS):
-            # (1e9 would render nothing but overruns; a string failed a comparison)
-            raise CameraError(f"sim camera: fps must be a number in (0, {MAX_FPS:g}], "
-                              f"got {fps!r}")
+        check_fps(fps, "sim")
         if not (0.0 <= drop_probability < 1.0 and 0.0 <= late_probability <= 1.0
                 and 0.0 <= incomplete_probability <= 1.0):
             raise CameraError("sim camera: probabilities must be in [0, 1)")

@@ -27,9 +27,7 @@ from rigd.cli import main
 ])
 def test_an_out_of_range_number_is_a_usage_error_naming_the_option(
         argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
-    with pytest.raises(SystemExit) as info:
-        main(argv)
-    assert info.value.code == 2
+    assert main(argv) == 2
     option = next(a for a in argv if a.startswith("--"))
     assert f"argument {option}" in capsys.readouterr().err
 

@@ -49,11 +49,8 @@ def test_simulate_size_fps_and_png(tmp_path: Path, capsys: pytest.CaptureFixture
 @pytest.mark.parametrize("args", [["--duration", "0"], ["--size", "big"],
                                   ["--scenario", "nope"], ["--fps", "-1"]])
 def test_simulate_bad_arguments_exit_2(tmp_path: Path, args: list[str]) -> None:
-    try:
-        rc = rigd_main(["simulate", "-o", str(tmp_path / "x"), *args])
-    except SystemExit as err:  # argparse rejects choices/types itself, with status 2
-        rc = int(err.code or 0)
-    assert rc == 2
+    # (argparse's own rejections of choices and types too: main returns their status)
+    assert rigd_main(["simulate", "-o", str(tmp_path / "x"), *args]) == 2
 
 
 def test_distorted_scenario_writes_its_checkerboards_by_default(tmp_path: Path) -> None:

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import IO, Any, cast
 
 import can
+import numpy as np
 import pytest
 from test_record_writer import doctor  # sibling module (rootdir-less import)
 
@@ -347,6 +348,9 @@ def test_camera_stall_and_disconnect_then_valid_again(tmp_path: Path) -> None:
     gone = [i for i, r in enumerate(reasons) if r == Reason.CAMERA_DISCONNECTED]
     assert stalled and gone
     assert summary.stalls == len(stalled) and summary.disconnects == len(gone)
+    assert summary.invalid_by_reason["CAMERA_STALLED"] == len(stalled)
+    assert summary.invalid_by_reason["CAMERA_DISCONNECTED"] == len(gone)
+    assert f"CAMERA_STALLED {len(stalled)}" in format_summary(summary)
     # valid before the stall, again between stall and disconnect, and after it
     assert any(valid[: stalled[0]])
     assert any(valid[stalled[-1] + 1: gone[0]])
@@ -356,6 +360,31 @@ def test_camera_stall_and_disconnect_then_valid_again(tmp_path: Path) -> None:
     assert gone == list(range(gone[0], gone[-1] + 1))
     # the first frame after each fault starts a new pair: never valid
     assert not valid[stalled[-1] + 1] and not valid[gone[-1] + 1]
+
+
+def test_frames_the_measurement_refuses_are_counted_by_reason(tmp_path: Path) -> None:
+    """A calibration made for another image size fails every frame's extraction: each is
+    sent as BAD_FRAME, never valid, and the summary says so (the camera's own "bad frames"
+    count, of frames it delivered broken, stays 0)."""
+    from rigd.measure.undistort import Calibration
+
+    k = np.array([[760.0, 0.0, 640.0], [0.0, 760.0, 480.0], [0.0, 0.0, 1.0]])
+    cal = tmp_path / "cal.json"
+    Calibration(k, np.zeros(5), (1280, 960), 0.1).save(cal)
+    cfg, channel = _fault_config(tmp_path, {}, extra=f'[calibration]\nfile = "{cal}"\n')
+    cam = SimCamera("slow-drive", fps=25.0, realtime=False)
+    brake = BrakeController(channel)
+    try:
+        summary = Daemon(cfg, camera=cam, lossless=True).run(duration_s=1.0)
+    finally:
+        brake.stop()
+    frames = brake.decoded(SLIP_ID)
+    n = summary.samples
+    assert len(frames) == n > 10
+    assert {int(f["SlipReason"]) for f in frames} == {Reason.BAD_FRAME}
+    assert not any(f["SlipValid"] for f in frames)
+    assert summary.invalid_by_reason == {"BAD_FRAME": n} and summary.bad_frames == 0
+    assert f"invalid samples: BAD_FRAME {n}" in format_summary(summary)
 
 
 class _OrderedSim(SimCamera):
@@ -376,8 +405,10 @@ def test_queue_overflow_is_counted_and_latency_stays_bounded(tmp_path: Path) -> 
     depth, workers = 2, 1
     cfg, channel = _fault_config(
         tmp_path, {}, extra=f"[pipeline]\nqueue_depth = {depth}\nworkers = {workers}\n")
-    # frames three times as fast as the rig's: more than the measurement can take (it
-    # keeps up with 100 Hz now, and must shed here)
+    # frames three times as fast as the rig's, and a publisher taking 20 ms an output
+    # (the ordered stage then passes at most 50 a second): more than the pipeline can take,
+    # however fast or slow this machine renders and measures (a loaded VM rendered 88 of
+    # the 300 a second, and the measurement's own shedding then kept up without the queue)
     cam = _OrderedSim(scenario="braking-ramp", fps=300.0)
     ahead: list[int] = []
 
@@ -388,6 +419,7 @@ def test_queue_overflow_is_counted_and_latency_stays_bounded(tmp_path: Path) -> 
                 # items that were ahead of it (queued, in flight, being processed)
                 ahead.append(cam.published - cam.at_arrival[out.frame.seq])
             cam.published += 1
+            time.sleep(0.02)
 
     brake = BrakeController(channel)
     daemon = Daemon(cfg, camera=cam, extra_publishers=[Watch()])
@@ -395,7 +427,7 @@ def test_queue_overflow_is_counted_and_latency_stays_bounded(tmp_path: Path) -> 
         summary = daemon.run(duration_s=2.5)
     finally:
         brake.stop()
-    # the measurement cannot keep up with 300 Hz: the queue sheds
+    # the pipeline cannot keep up: the queue sheds
     assert summary.queue_drops > 0
     # every queued item is either published or counted as dropped
     assert summary.samples == (summary.frames + summary.stalls + summary.disconnects

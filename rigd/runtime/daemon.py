@@ -121,6 +121,8 @@ class RunSummary:
     unmeasured: int = 0
     #: frames sent unmeasured (OVERLOAD): they waited longer than pipeline.shed_after_s
     overload: int = 0
+    #: invalid samples by reason name: a measurement's BAD_FRAME as well as the camera's
+    invalid_by_reason: dict[str, int] = field(default_factory=dict)
 
     @property
     def fps(self) -> float:
@@ -494,6 +496,7 @@ class Daemon:
             camera=self._camera.counters() if self._camera is not None else {},
             can_rx=dict(self.can_rx),
             can_bus=self.can_bus.as_dict(),
+            invalid_by_reason=s.invalid_by_reason,
         )
 
     # -- CAN receive ------------------------------------------------------------------
@@ -701,6 +704,10 @@ def format_summary(s: RunSummary) -> str:
            f"{BusState[s.can_bus['worst']].label}, {s.can_bus['changes']} state changes)"
            if s.can_bus.get("changes") else ""),
     ]
+    if s.invalid_by_reason:  # why the samples that were not valid were not
+        lines.append("invalid samples: " + ", ".join(
+            f"{name} {n}" for name, n in sorted(s.invalid_by_reason.items(),
+                                                 key=lambda kv: -kv[1])))
     if s.camera:  # where the missed frames went, in the camera's terms (zeros are not news)
         cam = ", ".join(f"{k} {v}" for k, v in s.camera.items() if v and k != "frames")
         lines.append(f"camera: {s.camera.get('frames', 0)} frames read"

@@ -16,7 +16,7 @@ import os
 import socket
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -140,6 +140,8 @@ class HealthSnapshot:
     last_reason: int
     since_frame_s: float  # time since the last frame arrived (inf before the first)
     since_can_ok_s: float  # time since the last successful CAN send
+    #: invalid samples by reason name (LOW_SPEED, BAD_FRAME, ...): why the run was not valid
+    invalid_by_reason: dict[str, int] = field(default_factory=dict)
 
     @property
     def drops(self) -> int:
@@ -183,6 +185,7 @@ class HealthMonitor:
         self._last_reason = 1
         self._last_frame_ns: int | None = None
         self._last_can_ok_ns: int | None = None
+        self._invalid_by_reason: collections.Counter[int] = collections.Counter()
 
     # -- fed by the pipeline ----------------------------------------------------------
     def frame_arrived(self, t_host_ns: int, seq_gap: int = 0) -> None:
@@ -231,6 +234,8 @@ class HealthMonitor:
             self._last_slip = slip
             self._last_valid = valid
             self._last_reason = reason
+            if not valid:
+                self._invalid_by_reason[reason] += 1
             self._unmeasured += reason == Reason.BOOTSTRAPPING
             self._overload += reason == Reason.OVERLOAD
             if times is not None:
@@ -258,6 +263,7 @@ class HealthMonitor:
                 if self._last_can_ok_ns is None
                 else (now - self._last_can_ok_ns) * 1e-9
             )
+            invalid_by_reason = dict(self._invalid_by_reason)
             snap_counts = (
                 self.camera_state,
                 self._frames,
@@ -306,6 +312,7 @@ class HealthMonitor:
             last_reason=reason,
             since_frame_s=since_frame,
             since_can_ok_s=since_can,
+            invalid_by_reason={_reason_name(r): n for r, n in sorted(invalid_by_reason.items())},
         )
 
     def healthy(self, max_silence_s: float) -> bool:
@@ -387,14 +394,18 @@ class SdNotifier:
             self._sock = None
 
 
+def _reason_name(reason: int) -> str:
+    try:
+        return Reason(reason).name
+    except ValueError:  # a measurement process of another version: its number, not a crash
+        return str(reason)
+
+
 def status_text(s: HealthSnapshot) -> str:
     """One line for STATUS= and the log."""
     slip = "   nan" if s.last_slip != s.last_slip else f"{s.last_slip:+.3f}"
     p99 = s.latency_ms.p99
-    try:
-        reason = Reason(s.last_reason).name
-    except ValueError:
-        reason = str(s.last_reason)
+    reason = _reason_name(s.last_reason)
     validity = "valid" if s.last_valid else f"INVALID ({reason})"
     return (
         f"slip {slip} {validity:26s} "

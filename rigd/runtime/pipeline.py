@@ -269,6 +269,7 @@ class Pipeline:
         self._update_errors = RateLimitedLog(log, "estimator update failed")
         self._publish_errors = RateLimitedLog(log, "publisher failed")
         self._can_errors = RateLimitedLog(log, "CAN send failed")
+        self._prepare_errors = RateLimitedLog(log, "preparing the next pair failed")
         self.outputs = 0
         self.error: str | None = None  # why a pipeline thread died (a bug), if one did
         self._started = False
@@ -480,7 +481,7 @@ class Pipeline:
                     try:  # the sample is out: the next pair's own work, before it comes
                         prepare()
                     except Exception as err:  # the next update does it again, and reports
-                        log.warning("preparing the next pair failed: %s", err)
+                        self._prepare_errors(err)
         finally:
             self.done.set()
 

@@ -3,6 +3,7 @@ in the daemon's process, and a dead child costs invalid samples, never the daemo
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import signal
@@ -249,6 +250,27 @@ def test_the_child_runs_at_the_configured_priority_or_says_why_not(
             assert mp.child_nice == mine
             assert "CAP_SYS_NICE" in caplog.text and "measure_nice -2" in caplog.text
         assert os.getpriority(os.PRIO_PROCESS, mp.pid) == mp.child_nice
+
+
+def test_a_slow_start_is_explained_and_one_past_its_timeout_is_reported_cleanly(
+        caplog: pytest.LogCaptureFixture) -> None:
+    """A machine's first start compiles the kernels (67 s on the 2-core VM: it had timed
+    out at 60 s, `rigd run` ending in a traceback on a fresh machine). A start slower than
+    the notice says why; one past the timeout is a RigdError (the commands print it, no
+    traceback) and leaves no child behind."""
+    from rigd.errors import RigdError
+
+    with (caplog.at_level(logging.WARNING, logger="rigd.runtime.measure_process"),
+          MeasureProcess(start_notice_s=0.01) as mp):  # spawning alone takes longer
+        assert mp.pid is not None
+        sample = mp.update(mp.extract(np.zeros((480, 640), np.uint8)), 0, 0)
+        assert sample.reason is Reason.STARTING
+    assert "still starting after 0 s: its first start on this machine compiles" in caplog.text
+    mp = MeasureProcess(start_timeout_s=0.05)
+    with pytest.raises(RigdError, match=r"^measurement process did not start within 0.05 s$"):
+        mp.start()
+    assert mp.pid is None
+    mp.close()
 
 
 def test_pipelined_requests_give_the_same_samples_in_order(

@@ -41,6 +41,7 @@ Ground truth of any delivered frame: `truth_for(seq)`.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Sequence
@@ -57,6 +58,8 @@ from drivers.sim.scene import Scene
 from drivers.sim.truth import TruthRow
 from drivers.sim.world import World
 
+log = logging.getLogger(__name__)
+
 _RENDER_SLOTS = 4  # shared-memory slots: the frame being read, those ahead, stale ones
 #: frames requested ahead of the reader, and only while it keeps up (it asked for its
 #: last frame less than a period after the frame arrived: it reads the next one next). A
@@ -70,7 +73,11 @@ _RENDER_AHEAD = 2
 #: rendered first; only when the machine is saturated does it deliver late, not the
 #: measurement run late).
 _RENDER_NICE = 10
-_RENDER_START_S = 60.0  # open(): the child imports numpy/OpenCV and builds its scene
+#: open(): the child imports numpy/OpenCV and builds its scene, ~1 s; its first start on a
+#: machine also compiles the renderer's kernels (15 s measured on the 2-core VM, beside
+#: nothing else; a slower or busier machine may take several times that)
+_RENDER_START_S = 300.0
+_RENDER_NOTICE_S = 5.0  # then the user is told why the camera takes so long to open
 _RENDER_POLL_S = 0.05  # while the child restarts after a loss
 _VIRTUAL_RENDER_WAIT_S = 30.0  # virtual clock: real seconds a frame's render may take
 
@@ -177,7 +184,11 @@ class SimCamera(Camera):
             server = self._new_renderer()
             try:
                 _ = self.world  # the trigger clock and the truth stay in this process
-                if not server.wait_ready(_RENDER_START_S):
+                if not server.wait_ready(_RENDER_NOTICE_S):
+                    log.warning("sim camera: the render process is still starting after "
+                                "%.0f s: its first start on this machine compiles the "
+                                "renderer's kernels (once; cached by numba)", _RENDER_NOTICE_S)
+                if not server.wait_ready(_RENDER_START_S - _RENDER_NOTICE_S):
                     raise CameraError(f"sim camera: render process did not start within "
                                       f"{_RENDER_START_S:.0f} s")
             except RenderProcessError as err:

@@ -57,6 +57,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from rigd.errors import RigdError
 from rigd.measure.types import Reason, SlipSample
 from rigd.runtime.rate_log import RateLimitedLog
 
@@ -67,8 +68,17 @@ _FREE = -1
 _MAX_PENDING = 64  # extracted frames waiting for their update, at most
 
 
-class MeasureProcessError(RuntimeError):
-    """The measurement process could not start or broke the protocol."""
+#: The child's start: its imports, then the estimator's compiled kernels, loaded from numba's
+#: cache in ~2 s, but compiled on a machine's first start: 67 s measured on the 2-core VM
+#: (it had timed out at 60 s, `rigd run` failing on a fresh machine). A child that dies is
+#: seen at once (its sentinel); only a hung one waits this long.
+_START_TIMEOUT_S = 600.0
+_START_NOTICE_S = 5.0  # then the user is told why the start takes so long
+
+
+class MeasureProcessError(RigdError, RuntimeError):
+    """The measurement process could not start or broke the protocol (a RigdError: the
+    commands report it without a traceback)."""
 
 
 class MeasureProcessLost(MeasureProcessError):
@@ -343,9 +353,10 @@ class MeasureProcess:
 
     def __init__(self, config: Any = None, calibration: Any = None, *, seed: int = 0,
                  workers: int = 2, slots: int = 8, debug: bool = False,
-                 cv_threads: int | None = None, start_timeout_s: float = 60.0,
+                 cv_threads: int | None = None, start_timeout_s: float = _START_TIMEOUT_S,
                  hang_s: float = 5.0, nice: int = 0, overlap: bool = True,
-                 bootstrap_aside: bool = False) -> None:
+                 bootstrap_aside: bool = False,
+                 start_notice_s: float = _START_NOTICE_S) -> None:
         if slots < 2:
             raise MeasureProcessError(f"measurement process: slots must be >= 2, got {slots}")
         self.config = config
@@ -367,6 +378,7 @@ class MeasureProcess:
         #: unmeasured (rigd/measure/bootstrap_aside.py): live only, replay measures all
         self.bootstrap_aside = bool(bootstrap_aside)
         self.start_timeout_s = start_timeout_s
+        self.start_notice_s = start_notice_s  # a start longer than this is explained
         self.hang_s = hang_s
         self.last_debug: Any = None
         self.last_quality: dict[str, float] = {}
@@ -440,7 +452,15 @@ class MeasureProcess:
         rep_w.close()
         self._proc, self._requests, self._replies = proc, req_w, rep_r
         self._generation += 1
-        msg = self._recv(self.start_timeout_s, "start")
+        notice_s = min(self.start_notice_s, self.start_timeout_s)
+        started = time.monotonic()
+        with contextlib.suppress(OSError, ValueError):
+            if not wait([rep_r, proc.sentinel], notice_s):
+                log.warning("the measurement process is still starting after %.0f s: its "
+                            "first start on this machine compiles its kernels (once, about "
+                            "a minute; cached in numba's cache directory)", notice_s)
+        msg = self._recv(max(0.0, self.start_timeout_s - (time.monotonic() - started)),
+                         "start")
         if not isinstance(msg, _Ready):
             self._stop_child_locked()
             raise MeasureProcessError(f"measurement process: unexpected {msg!r} at start")
@@ -487,13 +507,14 @@ class MeasureProcess:
         self._unlink_pending = False
         self._slot_bytes = 0
 
-    def _lost(self, why: str) -> MeasureProcessLost:
+    def _lost(self, why: str, restarting: bool = True) -> MeasureProcessLost:
         """Tear the child down (the next call starts a new one) and say why."""
         code = None if self._proc is None else self._proc.exitcode
         self._stop_child_locked()
         self.restarts += 1
         detail = f" (exit code {code})" if code is not None else ""
-        return MeasureProcessLost(f"measurement process {why}{detail}; restarting it")
+        return MeasureProcessLost(f"measurement process {why}{detail}"
+                                  + ("; restarting it" if restarting else ""))
 
     # -- the Estimator protocol -----------------------------------------------------------
     def extract(self, image: npt.NDArray[np.uint8]) -> Token:
@@ -642,6 +663,9 @@ class MeasureProcess:
         except (EOFError, OSError, ValueError):
             pass
         with self._lock:
+            if what == "start":  # no sample was lost: the caller's start failed
+                raise self._lost(f"did not start within {self.start_timeout_s:g} s"
+                                 if not ready else "exited while starting", restarting=False)
             if not ready:
                 raise self._lost(f"gave no answer within {timeout_s:.0f} s ({what})")
             raise self._lost(f"exited ({what})")

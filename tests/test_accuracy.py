@@ -570,7 +570,10 @@ def test_a_runs_first_pairs_wait_for_the_slips_rate() -> None:
     over the last pairs. The run's first pair has no rate to go by, the second no earlier
     rate to show how fast the rate changes: both go out RATE_UNKNOWN (not valid); from the
     third the slip is measured (seed 12, 10.9 m/s, a steady braking ramp). And after a
-    gap longer than the rate's window (200 ms) the run starts again."""
+    gap longer than the rate's window (200 ms) the run starts again, the surfaces' motions
+    and the row's rate bootstrapped afresh. Recorded failure: they were carried over the
+    gap, and the 4 pairs after it were TOO_FEW_TYRE (the row 4 px off, the tyre's motion
+    stale) before a bootstrap recovered."""
     scene = Scene(get_scenario("random", seed=12))
     est = SlipEstimator(calibration=scene_lens(scene))
     frames = [*range(12), *range(40, 52)]  # 280 ms unseen between frames 11 and 40
@@ -584,9 +587,8 @@ def test_a_runs_first_pairs_wait_for_the_slips_rate() -> None:
     assert reasons[:3] == [Reason.STARTING, Reason.RATE_UNKNOWN, Reason.RATE_UNKNOWN]
     assert reasons[3:12].count(Reason.OK) >= 8
     resumed = reasons[12:]
-    assert Reason.OK in resumed
-    first_ok = resumed.index(Reason.OK)
-    assert resumed[first_ok - 2:first_ok] == [Reason.RATE_UNKNOWN] * 2, resumed
+    assert resumed[:3] == [Reason.FRAME_GAP, Reason.RATE_UNKNOWN, Reason.RATE_UNKNOWN], resumed
+    assert resumed[3:].count(Reason.OK) >= 8, resumed
 
 
 def _rms(values: list[float] | np.ndarray) -> float:

@@ -537,8 +537,13 @@ class SlipEstimator:
 
         # Partner frame: longer baselines at low speed (variable frequency sampling).
         while self._history and self._beyond_last_frame(t_ns):
+            # Over a gap the surfaces' motions and the row's rate are stale (a wheel
+            # brakes in 0.1 s): the next pair bootstraps them afresh, as at the start.
+            # (Followed instead, seed 12 lost 4 pairs after a 0.28 s gap.)
             self._history.clear()
             self._history.append(self._past(features, t_ns, frame))
+            self._forget_motion()
+            contact.rate_px_s = None
             return self._sample(frame, t_ns, 0.0, Reason.FRAME_GAP)
         if not self._history:
             self._history.append(self._past(features, t_ns, frame))
@@ -708,10 +713,7 @@ class SlipEstimator:
         if tyre_is_road:
             # The tyre is not found: its state goes, so that the next pair bootstraps
             # its motion afresh (SIFT on the tyre region) instead of following the road.
-            self._motion_pred = None
-            self._tyre_seed = np.zeros((0, 3))
-            self._used_seed_px = np.zeros((0, 2))
-            self._tyre_line = None
+            self._forget_motion()
             return self._sample(frame, t_ns, dt, Reason.TOO_FEW_TYRE,
                                 n_road=road_motion.n if road_motion is not None else 0,
                                 n_outlier=len(m) - (road_motion.n if road_motion else 0))
@@ -1262,6 +1264,13 @@ class SlipEstimator:
         """The columns `_below_hub` searches: the chord's extent, at least two blocks."""
         bx = dense.block_x_px[dense.chord]
         return max(float(np.ptp(bx)) if bx.size else 0.0, 2.0 * self.config.dense_block_px)
+
+    def _forget_motion(self) -> None:
+        """Drop the surfaces' motions and the tyre's seeds: the next pair bootstraps."""
+        self._motion_pred = None
+        self._tyre_seed = np.zeros((0, 3))
+        self._used_seed_px = np.zeros((0, 2))
+        self._tyre_line = None
 
     def _remember_motion(self, road: SurfaceMotion | None, tyre: SurfaceMotion | None,
                          dt: float) -> None:

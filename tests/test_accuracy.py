@@ -428,6 +428,21 @@ def test_a_blurred_sidewall_turning_29_degrees_a_frame_is_bootstrapped_at_once()
     assert e.max() <= MAX_VALID_ERROR
 
 
+def test_a_blurred_plain_sidewall_at_200_px_a_frame_is_measured_higher_up() -> None:
+    """Seed 10 at 200 px a frame (15 m/s, 10 px of motion blur at the tread, a plain
+    sidewall near it): 70-80 % of the window's tyre corners failed the forward-backward
+    check, 8-15 tyre inliers where a homography needs 16. Recorded failure: 2 of the first
+    59 pairs valid (TOO_FEW_TYRE); now a thin tyre's keypoints are also taken higher up
+    the sidewall, where it blurs less."""
+    from drivers.sim.scenarios import at_road_displacement
+
+    scene = Scene(at_road_displacement(get_scenario("random", seed=10), 200.0))
+    n = 60
+    _, e = _first_frames(scene, n)
+    assert e.size >= 0.6 * (n - 1)
+    assert e.max() <= MAX_VALID_ERROR
+
+
 def test_a_locked_wheel_at_speed_is_valid_though_its_contact_row_wanders() -> None:
     """Seed 12 at 200 px a frame brakes to a locked wheel (slip -1) from frame ~80: a still
     tyre on a road moving 200 px a frame, where the contact row is hard to pin down (its

@@ -237,6 +237,10 @@ _ROAD_DIR_GAIN = 0.02
 _ROAD_DIR_MIN_PAIRS = 10
 
 
+#: the tyre's rows, in window half heights above the contact, while it is thin (see
+#: SlipEstimator._tyre_height_px): seed 10 at 200 px a frame, 2 of 60 pairs valid with the
+#: window's 70 px, 27 with 100, 43 with 130
+_TALL_TYRE = 2.0
 _TALL_BOOTSTRAP = 3.0  # the taller bootstrap region's height, in window heights (above)
 
 
@@ -346,6 +350,9 @@ class SlipEstimator:
         self._recent_slips: deque[tuple[int, float, float]] = deque(maxlen=20)
         self._slip_rates: deque[tuple[int, float, float]] = deque(maxlen=8)
         self._road_fb_rms_px = math.nan  # forward-backward error of the road's tracks
+        #: the tyre was thin in a recent pair: its keypoints are taken higher up too
+        #: (`_tyre_height_px`)
+        self._tyre_tall = False
         self._edge = EdgeCorrectionFilter(self.config.edge_correction_gain)
         self._road_dir = 0.0  # the road's mean image direction (vy / vx) at the contact
         self._road_dir_updates = 0
@@ -432,9 +439,9 @@ class SlipEstimator:
             # region's margin, so the next update finds them in place (else it detects
             # again). The region is a function of the state: the same keypoints as a
             # detection in the next update, whatever the timing.
-            contact_y = self.contact.y_px
+            contact_y, tyre_h = self.contact.y_px, self._tyre_height_px()
             self._incoming = (features, _Detection(
-                lambda: self._detect_around(features, contact_y)))
+                lambda: self._detect_around(features, contact_y, tyre_h)))
         try:
             sample = self._update(features, t_ns, frame)
             self._ever_valid = self._ever_valid or sample.valid
@@ -514,10 +521,12 @@ class SlipEstimator:
         pending = incoming[1] if incoming is not None and incoming[0] is features else None
         return _Past(features, t_ns, frame, pending)
 
-    def _detect_around(self, f: FrameFeatures, contact_y: float) -> FrameFeatures:
+    def _detect_around(self, f: FrameFeatures, contact_y: float, tyre_height_px: float
+                       ) -> FrameFeatures:
         h, w = f.image.shape[:2]
         # a margin: the contact moves a few pixels a frame, the frame may pair again
-        region = keypoint_region(contact_y, (h, w), self.config, margin_px=12)
+        region = keypoint_region(contact_y, (h, w), self.config, margin_px=12,
+                                 tyre_height_px=tyre_height_px)
         # the tyre's own ranking ends a tracking window above the contact row: corners
         # whose window straddles the edge mix both surfaces' motions, and are ranked
         # with the road's as before
@@ -583,7 +592,8 @@ class SlipEstimator:
             # a point predicted out of the image cannot be tracked (CompensatedLk refuses it)
             q = _predicted_px(p, r, *predicted)
             lands = (q[:, 0] >= 0) & (q[:, 0] < w_img) & (q[:, 1] >= 0) & (q[:, 1] < h_img)
-        win_sel = select_keypoints(p, r, (h_img, w_img), c, lands=lands)
+        win_sel = select_keypoints(p, r, (h_img, w_img), c, lands=lands,
+                                   tyre_height_px=self._tyre_height_px())
         win, road = win_sel.window_rows_px, win_sel.road_rows_px
         (x_lo, x_hi), select = win_sel.cols_px, win_sel.select
         self._initial_motion = None
@@ -608,7 +618,7 @@ class SlipEstimator:
                 # tread, turning 30 degrees a frame at speed): the sidewall higher up, to
                 # three window heights above the contact (its lettering, the rim, which
                 # turn with it), gives SIFT more to match; only here: it costs ~3x more.
-                top = max(0.0, r - _TALL_BOOTSTRAP * (r - win[0]))
+                top = max(0.0, r - _TALL_BOOTSTRAP * hh)
                 tall = sift_tyre_matches(self._bootstrap_sift(), f0.image, f1.image,
                                          (top, r), (x_lo, x_hi), max_dy, c.sift_ratio)
                 tall_prediction = _sift_tyre_prediction(tall, k, road_h0)
@@ -703,6 +713,7 @@ class SlipEstimator:
             if (alt is not None and not self._moves_like_road(alt, road_motion)
                     and (tyre_motion is None or tyre_is_road or alt.n > tyre_motion.n)):
                 tyre_motion, tyre_is_road = alt, False
+        self._note_tyre_thickness(tyre_motion, r)
         if not tyre_is_road and self._stands_still_suddenly(
                 tyre_motion, road_motion, None if predicted is None else predicted[1]):
             # A "tyre" that stands still in the image while the road moves, where the
@@ -1005,9 +1016,10 @@ class SlipEstimator:
             past.features, past.pending = past.pending.result(), None
         f = past.features
         h, w = f.image.shape[:2]
-        need = keypoint_region(contact_y, (h, w), self.config)
+        tyre_h = self._tyre_height_px()
+        need = keypoint_region(contact_y, (h, w), self.config, tyre_height_px=tyre_h)
         if not f.covers(need) and self.tracker.detects_in_region:
-            f = past.features = self._detect_around(f, contact_y)
+            f = past.features = self._detect_around(f, contact_y, tyre_h)
         self.times.add("detect", t0)
         return f
 
@@ -1158,6 +1170,30 @@ class SlipEstimator:
         if self._road_dir_updates < _ROAD_DIR_MIN_PAIRS:
             return None
         return vy - self._road_dir * vx
+
+    def _tyre_height_px(self) -> float:
+        """How far above the contact row the tyre's keypoints are taken (step 2).
+
+        The window's half height, or, while the tyre is thin, `_TALL_TYRE` times that: at
+        speed a plain sidewall blurs near the tread (10-16 px at the fast end), and 70-80 %
+        of its corners there fail the forward-backward check (seed 10 at 200 px a frame:
+        8-15 of the 16 points a homography needs, 2 of 60 pairs valid). Higher up it turns
+        slower, so blurs less, and carries the lettering; one plane's motion still
+        describes it (the edge rows' correction and the slip's standard error judge it as
+        always). Only while needed: higher up there may be the rim, another plane."""
+        hh = float(self.config.window_half_height_px)
+        return _TALL_TYRE * hh if self._tyre_tall else hh
+
+    def _note_tyre_thickness(self, tyre: SurfaceMotion | None, contact_y: float) -> None:
+        """Taller tyre rows from the next pair on when this pair's tyre motion is too thin
+        to measure with; back to the window's rows once its inliers there alone are twice
+        what is needed (hysteresis: no flapping between the two)."""
+        c = self.config
+        if tyre is None or tyre.n < c.min_motion_inliers:
+            self._tyre_tall = True
+        elif self._tyre_tall:
+            near = int((tyre.p0[:, 1] >= contact_y - c.window_half_height_px).sum())
+            self._tyre_tall = near < 2 * c.min_motion_inliers
 
     def _moves_like_road(self, tyre: SurfaceMotion | None, road: SurfaceMotion | None
                          ) -> bool:

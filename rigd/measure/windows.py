@@ -28,12 +28,15 @@ class Windows:
     select: npt.NDArray[np.intp]  # indices of the keypoints tracked
 
 
-def regions(contact_y: float, image_hw: tuple[int, int], c: MeasureConfig
+def regions(contact_y: float, image_hw: tuple[int, int], c: MeasureConfig,
+            tyre_height_px: float | None = None
             ) -> tuple[tuple[float, float], tuple[float, float], tuple[float, float]]:
-    """(window rows, road-only rows, columns) px around the contact row, in the image."""
+    """(window rows, road-only rows, columns) px around the contact row, in the image; the
+    window reaches `tyre_height_px` above the row (default: its half height)."""
     h_img, w_img = image_hw
     hh = c.window_half_height_px
-    win = (max(0.0, contact_y - hh), min(float(h_img), contact_y + hh))
+    above = hh if tyre_height_px is None else tyre_height_px
+    win = (max(0.0, contact_y - above), min(float(h_img), contact_y + hh))
     road = (min(float(h_img) - 1, contact_y + c.road_gap_px),
             min(float(h_img), contact_y + c.road_gap_px + c.road_height_px))
     x_c = c.contact_x_px if c.contact_x_px is not None else w_img / 2
@@ -43,15 +46,17 @@ def regions(contact_y: float, image_hw: tuple[int, int], c: MeasureConfig
 
 
 def select_keypoints(points: FloatArray, contact_y: float, image_hw: tuple[int, int],
-                     c: MeasureConfig, lands: npt.NDArray[np.bool_] | None = None) -> Windows:
+                     c: MeasureConfig, lands: npt.NDArray[np.bool_] | None = None,
+                     tyre_height_px: float | None = None) -> Windows:
     """The regions around the contact row `contact_y` and the keypoints (N, 2) inside;
     with `lands` (per keypoint), only those it marks: the ones predicted to stay in the
     image (at the fast end the road moves up to a third of the image's width a frame,
     and a quota spent on points about to leave it is spent on nothing)."""
-    win, road, (x_lo, x_hi) = regions(contact_y, image_hw, c)
+    win, road, (x_lo, x_hi) = regions(contact_y, image_hw, c, tyre_height_px)
     if lands is not None:
         kept = np.flatnonzero(lands)
-        inner = select_keypoints(points[kept], contact_y, image_hw, c)
+        inner = select_keypoints(points[kept], contact_y, image_hw, c,
+                                 tyre_height_px=tyre_height_px)
         return Windows(win, road, (x_lo, x_hi), kept[inner.select])
     # The road below the contact is rich in keypoints, the tyre is not: only the road's are
     # thinned (evenly in the detector's order, so every part of the region keeps its
@@ -65,11 +70,12 @@ def select_keypoints(points: FloatArray, contact_y: float, image_hw: tuple[int, 
 
 
 def keypoint_region(contact_y: float, image_hw: tuple[int, int], c: MeasureConfig,
-                    margin_px: int = 0) -> tuple[int, int, int, int]:
+                    margin_px: int = 0, tyre_height_px: float | None = None
+                    ) -> tuple[int, int, int, int]:
     """(x0, y0, x1, y1) px holding every keypoint `select_keypoints` could pick around
     `contact_y`, grown by `margin_px` (where a detector needs to look)."""
     h_img, w_img = image_hw
-    win, road, (x_lo, x_hi) = regions(contact_y, image_hw, c)
+    win, road, (x_lo, x_hi) = regions(contact_y, image_hw, c, tyre_height_px)
     bottom = max(win[1], road[1])
     return (max(0, math.floor(x_lo) - margin_px), max(0, math.floor(win[0]) - margin_px),
             min(w_img, math.ceil(x_hi) + margin_px), min(h_img, math.ceil(bottom) + margin_px))

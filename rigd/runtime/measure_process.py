@@ -74,6 +74,7 @@ _MAX_PENDING = 64  # extracted frames waiting for their update, at most
 #: seen at once (its sentinel); only a hung one waits this long.
 _START_TIMEOUT_S = 600.0
 _START_NOTICE_S = 5.0  # then the user is told why the start takes so long
+_NO_REPLY = object()  # `_wait_reply`: the child sent nothing
 
 
 class MeasureProcessError(RigdError, RuntimeError):
@@ -459,8 +460,12 @@ class MeasureProcess:
                 log.warning("the measurement process is still starting after %.0f s: its "
                             "first start on this machine compiles its kernels (once, about "
                             "a minute; cached in numba's cache directory)", notice_s)
-        msg = self._recv(max(0.0, self.start_timeout_s - (time.monotonic() - started)),
-                         "start")
+        msg, ended = self._wait_reply(
+            max(0.0, self.start_timeout_s - (time.monotonic() - started)))
+        if msg is _NO_REPLY:  # no sample was lost: the caller's start failed
+            raise self._lost("exited while starting" if ended else
+                             f"did not start within {self.start_timeout_s:g} s",
+                             restarting=False)
         if not isinstance(msg, _Ready):
             self._stop_child_locked()
             raise MeasureProcessError(f"measurement process: unexpected {msg!r} at start")
@@ -651,22 +656,26 @@ class MeasureProcess:
                     self._unlink_pending = False
         return msg
 
-    def _recv(self, timeout_s: float, what: str) -> object:
+    def _wait_reply(self, timeout_s: float) -> tuple[object, bool]:
+        """The child's next message, or `_NO_REPLY` and whether the child has ended (its
+        sentinel, or a broken pipe) rather than taken longer than `timeout_s`."""
         replies, proc = self._replies, self._proc
         if replies is None or proc is None:
             raise MeasureProcessLost("measurement process is not running")
-        ready: list[Any] = []
         try:
             ready = wait([replies, proc.sentinel], timeout_s)
             if replies in ready:
-                return replies.recv()
+                return replies.recv(), False
+            return _NO_REPLY, bool(ready)
         except (EOFError, OSError, ValueError):
-            pass
+            return _NO_REPLY, True
+
+    def _recv(self, timeout_s: float, what: str) -> object:
+        msg, ended = self._wait_reply(timeout_s)
+        if msg is not _NO_REPLY:
+            return msg
         with self._lock:
-            if what == "start":  # no sample was lost: the caller's start failed
-                raise self._lost(f"did not start within {self.start_timeout_s:g} s"
-                                 if not ready else "exited while starting", restarting=False)
-            if not ready:
+            if not ended:
                 raise self._lost(f"gave no answer within {timeout_s:.0f} s ({what})")
             raise self._lost(f"exited ({what})")
 

@@ -53,13 +53,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from rigd.measure import (
-    _agglomerate,
-    _dense_kernels,
-    _homography_lsq,
-    _line_kernels,
-    _motion_kernels,
-)
+from rigd.measure import _motion_kernels, kernels
 from rigd.measure.bootstrap import (
     TyreSift,
     road_shear_guess,
@@ -323,11 +317,7 @@ class SlipEstimator:
         self.tracker = make_tracker(self.config)
         #: LK tracking of frame t+k warped back by each surface's predicted motion
         self._compensates = self.config.compensate_motion and self.config.tracker == "lk"
-        _agglomerate.warm_up()  # compiled (or loaded) now, not on the first frame
-        _line_kernels.warm_up()
-        _homography_lsq.warm_up()
-        _motion_kernels.warm_up()
-        _dense_kernels.warm_up()
+        kernels.warm_up()  # compiled (or loaded) now, not on the first frame
         self._rng = np.random.default_rng(seed)
         self._history: deque[_Past] = deque(maxlen=self.config.max_interval_frames)
         self.contact: ContactPoint | None = None

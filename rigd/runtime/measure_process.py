@@ -70,7 +70,8 @@ _MAX_PENDING = 64  # extracted frames waiting for their update, at most
 
 #: The child's start: its imports, then the estimator's compiled kernels, loaded from numba's
 #: cache in ~2 s, but compiled on a machine's first start: 67 s measured on the 2-core VM
-#: (it had timed out at 60 s, `rigd run` failing on a fresh machine). A child that dies is
+#: while it was busy, 27 s quiet with half compiled aside (rigd.measure.kernels); it had
+#: timed out at 60 s, `rigd run` failing on a fresh machine. A child that dies is
 #: seen at once (its sentinel); only a hung one waits this long.
 _START_TIMEOUT_S = 600.0
 _START_NOTICE_S = 5.0  # then the user is told why the start takes so long

@@ -443,6 +443,23 @@ def test_a_blurred_plain_sidewall_at_200_px_a_frame_is_measured_higher_up() -> N
     assert e.max() <= MAX_VALID_ERROR
 
 
+def test_a_road_leaving_the_image_a_frame_does_not_misplace_the_contact() -> None:
+    """Seed 34 at 200 px a frame (15 m/s; the near road moves 280 px, the tyre turns 27
+    degrees a frame): the dense search compared blocks whose road prediction fell beyond
+    the image's side with the warp's replicated border. Recorded failure: the first pair
+    located the chord 137 px below the contact, on the road, and no pair of the run was
+    valid (TOO_FEW_TYRE); those blocks now carry no evidence."""
+    from drivers.sim.scenarios import at_road_displacement
+
+    scene = Scene(at_road_displacement(get_scenario("random", seed=34), 200.0))
+    n = 30
+    est, e = _first_frames(scene, n)
+    assert est.contact is not None
+    assert abs(est.contact.y_px - scene.truth(n - 1).contact_y_px) < 5.0
+    assert e.size >= 0.8 * (n - 1)
+    assert e.max() <= MAX_VALID_ERROR
+
+
 def test_a_locked_wheel_at_speed_is_valid_though_its_contact_row_wanders() -> None:
     """Seed 12 at 200 px a frame brakes to a locked wheel (slip -1) from frame ~80: a still
     tyre on a road moving 200 px a frame, where the contact row is hard to pin down (its

@@ -44,7 +44,8 @@ def _warp_numpy(img1: np.ndarray, h: np.ndarray, x0: int, y0: int, w: int,
 def _dense_contact_numpy(img0: np.ndarray, img1: np.ndarray, h_road: np.ndarray,
                          h_tyre: np.ndarray, *, rows: tuple[float, float],
                          cols: tuple[float, float], block_px: int = 16,
-                         min_side_px: int = 4, chord_tol_px: float = 3.0
+                         min_side_px: int = 4, chord_tol_px: float = 3.0,
+                         in_image_only: bool = False
                          ) -> tuple[np.ndarray, np.ndarray] | None:
     """The per-block edge rows of the numpy code the kernel replaced (the chord chosen
     among them is tested apart: test_contact_chord_*)."""
@@ -72,6 +73,15 @@ def _dense_contact_numpy(img0: np.ndarray, img1: np.ndarray, h_road: np.ndarray,
     sum_above = above[cut, idx]
     sum_below = total - sum_above
     clear = (sum_above > 0) & (sum_below < 0)
+    # a block either motion takes (a corner) out of frame t+k has no evidence
+    for h in (h_road, h_tyre) if in_image_only else ():
+        for b in idx:
+            xa, xb = x0 + b * block_px, x0 + (b + 1) * block_px - 1
+            corners = np.array([[[xa, y0], [xb, y0], [xa, y1 - 1], [xb, y1 - 1]]], np.float64)
+            q = cv2.perspectiveTransform(corners, h)[0]
+            if not ((q >= 0).all() and (q[:, 0] <= w_img - 1).all()
+                    and (q[:, 1] <= h_img - 1).all()):
+                clear[b] = False
     block_y = np.where(clear, y0 + cut - 0.5, np.nan)
     block_x = (x0 + (idx + 0.5) * block_px).astype(np.float64)
     if clear.sum() < 2:
@@ -177,11 +187,13 @@ def _same_blocks(a: tuple[np.ndarray, np.ndarray] | None, b: DenseContact | None
 def test_dense_contact_is_the_numpy_rule(calls: dict[str, list[Any]]) -> None:
     """The blocks' edge rows bit for bit, on the estimator's calls and on variants of them
     (other block sizes, a block too wide for the exact integer sums, a narrower band, a
-    shifted band)."""
+    shifted band; the blocks a motion carries out of the image dropped)."""
     found = 0
     for a, k in calls["dense"]:
         variants = [k, {**k, "block_px": 8, "min_side_px": 2}, {**k, "min_side_px": 0},
                     {**k, "block_px": 300, "cols": (0.0, 640.0)},
+                    {**k, "block_px": 300, "cols": (0.0, 640.0), "in_image_only": True},
+                    {**k, "cols": (0.0, 640.0), "in_image_only": True},
                     {**k, "rows": (k["rows"][0] + 7.3, k["rows"][1] - 9.1)},
                     {**k, "rows": (k["rows"][0] - 30.0, k["rows"][1] - 30.0),
                      "chord_tol_px": 6}]
@@ -319,3 +331,16 @@ def test_contact_chord_ignores_a_dip_of_a_few_blocks_under_it() -> None:
 def test_contact_chord_needs_two_clear_blocks() -> None:
     assert _chord([np.nan, 240.5, np.nan])[0] == 0
     assert _chord([240.5, 241.0])[0] == 2
+
+
+def test_blocks_a_motion_carries_out_of_the_image_are_marked() -> None:
+    """`_leaves_image`: a block leaves when a corner's prediction falls off frame t+k."""
+    from rigd.measure.contact import _leaves_image
+
+    right = np.array([[1.0, 0.0, 200.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    leaves = _leaves_image(right, 0, 200, 16, 40, 70, (480, 640))
+    # block b spans columns 16 b .. 16 b + 15: + 200 px, beyond column 639 from b = 27
+    assert np.array_equal(leaves, np.arange(40) >= 27)
+    down = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 300.0], [0.0, 0.0, 1.0]])
+    assert _leaves_image(down, 0, 200, 16, 40, 70, (480, 640)).all()
+    assert not _leaves_image(np.eye(3), 0, 200, 16, 40, 70, (480, 640)).any()

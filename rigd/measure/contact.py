@@ -197,10 +197,29 @@ def _warp(img1: npt.NDArray[np.uint8], h: FloatArray, x0: int, y0: int, w: int,
     return np.asarray(out, np.uint8)
 
 
+def _leaves_image(h: FloatArray, x0: int, y0: int, block_px: int, nb: int, hgt: int,
+                  image_hw: tuple[int, int]) -> npt.NDArray[np.bool_]:
+    """Per column block of the band (x0, y0, nb * block_px, hgt): whether `h` takes one of
+    its corners out of the image (a homography keeps a rectangle's image within its
+    corners' hull, short of the horizon)."""
+    left = x0 + np.arange(nb, dtype=np.float64) * block_px
+    xs = np.concatenate([left, left + block_px - 1])  # each block's first and last column
+    corners = np.array([(x, y) for y in (y0, y0 + hgt - 1) for x in xs], np.float64)
+    q = corners @ h[:, :2].T + h[:, 2]
+    w = q[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        qx, qy = q[:, 0] / w, q[:, 1] / w
+    h_img, w_img = image_hw
+    inside = (w > 0) & (qx >= 0) & (qx <= w_img - 1) & (qy >= 0) & (qy <= h_img - 1)
+    # rows: top / bottom corners; columns: first columns, then last columns, per block
+    return np.asarray(~inside.reshape(4, nb).all(axis=0), np.bool_)
+
+
 def dense_contact(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
                   h_road: FloatArray, h_tyre: FloatArray, *, rows: tuple[float, float],
                   cols: tuple[float, float], block_px: int = 16, min_side_px: int = 4,
-                  chord_tol_px: float = 3.0) -> DenseContact | None:
+                  chord_tol_px: float = 3.0, in_image_only: bool = False
+                  ) -> DenseContact | None:
     """Where the tyre's motion stops explaining the image and the road's starts.
 
     Every pixel p of frame t in the band is compared with frame t+k at the road's
@@ -216,6 +235,12 @@ def dense_contact(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
     at any slip the two models differ on each side (at zero slip by the surfaces'
     different velocity gradients), so the sign of the residual difference flips at the
     edge.
+
+    `in_image_only`: a block that either motion carries (in part) out of frame t+k has no
+    boundary: it was compared with the warp's replicated border, not with the surface.
+    (Taken in the first pair's search over the whole image, `rigd.measure.locate`. In the
+    windows' search too it cut the fast end's RMS error, but 200 px a frame lost valid
+    pairs in 7 of 60 seeds, 88 -> 19 % in one, and a sample 6 points off was valid.)
     """
     if img0.dtype != np.uint8 or img1.dtype != np.uint8:
         raise ValueError(f"dense_contact needs 8-bit images, not {img0.dtype}, {img1.dtype}")
@@ -239,6 +264,10 @@ def dense_contact(img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
                                             _warp(img1, h_tyre, x0, y0, w, hgt),
                                             block_px, cut_lo, cut_hi)
     block_x = (x0 + (np.arange(nb) + 0.5) * block_px).astype(np.float64)
+    if in_image_only:
+        leaves = _leaves_image(h_road, x0, y0, block_px, nb, hgt, (h_img, w_img))
+        leaves |= _leaves_image(h_tyre, x0, y0, block_px, nb, hgt, (h_img, w_img))
+        block_y = np.where(leaves, np.nan, block_y)
     n_chord, y, x, spread, chord = _dense_kernels.contact_chord(block_x, block_y,
                                                                     float(chord_tol_px))
     if n_chord == 0:

@@ -180,7 +180,11 @@ def locate_contact(img0: Image, img1: Image, sift: cv2.SIFT, *, ratio: float = 0
     # bins only hold the keypoints, the chord may be wider)
     dense = dense_contact(img0, img1, h_road, h_tyre,
                           rows=(y_low - _BAND_ABOVE_PX, y_low + _BAND_BELOW_PX),
-                          cols=(x_lo - 2 * _BIN_PX, x_hi + 2 * _BIN_PX))
+                          cols=(x_lo - 2 * _BIN_PX, x_hi + 2 * _BIN_PX),
+                          # at the fast end the road moves a third of the image a frame:
+                          # blocks it carries out of the image are no evidence (seed 34
+                          # at 200 px a frame had its chord put 137 px low by them)
+                          in_image_only=True)
     if dense is None or dense.n_blocks < _MIN_CHORD_BLOCKS:
         return None
     if int((p0[road, 1] > dense.y_px).sum()) < _MIN_POINTS:

@@ -459,8 +459,8 @@ class MeasureProcess:
         with contextlib.suppress(OSError, ValueError):
             if not wait([rep_r, proc.sentinel], notice_s):
                 log.warning("the measurement process is still starting after %.0f s: its "
-                            "first start on this machine compiles its kernels (once, about "
-                            "a minute; cached in numba's cache directory)", notice_s)
+                            "first start on this machine compiles its kernels (once, 30-70 s "
+                            "on two cores; cached in numba's cache directory)", notice_s)
         msg, ended = self._wait_reply(
             max(0.0, self.start_timeout_s - (time.monotonic() - started)))
         if msg is _NO_REPLY:  # no sample was lost: the caller's start failed

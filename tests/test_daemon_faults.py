@@ -6,6 +6,7 @@ run (the recording must be readable and recoverable) and a stall of the whole ho
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import itertools
 import math
@@ -607,12 +608,19 @@ def test_a_camera_faster_than_the_measurement_sheds_frames_on_time(
     measured = [m for m in slips if m["reason"] not in (Reason.OVERLOAD, Reason.BOOTSTRAPPING,
                                                         Reason.STARTING)]
     stale = sum(m["reason"] == Reason.STALE for m in measured)
+    valid = sum(m["valid"] for m in slips)
     print(f"\nshed_after_s {shed_after_s}: {len(slips)} samples, {len(shed)} shed, "
-          f"{stale} of {len(measured)} measured STALE")
+          f"{stale} of {len(measured)} measured STALE, {valid} valid; "
+          f"{collections.Counter(Reason(m['reason']).name for m in slips)}")
     if shed_after_s:
         assert len(shed) >= 0.1 * len(slips)  # 24-27 % measured (the renderer's pace)
         assert stale <= 0.1 * len(measured)
-        assert sum(m["valid"] for m in slips) >= 0.2 * len(slips)
+        # Measured after the first bootstrap, and valid. Not a share of all the samples:
+        # the bootstrap beside the stream took 72-146 frames (0.24-0.49 s) of the 3 s run
+        # in one hour on this VM (the renderer at 300 Hz shares the two cores), which left
+        # 19 % of the samples valid in one CI run against 30 % in another.
+        assert len(measured) >= 20
+        assert valid >= 0.8 * len(measured)
     else:
         assert not shed
         assert stale >= 0.5 * len(measured)

@@ -800,6 +800,51 @@ def _located_right_or_not_at_all(scene: Scene, n: int = 100) -> None:
     assert e.max() <= MAX_VALID_ERROR
 
 
+def test_a_pair_too_short_to_locate_the_contact_says_so() -> None:
+    """Seed 13 slowed to 2 px a frame at the contact: its first pair's chord came out
+    125 px above the contact (the road moving 0.45 px there, the tyre 0.34 px less than
+    the road at the true contact), and no sample of the run was valid (recorded failure).
+    A chord the road moves less than MIN_CHORD_SHIFT_PX is returned too short; six
+    frames apart the same scene's chord is found where it is."""
+    import cv2
+
+    from drivers.sim.scenarios import at_road_displacement
+    from rigd.measure.locate import MIN_CHORD_SHIFT_PX, locate_contact
+    from rigd.measure.undistort import Undistorter
+
+    scene = Scene(at_road_displacement(get_scenario("random", seed=13), 2.0))
+    lens = Undistorter(scene_lens(scene))
+    images = [lens.undistort(scene.render(i)) for i in (0, 1, 6)]
+    short = locate_contact(images[0], images[1], cv2.SIFT_create(nfeatures=3000))
+    if short is not None:
+        assert short.too_short and short.road_shift_px < MIN_CHORD_SHIFT_PX
+    found = locate_contact(images[0], images[2], cv2.SIFT_create(nfeatures=3000))
+    assert found is not None and not found.too_short
+    print(f"\n1 frame: {short}\n6 frames: {found}")
+    assert found.y_px == pytest.approx(scene.truth(0).contact_y_px, abs=4.0)
+    assert found.road_shift_px == pytest.approx(6 * 2.0, rel=0.1)
+
+
+@pytest.mark.parametrize("seed", [13, 17])
+def test_a_slow_road_is_located_from_a_longer_pair(seed: int) -> None:
+    """At 2 px a frame the first pair is too short to locate the contact (seeds 13 and
+    17: the chord 125 and 65 px above it, never valid: recorded failures); the next
+    attempt pairs frames far enough apart for the road to move MIN_CHORD_SHIFT_PX there,
+    as soon as they are kept (0.2 s at most)."""
+    from drivers.sim.scenarios import at_road_displacement
+
+    scene = Scene(at_road_displacement(get_scenario("random", seed=seed), 2.0))
+    n = 100
+    est, e = _first_frames(scene, n)
+    assert est.located is not None
+    print(f"\nlocated at row {est.located.y_px:.1f} (truth {scene.truth(0).contact_y_px:.1f}, "
+          f"road shift {est.located.road_shift_px:.1f} px), valid {e.size}/{n - 1}, "
+          f"RMS {100 * _rms(e):.2f}, max {100 * e.max():.2f} points")
+    assert est.located.y_px == pytest.approx(scene.truth(0).contact_y_px, abs=4.0)
+    assert e.size >= 0.75 * (n - 1)
+    assert e.max() <= MAX_VALID_ERROR
+
+
 def test_the_contact_is_not_located_on_a_still_pair() -> None:
     """Nothing moves: the surfaces cannot be told apart, nothing is claimed (the
     windows keep their start, a later pair tries again)."""

@@ -66,7 +66,7 @@ from rigd.measure.config import MeasureConfig
 from rigd.measure.contact import ContactPoint, DenseContact, dense_contact
 from rigd.measure.homography import fit_road_plane, transfer
 from rigd.measure.linefit import LineFit
-from rigd.measure.locate import LocatedContact, locate_contact
+from rigd.measure.locate import MIN_CHORD_SHIFT_PX, LocatedContact, locate_contact
 from rigd.measure.matches import Matches
 from rigd.measure.motion import SurfaceMotion, fit_motion, recruit
 from rigd.measure.outliers import vertical_inliers
@@ -355,6 +355,9 @@ class SlipEstimator:
         c0 = self.config
         self._locate_left = c0.locate_attempts if c0.initial_contact_y_px is None else 0
         self._locate_next_ns: int | None = None
+        #: the pair length (s) the next attempt takes, after one whose pair was too short
+        #: (`LocatedContact.too_short`); None: the measured pair's own
+        self._locate_pair_s: float | None = None
         self._locate_sift: cv2.SIFT | None = None
         self._ever_valid = False
         #: what `locate_contact` found (None: not located, or not tried)
@@ -561,7 +564,7 @@ class SlipEstimator:
         if dt <= 0:
             return self._sample(frame, t_ns, dt, Reason.FRAME_GAP)
         if self._locate_due(t_ns):
-            self._locate(past.features.image, features.image, t_ns)
+            self._locate(self._locate_partner(past, t_ns), features.image, t_ns)
             t = times.add("locate", t)
         r = contact.predict(past.t_ns)  # the row at frame t, where the dense search looks
         f0, f1 = self._keypoints(past, r), features
@@ -976,8 +979,20 @@ class SlipEstimator:
         return self._locating() and (self._locate_next_ns is None
                                      or t_ns >= self._locate_next_ns)
 
-    def _locate(self, img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8],
-                t_ns: int) -> None:
+    def _locate_partner(self, past: _Past, t_ns: int) -> _Past:
+        """The earlier frame of a locating pair: the measured pair's, or after a pair too
+        short (`_locate_pair_s`) the newest kept frame at least that much older (the
+        oldest within `max_pair_dt_s` if none is)."""
+        if self._locate_pair_s is None:
+            return past
+        older = [p for p in list(self._history)[:-1]
+                 if (t_ns - p.t_ns) * 1e-9 <= self.config.max_pair_dt_s]
+        if not older:
+            return past
+        long_enough = [p for p in older if (t_ns - p.t_ns) * 1e-9 >= self._locate_pair_s]
+        return long_enough[-1] if long_enough else older[0]
+
+    def _locate(self, past: _Past, img1: npt.NDArray[np.uint8], t_ns: int) -> None:
         """One attempt to find the contact over the whole image; if found, the windows
         move to its row. (Not to its column: the chord's centre is tens of px from the
         point below the hub, and a window centred off the image's middle took in the road
@@ -988,9 +1003,23 @@ class SlipEstimator:
         if self._locate_sift is None:
             # the whole image's keypoints (the tyre's are few among the road's)
             self._locate_sift = cv2.SIFT_create(nfeatures=2 * c.max_keypoints)
-        found = locate_contact(img0, img1, self._locate_sift, ratio=max(c.sift_ratio, 0.8),
-                               max_dy_ratio=c.max_dy_ratio)
+        found = locate_contact(past.features.image, img1, self._locate_sift,
+                               ratio=max(c.sift_ratio, 0.8), max_dy_ratio=c.max_dy_ratio)
         if found is None:
+            return
+        if found.too_short:
+            # Slow (2 px a frame): the chord is noise. Try a pair long enough for the
+            # road's shift there (frames kept within max_pair_dt_s), as soon as the frames
+            # kept reach back that far; the shift seen here is the road's at this chord
+            # (one found too high underrates it: the longest pair then).
+            pair_s = (t_ns - past.t_ns) * 1e-9
+            want_s = pair_s * MIN_CHORD_SHIFT_PX / max(found.road_shift_px, 1e-3)
+            self._locate_pair_s = min(1.05 * want_s, c.max_pair_dt_s)
+            kept = self._history
+            period_s = (kept[-1].t_ns - kept[0].t_ns) * 1e-9 / max(len(kept) - 1, 1)
+            reach_s = min(self._locate_pair_s, (c.max_interval_frames - 1) * period_s)
+            self._locate_next_ns = min(self._locate_next_ns,
+                                       kept[0].t_ns + round(reach_s * 1e9))
             return
         self._locate_left = 0
         self.located = found

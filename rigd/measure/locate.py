@@ -24,7 +24,8 @@ moving pair locates the contact over the whole image:
 Nothing is returned unless the road moves, tyre and road move apart, the chord spans
 several column blocks and road is seen below it (a chord under every road match is the
 road beside the tyre taken for the road); the caller then keeps its start (and may try a
-later pair).
+later pair). A chord the road moves less than `MIN_CHORD_SHIFT_PX` in the pair is
+returned `too_short`: the caller tries a longer pair, not this chord.
 """
 
 from __future__ import annotations
@@ -52,6 +53,12 @@ _CHORD_TOL_PX = 8.0  # bins whose lowest tyre match is this close to the lowest:
 _BAND_ABOVE_PX = 16  # the dense band: from this far above the lowest tyre match ...
 _BAND_BELOW_PX = 160  # ... to this far below it (a keypoint may sit far above the edge)
 _MIN_CHORD_BLOCKS = 3  # fewer agreeing column blocks: not believed
+#: a chord the road's motion carries less far than this in the pair is not believed: the
+#: surfaces part by a fraction of that shift (the slip, the velocity gradients), twice the
+#: road's inlier band is the least the dense search tells apart. At 2 px a frame 4 of 20
+#: scenes' first pairs put the chord 65-125 px above the contact, each with a shift of
+#: 0.25-1.2 px there; at 3 px a frame every chord found was right, with 3.0-3.2 px.
+MIN_CHORD_SHIFT_PX = 2.0 * _ROAD_PX
 _BLOCK_ROWS_FRACTION = 0.5  # the image's lower half: road blocks matched by correlation
 
 
@@ -64,6 +71,14 @@ class LocatedContact:
     n_blocks: int  # column blocks on the chord
     n_road: int  # matches of each surface
     n_tyre: int
+    #: how far the road's motion carries the chord's centre in the pair (px)
+    road_shift_px: float = float("inf")
+
+    @property
+    def too_short(self) -> bool:
+        """The pair's road moved too little at the chord for it to be believed: a longer
+        pair may locate it (`MIN_CHORD_SHIFT_PX`)."""
+        return not self.road_shift_px >= MIN_CHORD_SHIFT_PX
 
 
 def _road_motion(p0: FloatArray, p1: FloatArray) -> FloatArray | None:
@@ -191,5 +206,7 @@ def locate_contact(img0: Image, img1: Image, sift: cv2.SIFT, *, ratio: float = 0
         # the road is seen below the contact: a chord under the road's matches came from
         # road beside the tyre taken for the road (the near road's matches lost at speed)
         return None
+    at = h_road @ np.array([dense.x_px, dense.y_px, 1.0])
+    shift = float(np.hypot(at[0] / at[2] - dense.x_px, at[1] / at[2] - dense.y_px))
     return LocatedContact(dense.x_px, dense.y_px, dense.n_blocks, int(road.sum()),
-                          int(on_tyre.sum()))
+                          int(on_tyre.sum()), shift)

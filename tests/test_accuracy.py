@@ -733,6 +733,24 @@ def _first_frames(scene: Scene, n: int) -> tuple[SlipEstimator, np.ndarray]:
     return est, np.abs(errors)
 
 
+def _located_and_measured(scene: Scene, min_valid: float, max_rms: float | None = None,
+                          n: int = 100) -> None:
+    """The first `n` frames of `scene`: the contact located within 4 px of the truth, at
+    least `min_valid` of the samples valid (and their RMS error at most `max_rms`), none
+    past the honesty bound."""
+    est, e = _first_frames(scene, n)
+    assert est.located is not None
+    truth_y = scene.truth(0).contact_y_px  # (undistorted, a few tenths from it mid-image)
+    print(f"\nlocated at row {est.located.y_px:.1f} (truth {truth_y:.1f}, road shift "
+          f"{est.located.road_shift_px:.1f} px), valid {e.size}/{n - 1}, "
+          f"RMS {100 * _rms(e):.2f}, max {100 * e.max():.2f} points")
+    assert est.located.y_px == pytest.approx(truth_y, abs=4.0)
+    assert e.size >= min_valid * (n - 1)
+    if max_rms is not None:
+        assert _rms(e) <= max_rms
+    assert e.max() <= MAX_VALID_ERROR
+
+
 @pytest.mark.parametrize(("seed", "cy_px"), [(2, 170.0), (19, 320.0)],
                          ids=["contact-high-in-the-image", "contact-low-in-the-image"])
 def test_a_contact_far_from_the_image_middle_is_located(seed: int, cy_px: float) -> None:
@@ -741,17 +759,7 @@ def test_a_contact_far_from_the_image_middle_is_located(seed: int, cy_px: float)
     pair locates the contact over the whole image (rigd.measure.locate). Recorded failure
     before: seed 2 with the contact at row 170 never valid (TOO_FEW_TYRE: the tyre window
     held road), seed 19 at row 320 never valid (NO_ROAD_PLANE)."""
-    scene = Scene(get_scenario("random", seed=seed, cy_px=cy_px))
-    n = 100
-    est, e = _first_frames(scene, n)
-    assert est.located is not None
-    print(f"\nseed {seed}, contact at row {cy_px:.0f}: located at row {est.located.y_px:.1f} "
-          f"(truth {scene.truth(0).contact_y_px:.1f}), valid {e.size}/{n - 1}, "
-          f"RMS {100 * _rms(e):.2f}, max {100 * e.max():.2f} points")
-    assert est.located.y_px == pytest.approx(scene.truth(0).contact_y_px, abs=4.0)
-    assert e.size >= 0.9 * (n - 1)
-    assert _rms(e) <= 0.01
-    assert e.max() <= MAX_VALID_ERROR
+    _located_and_measured(Scene(get_scenario("random", seed=seed, cy_px=cy_px)), 0.9, 0.01)
 
 
 @pytest.mark.parametrize("seed", [23, 20], ids=["14-m-s", "1-m-s"])
@@ -766,16 +774,8 @@ def test_a_contact_high_in_the_image_is_located(seed: int) -> None:
     its tyre's motion, the tyre's lowest row 180 px low, and was located only by the
     retry half a second later (73 % valid)."""
     cam = get_scenario("random", seed=seed).camera
-    scene = Scene(get_scenario("random", seed=seed, pitch_deg=cam.resolved_pitch_deg() + 8.0))
-    n = 100
-    est, e = _first_frames(scene, n)
-    assert est.located is not None
-    truth_y = scene.truth(0).contact_y_px  # (undistorted, a few tenths from it mid-image)
-    print(f"\nlocated at row {est.located.y_px:.1f} (truth {truth_y:.1f}), valid "
-          f"{e.size}/{n - 1}, RMS {100 * _rms(e):.2f}, max {100 * e.max():.2f} points")
-    assert est.located.y_px == pytest.approx(truth_y, abs=4.0)
-    assert e.size >= 0.9 * (n - 1)
-    assert e.max() <= MAX_VALID_ERROR
+    _located_and_measured(
+        Scene(get_scenario("random", seed=seed, pitch_deg=cam.resolved_pitch_deg() + 8.0)), 0.9)
 
 
 def test_a_pair_too_slow_to_tell_tyre_from_road_locates_nothing_wrong() -> None:
@@ -833,16 +833,8 @@ def test_a_slow_road_is_located_from_a_longer_pair(seed: int) -> None:
     as soon as they are kept (0.2 s at most)."""
     from drivers.sim.scenarios import at_road_displacement
 
-    scene = Scene(at_road_displacement(get_scenario("random", seed=seed), 2.0))
-    n = 100
-    est, e = _first_frames(scene, n)
-    assert est.located is not None
-    print(f"\nlocated at row {est.located.y_px:.1f} (truth {scene.truth(0).contact_y_px:.1f}, "
-          f"road shift {est.located.road_shift_px:.1f} px), valid {e.size}/{n - 1}, "
-          f"RMS {100 * _rms(e):.2f}, max {100 * e.max():.2f} points")
-    assert est.located.y_px == pytest.approx(scene.truth(0).contact_y_px, abs=4.0)
-    assert e.size >= 0.75 * (n - 1)
-    assert e.max() <= MAX_VALID_ERROR
+    _located_and_measured(Scene(at_road_displacement(get_scenario("random", seed=seed), 2.0)),
+                          0.75)
 
 
 def test_the_contact_is_not_located_on_a_still_pair() -> None:

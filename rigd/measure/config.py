@@ -57,7 +57,10 @@ class MeasureConfig:
     cluster_threshold: float = 0.6  # in normalised units (zero mean, unit variance)
     cluster_linkage_k: int = 3  # distance to the k nearest members (0: global centroid)
     error_clip_px: float = 12.0  # homography errors are clipped before normalising
-    tyre_seed_count: int = 6  # highest tyre points carried to seed the next frame
+    # highest tyre points carried to seed the next frame: at a low slip and speed the
+    # tyre near the contact moves like the road, and the road's cluster grew up over it
+    # from below while 6 seeds held the window's top (seed 1029: 77 % valid, now 97.5)
+    tyre_seed_count: int = 20
     tyre_seed_range_px: float = 60.0  # first frame: tyre seeds this far above the road
     tyre_seed_speed_tol: float = 0.15  # first frame: |v - v_road| / |v_road| (no slip)
     # -- step 6: contact point ---------------------------------------------------------------

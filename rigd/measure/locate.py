@@ -72,7 +72,7 @@ class LocatedContact:
     n_road: int  # matches of each surface
     n_tyre: int
     #: how far the road's motion carries the chord's centre in the pair (px)
-    road_shift_px: float = float("inf")
+    road_shift_px: float
 
     @property
     def too_short(self) -> bool:

@@ -837,6 +837,52 @@ def test_a_slow_road_is_located_from_a_longer_pair(seed: int) -> None:
                           0.75)
 
 
+def test_a_pair_that_locates_nothing_is_followed_by_a_try_on_the_next() -> None:
+    """Seed 18 (2 m/s): its first pair locates nothing (the dense search's chord too
+    narrow), its second finds the contact where it is. Recorded failure: the next try
+    came half a second later (locate_retry_s), and the windows stayed at their start
+    meanwhile."""
+    scene = Scene(get_scenario("random", seed=18))
+    est, _ = _first_frames(scene, 3)
+    assert est.located is not None
+    assert est.located.y_px == pytest.approx(scene.truth(2).contact_y_px, abs=4.0)
+
+
+def test_a_wrong_chord_is_located_again_while_no_sample_is_valid(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A located chord used to be final; 2 of 360 first pairs (60 drawn scenes, 30
+    pitched down) put it 49 and 100 px below the contact, and the windows there see road
+    only. Here the first chord found is moved 100 px down (the estimator's policy is
+    under test, not locate_contact's): when none of the 20 pairs after a chord is well
+    measured, the contact is located again, and the run is measured."""
+    import rigd.measure.estimator as estimator_module
+
+    found: list[float] = []
+    real = estimator_module.locate_contact
+
+    def first_one_wrong(*args: object, **kwargs: object) -> object:
+        chord = real(*args, **kwargs)  # type: ignore[arg-type]
+        if chord is not None and not chord.too_short:
+            if not found:
+                chord = dataclasses.replace(chord, y_px=chord.y_px + 100.0)
+            found.append(chord.y_px)
+        return chord
+
+    monkeypatch.setattr(estimator_module, "locate_contact", first_one_wrong)
+    scene = Scene(get_scenario("random", seed=3))
+    n = 100
+    est, e = _first_frames(scene, n)
+    print(f"\nchords located at rows {[round(y, 1) for y in found]} "
+          f"(truth {scene.truth(0).contact_y_px:.1f}); valid {e.size}/{n - 1}")
+    assert len(found) >= 2
+    rows = [scene.truth(i).contact_y_px for i in range(n)]  # the bounce moves it
+    assert min(rows) - 4.0 <= found[-1] <= max(rows) + 4.0
+    assert est.contact is not None
+    assert est.contact.y_px == pytest.approx(rows[-1], abs=4.0)
+    assert e.size >= 0.6 * (n - 1)  # tried again 20 pairs after the wrong chord
+    assert e.max() <= MAX_VALID_ERROR
+
+
 def test_the_contact_is_not_located_on_a_still_pair() -> None:
     """Nothing moves: the surfaces cannot be told apart, nothing is claimed (the
     windows keep their start, a later pair tries again)."""

@@ -38,7 +38,9 @@ class MeasureConfig:
     # whole image (rigd.measure.locate: SIFT, the road's and the tyre's motions, the dense
     # edge; ~0.2 s once): a camera aimed higher or lower puts the contact beyond the
     # reach of windows started mid-image (their columns stay as configured). At most
-    # this many pairs try, `locate_retry_s` apart (0: never; the windows start mid-image)
+    # this many pairs try (0: never; the windows start mid-image): after one that found
+    # nothing, the next two pairs, then `locate_retry_s` apart; after a chord found, only
+    # if none of the 20 pairs after it was well measured
     locate_attempts: int = 10
     locate_retry_s: float = 0.5
     window_half_height_px: int = 70  # tyre above / road below the contact point

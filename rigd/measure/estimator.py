@@ -236,6 +236,10 @@ _ROAD_DIR_MIN_PAIRS = 10
 #: window's 70 px, 27 with 100, 43 with 130
 _TALL_TYRE = 2.0
 _TALL_BOOTSTRAP = 3.0  # the taller bootstrap region's height, in window heights (above)
+#: a pair that locates nothing is followed by this many tries on the pairs right after it
+_QUICK_LOCATE_RETRIES = 2
+#: a chord found whose next this many pairs are none well measured is located again
+_RELOCATE_AFTER_PAIRS = 20
 
 
 def _sift_tyre_prediction(m: Matches, frames: int, road_h: FloatArray | None = None
@@ -358,6 +362,9 @@ class SlipEstimator:
         #: the pair length (s) the next attempt takes, after one whose pair was too short
         #: (`LocatedContact.too_short`); None: the measured pair's own
         self._locate_pair_s: float | None = None
+        self._locate_quick_left = _QUICK_LOCATE_RETRIES  # tries left on the next pair
+        #: pairs since the last chord found, and whether one of them was well measured
+        self._located_pairs, self._located_measured = 0, False
         self._locate_sift: cv2.SIFT | None = None
         self._ever_valid = False
         #: what `locate_contact` found (None: not located, or not tried)
@@ -438,6 +445,7 @@ class SlipEstimator:
         try:
             sample = self._update(features, t_ns, frame)
             self._ever_valid = self._ever_valid or sample.valid
+            self._located_pairs += 1
             return sample
         finally:
             self._start_incoming()  # if this update returned before tracking
@@ -936,6 +944,7 @@ class SlipEstimator:
             # moving road, is hard to pin down and need not be.)
             reason = Reason.INCONSISTENT
         if reason is Reason.OK:
+            self._located_measured = True
             # the pair's own measurement is good: its mean slip enters the slip's rate,
             # though carrying it to the later frame may be too uncertain to send it valid
             # (left out, a fast-turning slip would be followed by stale rates)
@@ -975,9 +984,15 @@ class SlipEstimator:
         return self._locate_left > 0 and not self._ever_valid
 
     def _locate_due(self, t_ns: int) -> bool:
-        """Whether the pair ending with a frame at `t_ns` tries to locate the contact."""
-        return self._locating() and (self._locate_next_ns is None
-                                     or t_ns >= self._locate_next_ns)
+        """Whether the pair ending with a frame at `t_ns` tries to locate the contact: none
+        found yet, at the time set after the last try; or the chord found gave
+        `_RELOCATE_AFTER_PAIRS` pairs since, none of them well measured."""
+        if not self._locating():
+            return False
+        if self.located is not None:
+            return (not self._located_measured
+                    and self._located_pairs >= _RELOCATE_AFTER_PAIRS)
+        return self._locate_next_ns is None or t_ns >= self._locate_next_ns
 
     def _locate_partner(self, past: _Past, t_ns: int) -> _Past:
         """The earlier frame of a locating pair: the measured pair's, or after a pair too
@@ -1006,6 +1021,15 @@ class SlipEstimator:
         found = locate_contact(past.features.image, img1, self._locate_sift,
                                ratio=max(c.sift_ratio, 0.8), max_dy_ratio=c.max_dy_ratio)
         if found is None:
+            # One pair finding nothing says little about the next: the next pairs try at
+            # once, _QUICK_LOCATE_RETRIES times in a row, before the tries space out (of
+            # the first four pairs of 60 drawn and 30 pitched-down scenes, 5 found
+            # nothing, each followed by one that did; seed 22 pitched 8 degrees down lost
+            # its first 0.5 s to one)
+            if self._locate_quick_left > 0:
+                self._locate_quick_left -= 1
+                self._locate_next_ns = t_ns
+            self._located_pairs = 0  # a chord in use: its next pairs have their chance
             return
         if found.too_short:
             # Slow (2 px a frame): the chord is noise. Try a pair long enough for the
@@ -1021,7 +1045,14 @@ class SlipEstimator:
             self._locate_next_ns = min(self._locate_next_ns,
                                        kept[0].t_ns + round(reach_s * 1e9))
             return
-        self._locate_left = 0
+        # Not final: if none of the next _RELOCATE_AFTER_PAIRS pairs is well measured
+        # (and no sample valid), the contact is located again, and so on while tries are
+        # left (2 of those 360 pairs put the chord 49 and 100 px below the contact, with
+        # as few column blocks as believed; the windows there see only road). Counted in
+        # pairs, not time: live, under load, few pairs are measured at the start, and a
+        # right chord must not be tried again before its pairs had their chance.
+        self._locate_quick_left = _QUICK_LOCATE_RETRIES
+        self._located_pairs, self._located_measured = 0, False
         self.located = found
         assert self.contact is not None
         self.contact.relocate(found.y_px)

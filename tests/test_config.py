@@ -131,3 +131,23 @@ def test_file_errors_name_the_real_path(tmp_path: Path) -> None:
     with pytest.raises(ConfigError) as info:
         load_config(p)
     assert (info.value.file, info.value.key) == (str(p), "health.watchdog")
+
+
+@pytest.mark.parametrize(("backend", "warned"), [("file", True), ("v4l2", True),
+                                                 ("sim", False)])
+def test_a_real_camera_without_a_calibration_is_warned_about(
+        backend: str, warned: bool, caplog: pytest.LogCaptureFixture) -> None:
+    """RIG.md: the lens distortion is significant. Uncalibrated, a distorted lens makes
+    valid samples several points wrong (k1 -0.3: RMS 2.6 points): a real camera with no
+    `[calibration] file` says so at start-up, naming the file and key; the simulated
+    rig (its default scene's lens is ideal) does not."""
+    from rigd.runtime.daemon import build_estimator
+
+    cfg = parse_config(f"[camera]\nbackend = '{backend}'\n[pipeline]\nmeasure_process = false\n",
+                       "cam.toml")
+    with caplog.at_level("WARNING", logger="rigd.runtime.daemon"):
+        build_estimator(cfg)
+    said = [r.getMessage() for r in caplog.records if "[calibration] file" in r.getMessage()]
+    assert bool(said) == warned
+    if warned:
+        assert said[0].startswith("cam.toml: ")

@@ -133,6 +133,14 @@ class RunSummary:
         return self.queue_drops + self.seq_gaps
 
 
+#: A real lens left uncalibrated bends the road's plane motion away from a homography:
+#: the random scenes measured so (seeds 1-20) stayed 98.6 % valid, but with RMS errors to
+#: 3.6 slip points and a valid sample 5.4 points off where k1 was -0.2 to -0.3.
+_NO_CALIBRATION = ("%s: [calibration] file is empty: frames are measured without "
+                   "undistortion, and a distorted lens makes valid samples several slip "
+                   "points wrong; make one with `rigd calibrate` (RIG.md: calibrate it)")
+
+
 def build_estimator(cfg: Config, *, lossless: bool = False) -> Estimator:
     """The measurement's stateful estimator, configured from `[measure]` and `[calibration]`:
     in a process of its own (`[pipeline] measure_process`, started here) or in this one.
@@ -144,6 +152,8 @@ def build_estimator(cfg: Config, *, lossless: bool = False) -> Estimator:
     calibration = None
     if cfg.calibration.file:
         calibration = _load_calibration(cfg)
+    elif cfg.camera.backend != "sim":
+        log.warning(_NO_CALIBRATION, cfg.source)
     aside = cfg.pipeline.bootstrap_aside and not lossless
     if cfg.pipeline.measure_process:
         from rigd.runtime.measure_process import MeasureProcess

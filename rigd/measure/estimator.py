@@ -471,7 +471,7 @@ class SlipEstimator:
         c = self.config
         if (sift_ahead and self._motion_pred is None and self._compensates
                 and self.contact is not None and self._history
-                and not self._locating()):  # (the region would move: SIFT for nothing)
+                and not self._may_locate_next()):  # (the region would move: in vain)
             past = self._history[-1]
             h, w = past.features.image.shape[:2]
             win, _, cols = regions(self.contact.y_px, (h, w), c)
@@ -982,6 +982,13 @@ class SlipEstimator:
     def _locating(self) -> bool:
         """Whether pairs still try to locate the contact (none valid yet, tries left)."""
         return self._locate_left > 0 and not self._ever_valid
+
+    def _may_locate_next(self) -> bool:
+        """Whether the next pair may try to locate the contact (and move the windows)."""
+        if not self._locating():
+            return False
+        return self.located is None or (not self._located_measured and self._located_pairs
+                                        + 1 >= _RELOCATE_AFTER_PAIRS)
 
     def _locate_due(self, t_ns: int) -> bool:
         """Whether the pair ending with a frame at `t_ns` tries to locate the contact: none

@@ -597,6 +597,33 @@ def test_a_slip_cycling_faster_than_long_pairs_resolve_is_flagged() -> None:
     assert wrong == []
 
 
+def test_a_slip_that_stops_turning_is_not_carried_past_where_it_stopped() -> None:
+    """Seed 1 (0.79 m/s, pairs 30 ms long) locking in 0.15 s and released as fast (6 slip
+    a second): the pairs ending just after the wheel locked, or the release ended, were
+    carried 9 points on by the rate of before, which had stopped (recorded failure: 4.8
+    and 5.5 points off, valid). A falling slip is not carried past the lock (-1), and a
+    sample more than max_slip_carry (4 points) of which is forecast is not valid. (The
+    onsets stay hard: a 30 ms pair cannot see a turn in its last 10 ms.)"""
+    from drivers.sim.kinematics import Profile
+
+    cfg = get_scenario("random", seed=1)
+    slip = Profile(((0.0, -0.05), (0.6, -0.05), (0.75, -1.0), (1.2, -1.0), (1.35, -0.1)))
+    scene = Scene(dataclasses.replace(
+        cfg, kinematics=dataclasses.replace(cfg.kinematics, slip=slip)))
+    est = SlipEstimator(calibration=scene_lens(scene))
+    n, valid, after_stop = 140, 0, []
+    for i in range(n):
+        truth = scene.truth(i)
+        s = est.update(est.extract(scene.render(i)), round(truth.t_s * 1e9), i)
+        valid += s.valid
+        if s.valid and any(0.0 < truth.t_s - end <= 0.05 for end in (0.75, 1.35)):
+            after_stop.append(abs(s.slip - truth.slip))
+    print(f"\nvalid {valid}/{n - 1}; within 50 ms of the turns' ends {len(after_stop)}, "
+          f"errors {[round(100 * e, 2) for e in after_stop]} points")
+    assert all(e <= 0.03 for e in after_stop)
+    assert valid >= 0.6 * (n - 1)  # the rest of the run is measured
+
+
 def test_a_runs_first_pairs_wait_for_the_slips_rate() -> None:
     """A pair's slip is its interval's mean; carried to its later frame by the slip's rate
     over the last pairs. The run's first pair has no rate to go by, the second no earlier

@@ -302,6 +302,8 @@ def test_config_from_mapping_names_the_key() -> None:
             MeasureConfig.from_mapping({"edge_correction_gain": gain}, file="x.toml")
     with pytest.raises(ConfigError, match="locate_attempts"):
         MeasureConfig.from_mapping({"locate_attempts": -1}, file="x.toml")
+    with pytest.raises(ConfigError, match=r"x.toml: measure.max_slip_carry"):
+        MeasureConfig.from_mapping({"max_slip_carry": 0.0}, file="x.toml")
 
 
 def test_the_edge_correction_is_averaged_over_the_pairs() -> None:

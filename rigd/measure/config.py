@@ -120,6 +120,10 @@ class MeasureConfig:
     # still: believed only when the previous pair's tyre nearly did too (see estimator)
     max_static_fraction: float = 0.08
     max_slip_sigma: float = 0.01  # standard error of the slip above this: not valid
+    # a pair's mean carried further than this to its frame (its rate times half the
+    # pair) is not valid: the carry is a forecast, and a rate that stopped at its start
+    # (a release ending) would leave the sample that far off, and its noise on top
+    max_slip_carry: float = 0.04
     slip_range: tuple[float, float] = (-1.6, 0.8)  # physically plausible
 
     @property
@@ -169,6 +173,8 @@ class MeasureConfig:
             raise MeasureFieldError("sift_ratio", "must be in (0, 1]")
         if not self.max_slip_sigma > 0.0:
             raise MeasureFieldError("max_slip_sigma", "must be > 0")
+        if not self.max_slip_carry > 0.0:
+            raise MeasureFieldError("max_slip_carry", "must be > 0")
 
     @classmethod
     def from_mapping(cls, values: dict[str, Any], file: str = "<config>",

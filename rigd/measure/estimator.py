@@ -240,6 +240,7 @@ _TALL_BOOTSTRAP = 3.0  # the taller bootstrap region's height, in window heights
 _QUICK_LOCATE_RETRIES = 2
 #: a chord found whose next this many pairs are none well measured is located again
 _RELOCATE_AFTER_PAIRS = 20
+_LOCKED = -1.0  # the slip of a locked wheel (SAE/ISO sign: RIG.md)
 
 
 def _sift_tyre_prediction(m: Matches, frames: int, road_h: FloatArray | None = None
@@ -910,6 +911,15 @@ class SlipEstimator:
         # own measurement was good only: a flagged pair's slip may be far off.)
         t_mid_ns, mean_slip, mean_sigma = t_ns - round(0.5 * dt * 1e9), slip, sigma
         lag, sigma_lag, rate_entry = self._slip_lag(t_mid_ns, slip, sigma, dt)
+        if mean_slip + lag < _LOCKED and lag < 0.0:
+            # Not carried past the lock: a falling slip stops there, where the wheel stops
+            # turning (it turns backwards later, slowly, through the differential), and
+            # the rate of the fall says nothing of beyond; a mean already past it (noise,
+            # or the slow backwards turn) is not carried further. Carried on, lock-ups sent
+            # samples 4.8-5.4 points below it valid: 70-80 ms pairs at 0.39 m/s (seed 26
+            # at 2 px a frame, falling 1.2 a second), 30 ms pairs at 0.8 m/s locking in
+            # 0.15 s.
+            lag = min(0.0, _LOCKED - mean_slip)
         slip += lag
         sigma = math.hypot(sigma, sigma_lag)
         self.last_quality = {"sigma_slip": sigma, "sigma_velocity": sigma_v, "slip_lag": lag,
@@ -951,7 +961,9 @@ class SlipEstimator:
             self._recent_slips.append((t_mid_ns, mean_slip, mean_sigma))
             if rate_entry is not None:
                 self._slip_rates.append(rate_entry)
-            if not math.isfinite(sigma_lag):
+            if not math.isfinite(sigma_lag) or abs(lag) > c.max_slip_carry:
+                # the rate unknown, or too much of the sample a forecast (a rate of 6 a
+                # second, carried 15 ms past a release's end: 5.5 points off, valid)
                 reason = Reason.RATE_UNKNOWN
             elif (not (c.slip_range[0] <= slip <= c.slip_range[1])
                   or not sigma <= c.max_slip_sigma):

@@ -30,7 +30,8 @@ class Reason(enum.IntEnum):
     BOOTSTRAPPING = 14  # sent unmeasured, on time, while the tyre's first motion is found
     OVERLOAD = 15  # sent unmeasured, at once: the frame waited too long for the measurement
     RATE_UNKNOWN = 16  # a run's first pairs: the slip's rate and its change not yet measured,
-    #                   so the pair's mean cannot be carried to its frame
+    #                   so the pair's mean cannot be carried to its frame; or carried further
+    #                   than max_slip_carry (a forecast that large is not a measurement)
 
 
 @dataclass(frozen=True, slots=True)

@@ -995,22 +995,23 @@ class SlipEstimator:
         """Whether pairs still try to locate the contact (none valid yet, tries left)."""
         return self._locate_left > 0 and not self._ever_valid
 
+    def _chord_failed(self, pairs: int) -> bool:
+        """Whether the chord in use has had `pairs` pairs since it was found, at least
+        `_RELOCATE_AFTER_PAIRS`, none of them well measured."""
+        return not self._located_measured and pairs >= _RELOCATE_AFTER_PAIRS
+
     def _may_locate_next(self) -> bool:
         """Whether the next pair may try to locate the contact (and move the windows)."""
-        if not self._locating():
-            return False
-        return self.located is None or (not self._located_measured and self._located_pairs
-                                        + 1 >= _RELOCATE_AFTER_PAIRS)
+        return self._locating() and (self.located is None
+                                     or self._chord_failed(self._located_pairs + 1))
 
     def _locate_due(self, t_ns: int) -> bool:
         """Whether the pair ending with a frame at `t_ns` tries to locate the contact: none
-        found yet, at the time set after the last try; or the chord found gave
-        `_RELOCATE_AFTER_PAIRS` pairs since, none of them well measured."""
+        found yet, at the time set after the last try; or the chord found has failed."""
         if not self._locating():
             return False
         if self.located is not None:
-            return (not self._located_measured
-                    and self._located_pairs >= _RELOCATE_AFTER_PAIRS)
+            return self._chord_failed(self._located_pairs)
         return self._locate_next_ns is None or t_ns >= self._locate_next_ns
 
     def _locate_partner(self, past: _Past, t_ns: int) -> _Past:

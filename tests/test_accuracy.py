@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from drivers.sim.kinematics import Profile
 from drivers.sim.scenarios import get_scenario
 from drivers.sim.scene import Scene
 from rigd.measure.config import MeasureConfig
@@ -551,14 +552,17 @@ def test_a_pair_behind_a_fast_changing_slip_is_carried_to_its_frame() -> None:
     assert e.max() <= MAX_VALID_ERROR
 
 
-def _cycling(seed: int, freq_hz: float, amplitude: float, mean: float) -> Scene:
-    """Seed's scene with its slip cycling as under an ABS-like controller."""
-    from drivers.sim.kinematics import Profile
-
+def _with_slip(seed: int, slip: Profile) -> Scene:
+    """Seed's scene with its slip following `slip`."""
     cfg = get_scenario("random", seed=seed)
-    slip = Profile(((0.0, mean),), sine_amplitude=amplitude, sine_freq_hz=freq_hz)
     return Scene(dataclasses.replace(cfg, kinematics=dataclasses.replace(cfg.kinematics,
                                                                          slip=slip)))
+
+
+def _cycling(seed: int, freq_hz: float, amplitude: float, mean: float) -> Scene:
+    """Seed's scene with its slip cycling as under an ABS-like controller."""
+    return _with_slip(seed, Profile(((0.0, mean),), sine_amplitude=amplitude,
+                                    sine_freq_hz=freq_hz))
 
 
 def test_a_slip_cycling_at_8_hz_is_carried_to_its_frame_by_the_rate_of_now() -> None:
@@ -604,12 +608,8 @@ def test_a_slip_that_stops_turning_is_not_carried_past_where_it_stopped() -> Non
     and 5.5 points off, valid). A falling slip is not carried past the lock (-1), and a
     sample more than max_slip_carry (4 points) of which is forecast is not valid. (The
     onsets stay hard: a 30 ms pair cannot see a turn in its last 10 ms.)"""
-    from drivers.sim.kinematics import Profile
-
-    cfg = get_scenario("random", seed=1)
-    slip = Profile(((0.0, -0.05), (0.6, -0.05), (0.75, -1.0), (1.2, -1.0), (1.35, -0.1)))
-    scene = Scene(dataclasses.replace(
-        cfg, kinematics=dataclasses.replace(cfg.kinematics, slip=slip)))
+    scene = _with_slip(1, Profile(((0.0, -0.05), (0.6, -0.05), (0.75, -1.0), (1.2, -1.0),
+                                   (1.35, -0.1))))
     est = SlipEstimator(calibration=scene_lens(scene))
     n, valid, after_stop = 140, 0, []
     for i in range(n):

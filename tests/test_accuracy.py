@@ -39,6 +39,7 @@ class Run:
     errors: np.ndarray  # slip - truth over valid samples
     reasons: dict[str, int]
     slips_true: np.ndarray  # truth of the valid samples
+    all_errors: np.ndarray  # slip - truth over every sample with a slip, valid or not
 
     @property
     def valid_fraction(self) -> float:
@@ -82,6 +83,7 @@ def _run(cache: dict[tuple[str, float], tuple[Scene, list[np.ndarray]]], name: s
     est = SlipEstimator(config or MeasureConfig(), calibration=calibration)
     errors: list[float] = []
     truths: list[float] = []
+    all_errors: list[float] = []
     reasons: dict[str, int] = {}
     n = 0
     for i, image in enumerate(images):
@@ -91,13 +93,16 @@ def _run(cache: dict[tuple[str, float], tuple[Scene, list[np.ndarray]]], name: s
             continue
         n += 1
         reasons[sample.reason.name] = reasons.get(sample.reason.name, 0) + 1
+        if math.isfinite(sample.slip):
+            all_errors.append(sample.slip - truth.slip)
         if sample.valid:
             assert math.isfinite(sample.slip)
             errors.append(sample.slip - truth.slip)
             truths.append(truth.slip)
         else:
             assert sample.reason is not Reason.OK
-    run = Run(n, len(errors), np.asarray(errors), reasons, np.asarray(truths))
+    run = Run(n, len(errors), np.asarray(errors), reasons, np.asarray(truths),
+              np.asarray(all_errors))
     print(f"\n{name} ({duration_s} s, {(config or MeasureConfig()).tracker}): valid "
           f"{run.valid}/{run.n}, RMS {run.rms_points:.2f}, max {run.max_points:.2f} points, "
           f"reasons {run.reasons}")
@@ -167,11 +172,14 @@ def test_braking_ramp_covers_the_ramp(
 
 def test_distorted_lens_needs_its_calibration(
         frames: dict[tuple[str, float], tuple[Scene, list[np.ndarray]]]) -> None:
-    """Without undistortion the surfaces' motions are no homographies: the estimator must
-    then flag, not report wrong values (or be right)."""
-    run = _run(frames, "distorted", CASES["distorted"][0])
-    if run.valid:
-        assert run.max_points <= 100 * MAX_VALID_ERROR
+    """Without undistortion the surfaces' motions are no homographies: the estimator is
+    clearly less accurate than with the lens's calibration (what the calibration is for),
+    and what it calls valid stays within the honesty bound."""
+    duration, cal, _, _ = CASES["distorted"]
+    calibrated = _run(frames, "distorted", duration, calibration=_calibration(cal, "distorted"))
+    run = _run(frames, "distorted", duration)
+    assert run.rms_points > 2.0 * calibrated.rms_points  # 1.88 against 0.5 points measured
+    assert run.max_points <= 100 * MAX_VALID_ERROR
 
 
 def test_sift_tracker(frames: dict[tuple[str, float], tuple[Scene, list[np.ndarray]]]) -> None:
@@ -186,11 +194,12 @@ def test_sift_tracker(frames: dict[tuple[str, float], tuple[Scene, list[np.ndarr
 def test_paper_variant_is_honest(
         frames: dict[tuple[str, float], tuple[Scene, list[np.ndarray]]]) -> None:
     """The paper's choices (midpoint contact, velocity lines, global-centroid clustering)
-    stay selectable; they are less accurate, but what they call valid is within bounds."""
+    stay selectable; they are less accurate (on the ramp's first second samples 10-30
+    points off), and flagged so: what they call valid is within bounds."""
     cfg = MeasureConfig(contact_method="midpoint", velocity_method="line", cluster_linkage_k=0)
     run = _run(frames, "braking-ramp", 1.0, config=cfg)
-    if run.valid:
-        assert run.max_points <= 100 * MAX_VALID_ERROR
+    assert np.max(np.abs(run.all_errors)) > 2 * MAX_VALID_ERROR  # the flagging is exercised
+    assert run.max_points <= 100 * MAX_VALID_ERROR
 
 
 SIFT_MIN_VALID = 0.3  # SIFT finds few distinct tyre points: often too few for its motion
@@ -843,8 +852,7 @@ def test_a_pair_too_short_to_locate_the_contact_says_so() -> None:
     lens = Undistorter(scene_lens(scene))
     images = [lens.undistort(scene.render(i)) for i in (0, 1, 6)]
     short = locate_contact(images[0], images[1], cv2.SIFT_create(nfeatures=3000))
-    if short is not None:
-        assert short.too_short and short.road_shift_px < MIN_CHORD_SHIFT_PX
+    assert short is not None and short.too_short and short.road_shift_px < MIN_CHORD_SHIFT_PX
     found = locate_contact(images[0], images[2], cv2.SIFT_create(nfeatures=3000))
     assert found is not None and not found.too_short
     print(f"\n1 frame: {short}\n6 frames: {found}")

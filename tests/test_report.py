@@ -13,6 +13,8 @@ from types import ModuleType
 import numpy as np
 import pytest
 
+from drivers.sim.scenarios import get_scenario
+from drivers.sim.scene import Scene
 from rigd.cli import main
 from rigd.errors import InputError
 from rigd.record.writer import Recorder
@@ -135,9 +137,17 @@ def test_report_fits_match_the_simulated_geometry(truth_rec: Path, tmp_path: Pat
     result = make_report(truth_rec, tmp_path / "r")
     assert result.lag is not None and result.lag.reliable
     by_name = {f.file: f for f in result.figures}
-    # the camera's scaled road speed follows GPS (truth px/s against truth m/s)
+    # the camera's scaled road speed follows GPS (truth px/s against truth m/s): the fit's
+    # scale is the scene's metres per pixel of road at the contact
     cap = by_name["radius_speed.png"].caption
-    assert "radius fit" in cap and "speed scale" in cap
+    assert "radius fit" in cap
+    m = re.search(r"speed scale ([0-9.]+) mm/px", cap)
+    assert m is not None, cap
+    scene = Scene(get_scenario("sine-slip", duration_s=3.0))
+    truths = [scene.truth(i) for i in range(1, scene.n_frames)]
+    mm_per_px = 1e3 * float(np.mean([t.vehicle_speed_m_s / abs(t.v_road_contact_px_s)
+                                      for t in truths]))
+    assert float(m.group(1)) == pytest.approx(mm_per_px, rel=0.01)
     # Figure 3 from images around the middle, re-measured
     assert "re-run" in by_name["frame.png"].caption
     assert by_name["frame.png"].missing == ()

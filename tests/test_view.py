@@ -3,6 +3,7 @@ overlay and the series; bad options; the daemon publisher; `rigd analyze --view`
 
 from __future__ import annotations
 
+import math
 import re
 import shutil
 import subprocess
@@ -191,7 +192,8 @@ def test_tapped_estimator_measures_like_the_plain_one(
     for img, s, _ in measured:
         got = est.update(est.extract(img), s.t_ns, s.frame)
         assert est.last_image is img
-        assert got.reason == s.reason and (got.slip == s.slip or not got.valid)
+        assert got.reason == s.reason
+        assert got.slip == s.slip or (math.isnan(got.slip) and math.isnan(s.slip))
 
 
 def test_serving_on_a_taken_port_is_an_input_error_naming_it() -> None:

@@ -132,10 +132,7 @@ CASES = {
 
 def _calibration(kind: str | None, name: str) -> Calibration | None:
     if kind == "file":
-        path = REPO / "configs" / "calibration-example.json"
-        if not path.exists():
-            pytest.skip(f"{path} missing")
-        return Calibration.load(path)
+        return Calibration.load(REPO / "configs" / "calibration-example.json")
     if kind == "scene":
         return _scene_lens(name)
     return None

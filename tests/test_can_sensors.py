@@ -47,6 +47,20 @@ def _raw_wft(seq: int, fx: int, fy: int, fz: int, mx: int, my: int, mz: int,
     ]
 
 
+def _raw_gnss(speed_mm_s: int, fix: int, valid: bool, seq: int) -> can.Message:
+    """A GNSS_Speed frame packed by hand: speed in mm/s (bytes 0-1), fix quality (byte 2,
+    low nibble), valid (byte 2, bit 4), sequence (byte 7)."""
+    return can.Message(arbitration_id=0x310, is_extended_id=False,
+                       data=struct.pack("<HB4xB", speed_mm_s, fix | (int(valid) << 4), seq))
+
+
+def _raw_laser(distance_um: int, valid: bool, seq: int) -> can.Message:
+    """A Laser_Distance frame packed by hand: distance in um (bytes 0-2), valid (byte 3,
+    bit 0), sequence (byte 7)."""
+    return can.Message(arbitration_id=0x311, is_extended_id=False,
+                       data=distance_um.to_bytes(3, "little") + bytes([int(valid), 0, 0, 0, seq]))
+
+
 def _collect(reader: CanSensorReader, n: int) -> list[SensorReading]:
     got: list[SensorReading] = []
     deadline = time.monotonic() + 5.0
@@ -79,10 +93,15 @@ def test_wft_on_virtual_bus_decoded_exactly(db) -> None:  # type: ignore[no-unty
     frames += wft_frames(db, sample)
     frames += _raw_wft(10, 1, 2, 3, 4, 5, 6, 100, 1)[:2]  # never completed
     frames += _raw_wft(11, 9, 9, 9, 9, 9, 9, 200, 32767)
-    frames.append(gnss_frame(db, 13.456, int(FixQuality.RTK_FIXED), True, 3))
-    frames.append(gnss_frame(db, 0.0, int(FixQuality.INVALID), False, 4))
-    frames.append(laser_frame(db, 0.312345, 5))
-    frames.append(laser_frame(db, None, 6))
+    frames.append(_raw_gnss(13456, int(FixQuality.RTK_FIXED), True, 3))
+    frames.append(_raw_gnss(0, int(FixQuality.INVALID), False, 4))
+    frames.append(_raw_laser(312345, True, 5))
+    frames.append(_raw_laser(0, False, 6))
+    # the twins' encoders (through the DBC) pack the same bytes
+    assert bytes(gnss_frame(db, 13.456, int(FixQuality.RTK_FIXED), True, 3).data) == bytes(
+        frames[-4].data)
+    assert bytes(laser_frame(db, 0.312345, 5).data) == bytes(frames[-2].data)
+    assert bytes(laser_frame(db, None, 6).data) == bytes(frames[-1].data)
     try:
         with CanSensorReader(rx, CanSensorDecoder(db)) as reader:
             for f in frames:

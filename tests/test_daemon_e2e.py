@@ -223,12 +223,12 @@ def test_rigd_run_brake_controller_sees_every_sample_and_the_recording_has_them(
     # Foxglove-side checks, not only files the recorder wrote alone
     result = doctor(rec)
     assert result.returncode == 0, result.stdout + result.stderr
+    # rerun-sdk is a dependency: its command sits beside this interpreter
     rerun = Path(sys.executable).with_name("rerun")
-    if rerun.exists():
-        conv = subprocess.run([str(rerun), "mcap", "convert", str(rec), "-o",
-                               str(tmp_path / "run.rrd")], capture_output=True, text=True,
-                              timeout=120)
-        assert conv.returncode == 0, conv.stderr
+    conv = subprocess.run([str(rerun), "mcap", "convert", str(rec), "-o",
+                           str(tmp_path / "run.rrd")], capture_output=True, text=True,
+                          timeout=120)
+    assert conv.returncode == 0, conv.stderr
 
 
 

@@ -35,6 +35,20 @@ def test_ild_formula_end_points() -> None:
         assert abs(value_to_distance_m(x, MR_M, SMR_M) - d) <= step / 2 + 1e-12
 
 
+def test_ild_frames_worked_by_hand() -> None:
+    """Bytes worked out by hand from the format (L 00 D5..D0, M 01 D11..D6, H 10 D17..D12),
+    independent of the encoder: 33333 = 8 << 12 | 8 << 6 | 53, a distance; 262075 (all of
+    D17..D6 set, D5..D0 = 59), an error code."""
+    p = IldParser(MR_M, SMR_M)
+    got = p.feed(b"\x35\x48\x88" + b"\x3b\x7e\xbf", 5)
+    assert len(got) == 2
+    assert got[0].valid and got[0].distance_m == pytest.approx(
+        SMR_M + (33333 * 102 / 65520 - 1) * MR_M / 100, abs=1e-12)
+    assert not got[1].valid and math.isnan(got[1].distance_m)
+    assert encode_value(33333) == b"\x35\x48\x88"
+    assert encode_value(ERROR_NO_TARGET) == b"\x3b\x7e\xbf"
+
+
 def _ild_stream() -> tuple[bytes, list[int], int]:
     """Frames with garbage between them; returns (bytes, values, garbage byte count)."""
     values = [643, 1000, 33333, 64877, 65520, ERROR_NO_TARGET, 12345, 0, 40000]

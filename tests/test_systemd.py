@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 UNITS = ROOT / "systemd"
 ANALYZE = shutil.which("systemd-analyze")
 
-pytestmark = pytest.mark.skipif(
+needs_analyze = pytest.mark.skipif(
     ANALYZE is None, reason="systemd-analyze not installed (Debian package `systemd`)"
 )
 
@@ -45,12 +45,14 @@ def _verify(units: list[Path]) -> subprocess.CompletedProcess[str]:
     )
 
 
+@needs_analyze
 def test_units_verify_without_any_output(tmp_path: Path) -> None:
     res = _verify(_copy_units(tmp_path))
     assert res.stderr == "", res.stderr
     assert res.returncode == 0
 
 
+@needs_analyze
 def test_a_misspelt_key_is_caught(tmp_path: Path) -> None:
     # the check above must be able to fail: systemd merely warns on unknown keys
     res = _verify(_copy_units(tmp_path, typo=True))

@@ -238,7 +238,6 @@ def test_no_device_time_before_the_first_latch() -> None:
 
 
 def test_emulator_can_stream_the_simulated_scene(tmp_path: Path) -> None:
-    pytest.importorskip("drivers.sim.scene", reason="drivers.sim not available")
     from drivers.camera.u3v.emulator import scene_source
 
     source = scene_source("constant", 160, 120)

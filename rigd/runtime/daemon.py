@@ -120,6 +120,7 @@ class RunSummary:
     #: frames sent unmeasured (BOOTSTRAPPING) while a bootstrapping pair ran aside
     unmeasured: int = 0
     #: frames sent unmeasured (OVERLOAD): they waited longer than pipeline.shed_after_s
+    #: for their turn, or their sample longer than can.max_sample_age_s
     overload: int = 0
     #: invalid samples by reason name: a measurement's BAD_FRAME as well as the camera's
     invalid_by_reason: dict[str, int] = field(default_factory=dict)
@@ -138,7 +139,7 @@ class RunSummary:
 #: 3.6 slip points and a valid sample 5.4 points off where k1 was -0.2 to -0.3.
 _NO_CALIBRATION = ("%s: [calibration] file is empty: frames are measured without "
                    "undistortion, and a distorted lens makes valid samples several slip "
-                   "points wrong; make one with `rigd calibrate` (RIG.md: calibrate it)")
+                   "points wrong; make one with `rigd calibrate`")
 
 
 def build_estimator(cfg: Config, *, lossless: bool = False) -> Estimator:

@@ -503,8 +503,10 @@ def test_a_host_stall_loses_only_counted_frames_and_never_sends_a_late_value_as_
         if sample["valid"]:  # valid only if fresh when sent (can: 0.1 s)
             assert d["frame_to_can_latency_ms"] <= 100.0 + d["stage_ms"]["can"] + 1.0, d
         elif d["frame_to_can_latency_ms"] > 101.0 + d["stage_ms"]["can"]:
-            assert sample["reason"] in (int(Reason.STALE), int(Reason.FRAME_GAP),
-                                        int(Reason.STARTING)), sample
+            # late: measured and sent STALE, or not waited for (OVERLOAD: its sample
+            # would have come too late), or the first after the gap
+            assert sample["reason"] in (int(Reason.STALE), int(Reason.OVERLOAD),
+                                        int(Reason.FRAME_GAP), int(Reason.STARTING)), sample
     after = [s for t, s in samples if t > t_cont_ns + 500_000_000]
     assert after and sum(s["valid"] for s in after) > 0.8 * len(after)
     assert any(t < t_stop_ns and s["valid"] for t, s in samples)

@@ -3,6 +3,7 @@ in the daemon's process, and a dead child costs invalid samples, never the daemo
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -320,3 +321,57 @@ def test_a_ticket_of_a_lost_child_fails_at_once(
         assert fresh.frame == 1 and not fresh.valid and mp.pid not in (None, pid)
         with pytest.raises(MeasureProcessLost, match="lost before it answered"):
             mp.collect(second)  # sent to the old child: fails without reading an answer
+
+
+def test_a_request_given_up_is_measured_and_its_late_answer_dropped(
+        scene_frames: tuple[list[np.ndarray], list[int]]) -> None:
+    """`collect` with a timeout (the ordered stage's, so that one slow update does not
+    silence CAN): the child, stopped, cannot answer in time, so the request is given up;
+    it is still measured in order, its answer is dropped when it comes, and the next
+    request gets its own sample: the in-process estimator's for that frame."""
+    images, times = scene_frames
+    n = 6
+    ref = SlipEstimator()
+    want = [ref.update(ref.extract(im), t, i)
+            for i, (im, t) in enumerate(zip(images[:n], times[:n], strict=True))]
+    with MeasureProcess(hang_s=30.0) as mp:
+        tokens = [mp.extract(im) for im in images[:n]]
+        got = [mp.collect(mp.submit_update(tokens[i], times[i], i)) for i in range(n - 2)]
+        pid = mp.pid
+        assert pid is not None
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            slow = mp.submit_update(tokens[n - 2], times[n - 2], n - 2)
+            assert mp.collect(slow, 0.05) is None
+            nxt = mp.submit_update(tokens[n - 1], times[n - 1], n - 1)
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        last = mp.collect(nxt, 30.0)
+        assert last is not None and last.frame == n - 1 and mp.pid == pid
+        assert all(_same(a, b) for a, b in zip(want[:n - 2], got, strict=True))
+        assert _same(want[n - 1], last)  # paired with the frame given up: it was measured
+
+
+def test_a_child_that_answers_nothing_while_given_up_on_is_lost(
+        scene_frames: tuple[list[np.ndarray], list[int]]) -> None:
+    """Timeouts do not hide a hung child: silent for `hang_s` while asked, it is lost
+    (and the next request goes to a new one)."""
+    images, times = scene_frames
+    with MeasureProcess(hang_s=0.5) as mp:
+        mp.collect(mp.submit_update(mp.extract(images[0]), times[0], 0))
+        pid = mp.pid
+        assert pid is not None
+        token = mp.extract(images[1])
+        time.sleep(0.2)  # extracted: the child holds the features
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            ticket = mp.submit_update(token, times[1], 1)
+            with pytest.raises(MeasureProcessLost, match="no answer within"):
+                for _ in range(100):
+                    assert mp.collect(ticket, 0.05) is None
+                    ticket = mp.submit_invalid(times[1], 1, Reason.CAMERA_STALLED)
+        finally:
+            with contextlib.suppress(ProcessLookupError):  # lost: the daemon ended it
+                os.kill(pid, signal.SIGCONT)
+        fresh = mp.invalid(times[2], 2, Reason.CAMERA_STALLED)
+        assert fresh.frame == 2 and mp.pid not in (None, pid)

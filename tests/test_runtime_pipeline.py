@@ -86,6 +86,9 @@ class PipelinedStandIn(StandInEstimator):
         self._requests: queue.SimpleQueue[tuple[int, Callable[[], SlipSample]]] = (
             queue.SimpleQueue())
         self._results: dict[int, SlipSample] = {}
+        self._given_up: set[int] = set()
+        self.given_up: list[int] = []  # frames whose collect's timeout passed
+        self._frame_of: dict[int, int] = {}  # ticket -> frame
         self._answered = threading.Condition()
         self._next = 0
         threading.Thread(target=self._serve, daemon=True).start()
@@ -96,11 +99,16 @@ class PipelinedStandIn(StandInEstimator):
             time.sleep(self.update_s)
             sample = call()
             with self._answered:
-                self._results[ticket] = sample
+                if ticket in self._given_up:  # its collector stopped waiting: dropped
+                    self._given_up.discard(ticket)
+                    self.outstanding -= 1
+                else:
+                    self._results[ticket] = sample
                 self._answered.notify_all()
 
-    def _submit(self, call: Callable[[], SlipSample]) -> int:
+    def _submit(self, call: Callable[[], SlipSample], frame: int) -> int:
         ticket, self._next = self._next, self._next + 1
+        self._frame_of[ticket] = frame
         with self._answered:
             self.outstanding += 1
             self.max_outstanding = max(self.max_outstanding, self.outstanding)
@@ -108,17 +116,22 @@ class PipelinedStandIn(StandInEstimator):
         return ticket
 
     def submit_update(self, features: int, t_ns: int, frame: int) -> int:
-        return self._submit(lambda: self.update(features, t_ns, frame))
+        return self._submit(lambda: self.update(features, t_ns, frame), frame)
 
     def submit_invalid(self, t_ns: int, frame: int, reason: Reason) -> int:
-        return self._submit(lambda: self.invalid(t_ns, frame, reason))
+        return self._submit(lambda: self.invalid(t_ns, frame, reason), frame)
 
     def discard(self, features: int) -> None:
         self.discarded.append(features)
 
-    def collect(self, ticket: int) -> SlipSample:
+    def collect(self, ticket: int, timeout_s: float | None = None) -> SlipSample | None:
         with self._answered:
-            assert self._answered.wait_for(lambda: ticket in self._results, 10.0)
+            if not self._answered.wait_for(lambda: ticket in self._results,
+                                           10.0 if timeout_s is None else timeout_s):
+                assert timeout_s is not None, f"request {ticket} never answered"
+                self._given_up.add(ticket)  # its sample is dropped when it comes
+                self.given_up.append(self._frame_of[ticket])
+                return None
             self.outstanding -= 1
             return self._results.pop(ticket)
 
@@ -378,7 +391,11 @@ def test_frames_that_waited_too_long_are_sent_at_once_unmeasured(mode: str) -> N
     once, invalid with reason OVERLOAD, without reaching the estimator (the next pair
     spans them, as it spans a dropped frame); they are counted, every frame still has
     its sample in order, and after them the samples are measured, valid and fresh again
-    (none STALE but the slow one). Lossless replay measures every frame."""
+    (none STALE but the slow one). With the measurement in another process (pipelined)
+    the slow frame itself does not hold the CAN output: once it is `max_sample_age_s`
+    old it goes out unmeasured (OVERLOAD), and so does the frame whose request was
+    already out behind it; their late samples are dropped. Lossless replay measures
+    every frame."""
     n = 60
     est = (_PipelinedSlowUpdate(slow_frame=10, hold_s=0.3) if mode == "pipelined"
            else _SlowUpdate(slow_frame=10, hold_s=0.3))
@@ -400,13 +417,19 @@ def test_frames_that_waited_too_long_are_sent_at_once_unmeasured(mode: str) -> N
         return
     # the frames that arrived during the hold, and only they (a few at its end may be
     # measured: shedding is fast, so the backlog's last ones are still young)
-    assert len(shed) >= 15 and min(shed) > 10 and max(shed) < 45
-    assert not set(shed) & set(est.update_order)
+    given_up = est.given_up if isinstance(est, PipelinedStandIn) else []
+    # the slow frame, and any sent while its hold lasted (young enough not to be shed)
+    assert given_up[:1] == ([10] if mode == "pipelined" else [])
+    assert len(shed) >= 15 and min(shed) == min([11, *given_up]) and max(shed) < 45
+    assert set(given_up) <= set(shed)
+    assert set(shed) & set(est.update_order) == set(given_up)  # measured, too late
     if isinstance(est, PipelinedStandIn):  # what it holds of them let go (features = seq)
-        assert est.discarded == shed
+        assert est.discarded == [f for f in shed if f not in given_up]
+        slow = next(o for o in sink.outputs if o.sample.frame == 10)
+        assert slow.times is not None and slow.times.latency_ms < 1e3 * est.hold_s
     assert all(not s.valid and math.isnan(s.slip) for s in can.sent if s.frame in shed)
     stale = [s.frame for s in can.sent if s.reason is Reason.STALE]
-    assert stale == [10]
+    assert stale == ([] if mode == "pipelined" else [10])
     after = [s for s in can.sent if s.frame > max(shed)]
     assert after and all(s.valid for s in after)  # paired across the shed frames
 

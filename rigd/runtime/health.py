@@ -127,7 +127,8 @@ class HealthSnapshot:
     stale: int  # valid samples sent as invalid (STALE): they were too late
     #: frames sent unmeasured (BOOTSTRAPPING) while a bootstrapping pair ran aside
     unmeasured: int
-    #: frames sent unmeasured (OVERLOAD): they waited too long for the measurement
+    #: frames sent unmeasured (OVERLOAD): they waited too long for the measurement, or
+    #: their measurement came too late for CAN (`Pipeline._collect_in_time`)
     overload: int
     can_errors: int
     queue_depth: int

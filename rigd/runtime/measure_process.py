@@ -52,7 +52,7 @@ from multiprocessing import get_context
 from multiprocessing.connection import Connection, wait
 from multiprocessing.process import BaseProcess
 from multiprocessing.shared_memory import SharedMemory
-from typing import Any
+from typing import Any, overload
 
 import numpy as np
 import numpy.typing as npt
@@ -405,6 +405,12 @@ class MeasureProcess:
         #: arrived before their ticket was collected (by request number)
         self._outstanding: set[int] = set()
         self._stash: dict[int, _Result] = {}
+        #: requests whose collector stopped waiting (`collect` with a timeout): their
+        #: answers are dropped when they come
+        self._abandoned: set[int] = set()
+        #: when the child last answered, or was last asked with nothing outstanding: a
+        #: child silent for `hang_s` while asked is hung
+        self._answered_at = time.monotonic()
         self._closed = False
 
     # -- lifetime ---------------------------------------------------------------------
@@ -483,6 +489,7 @@ class MeasureProcess:
         # its requests and answers: their tickets fail (generation) when collected
         self._outstanding.clear()
         self._stash.clear()
+        self._abandoned.clear()
         proc, self._proc = self._proc, None
         requests, self._requests = self._requests, None
         replies, self._replies = self._replies, None
@@ -585,19 +592,38 @@ class MeasureProcess:
         req = self._next_req
         self._next_req += 1
         self._send_locked(message(req))
+        if not self._outstanding:
+            self._answered_at = time.monotonic()
         self._outstanding.add(req)
         return Ticket(req, self._generation, frame)
 
-    def collect(self, ticket: Ticket) -> SlipSample:
+    @overload
+    def collect(self, ticket: Ticket) -> SlipSample: ...
+
+    @overload
+    def collect(self, ticket: Ticket, timeout_s: float | None) -> SlipSample | None: ...
+
+    def collect(self, ticket: Ticket, timeout_s: float | None = None) -> SlipSample | None:
         """The sample of a submitted request (only the ordered stage collects, in order).
-        `MeasureProcessLost` if the child it went to has been lost meanwhile."""
+        With `timeout_s`: None if it has not come by then, and the request is given up
+        (its sample dropped when it comes). `MeasureProcessLost` if the child it went to
+        has been lost meanwhile, or has answered nothing for `hang_s` while asked."""
+        deadline = None if timeout_s is None else time.monotonic() + max(0.0, timeout_s)
         while True:
             if ticket.generation != self._generation or self._proc is None:
                 raise MeasureProcessLost(f"measurement process lost before it answered "
                                          f"for frame {ticket.frame}")
             msg = self._stash.pop(ticket.req, None)
             if msg is None:
+                if deadline is not None and not self._answer_ready(deadline):
+                    self._give_up(ticket)
+                    return None
                 msg = self._result()
+                self._answered_at = time.monotonic()
+            if msg.req in self._abandoned:  # its collector has stopped waiting
+                self._abandoned.discard(msg.req)
+                self._outstanding.discard(msg.req)
+                continue
             if msg.req == ticket.req:
                 self._outstanding.discard(ticket.req)
                 break
@@ -613,6 +639,24 @@ class MeasureProcess:
         return msg.sample
 
     # -- internals --------------------------------------------------------------------
+    def _answer_ready(self, deadline: float) -> bool:
+        """Whether an answer (or the child's end, which `_result` reports) is there by the
+        monotonic `deadline`."""
+        replies, proc = self._replies, self._proc
+        if replies is None or proc is None:
+            return True  # `_result` says why
+        try:
+            return bool(wait([replies, proc.sentinel], max(0.0, deadline - time.monotonic())))
+        except (OSError, ValueError):
+            return True
+
+    def _give_up(self, ticket: Ticket) -> None:
+        """Stop waiting for `ticket`'s answer; a child silent for `hang_s` is lost."""
+        self._abandoned.add(ticket.req)
+        if time.monotonic() - self._answered_at > self.hang_s:
+            with self._lock:
+                raise self._lost(f"gave no answer within {self.hang_s:.0f} s (update)")
+
     def _ensure_started_locked(self) -> None:
         if self._proc is None:
             self._start_locked()

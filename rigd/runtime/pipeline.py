@@ -73,7 +73,9 @@ class PipelinedEstimator(Estimator, Protocol):
 
     def submit_invalid(self, t_ns: int, frame: int, reason: Reason) -> Any: ...
 
-    def collect(self, ticket: Any) -> SlipSample: ...
+    def collect(self, ticket: Any, timeout_s: float | None = None) -> SlipSample | None:
+        """The request's sample; with `timeout_s`, None if it has not come by then (the
+        request given up: its sample is dropped when it comes)."""
 
 
 @runtime_checkable
@@ -564,7 +566,7 @@ class Pipeline:
         sample = b.sample
         if sample is None and b.error is None:
             try:
-                sample = cast(PipelinedEstimator, est).collect(b.ticket)
+                sample = self._collect_in_time(b, item)
             except Exception as err:
                 b.error = err
         if sample is None:  # the request failed (a lost measurement process): say why here
@@ -591,6 +593,25 @@ class Pipeline:
             except Exception as err:
                 self._publish_errors(err)
         self.outputs += 1
+
+    def _collect_in_time(self, b: _Begun, item: Item) -> SlipSample:
+        """The request's sample, waited for until the frame is `max_sample_age_s` old:
+        a sample later than that could only go out STALE, and waiting on would leave the
+        brake controller hearing nothing while one update takes long (a first pair's
+        contact search on a loaded machine: 1.2 s of silence on CAN). Then the frame goes
+        out unmeasured now, as the frames shed meanwhile (OVERLOAD: the measurement was
+        behind), or with its own reason (a stall); its late sample is dropped. Lossless
+        runs (replay) wait for every sample."""
+        est = cast(PipelinedEstimator, self.estimator)
+        limit = self.options.max_sample_age_s
+        if limit is None or self.options.lossless:
+            sample = est.collect(b.ticket)
+        else:
+            left_s = limit - (time.monotonic_ns() - item.t_recv_ns) * 1e-9
+            sample = est.collect(b.ticket, max(0.0, left_s))
+        if sample is None:
+            sample = SlipSample.unmeasured(*_sample_time(item), b.reason or Reason.OVERLOAD)
+        return sample
 
     def _fresh_or_stale(self, sample: SlipSample, item: Item, now_ns: int) -> SlipSample:
         """The sample as it may go out: a valid value measured on a frame that arrived

@@ -375,3 +375,29 @@ def test_a_child_that_answers_nothing_while_given_up_on_is_lost(
                 os.kill(pid, signal.SIGCONT)
         fresh = mp.invalid(times[2], 2, Reason.CAMERA_STALLED)
         assert fresh.frame == 2 and mp.pid not in (None, pid)
+
+
+def test_a_grown_frames_ring_stays_until_the_child_has_attached(
+        scene_frames: tuple[list[np.ndarray], list[int]]) -> None:
+    """A frame larger than the ring's slots brings a new ring. Its name is unlinked only on
+    an answer to a request sent after it: an answer to an earlier one can come from the
+    child's ordered thread before its reader has attached (recorded failure: a replay
+    whose frames grew from 320 x 240 to 640 x 480 lost the child 1 run in 6-10: its attach
+    found no such file)."""
+    images, times = scene_frames
+    small = [np.ascontiguousarray(im[::2, ::2]) for im in images[:3]]
+    with MeasureProcess() as mp:
+        for i in range(2):
+            mp.collect(mp.submit_update(mp.extract(small[i]), times[i], i))
+        before = mp.submit_update(mp.extract(small[2]), times[2], 2)
+        grown = mp.extract(images[3])  # a new, larger ring: its message sent now
+        ring = mp.ring_name
+        assert _in_dev_shm(ring)
+        mp.collect(before)  # answered for a request sent before the ring: kept
+        assert _in_dev_shm(ring)
+        sample = mp.collect(mp.submit_update(grown, times[3], 3))
+        assert sample.frame == 3 and sample.reason is Reason.BAD_FRAME  # another size
+        assert not _in_dev_shm(ring)  # attached: the name is gone
+        pid = mp.pid
+        after = mp.update(mp.extract(images[4]), times[4], 4)
+        assert after.frame == 4 and mp.pid == pid  # the same child, measuring on

@@ -396,6 +396,7 @@ class MeasureProcess:
         self._generation = 0
         self._shm: SharedMemory | None = None
         self._unlink_pending = False
+        self._ring_from_req = 0
         self._headers: npt.NDArray[np.int64] | None = None
         self._data: npt.NDArray[np.uint8] | None = None
         self._slot_bytes = 0
@@ -668,6 +669,10 @@ class MeasureProcess:
         shm = SharedMemory(create=True, size=self.slots * (_HEADER_INTS * 8 + slot_bytes))
         assert shm.buf is not None
         self._shm, self._unlink_pending = shm, True
+        # requests numbered from here on are sent after the ring: an answer to one of them
+        # shows the child has read the ring message, and attached (answers to earlier ones
+        # can come from its ordered thread while its reader has yet to attach)
+        self._ring_from_req = self._next_req
         self._headers, self._data = _ring_views(shm.buf, self.slots, slot_bytes)
         self._headers[:] = 0
         self._headers[:, 0] = _FREE
@@ -691,9 +696,11 @@ class MeasureProcess:
         if not isinstance(msg, _Result):
             with self._lock:
                 raise self._lost(f"answered {msg!r}")
-        if self._unlink_pending:
-            # the child has answered after the ring message, so it is attached: the name
-            # can go (nothing is left in /dev/shm however the daemon ends)
+        if self._unlink_pending and msg.req >= self._ring_from_req:
+            # the child has answered a request sent after the ring message, so it is
+            # attached: the name can go (nothing is left in /dev/shm however the daemon
+            # ends). Unlinked on an earlier answer, the child's attach failed now and then
+            # when the frame size grew mid-stream (the child lost, 2 s of BAD_FRAME).
             with self._lock:
                 if self._shm is not None and self._unlink_pending:
                     with contextlib.suppress(FileNotFoundError):

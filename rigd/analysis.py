@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 
@@ -17,7 +18,7 @@ from drivers.camera import CameraError, EndOfStream
 from drivers.camera.file import FileCamera
 from rigd.errors import InputError
 from rigd.measure.estimator import PairDebug, SlipEstimator
-from rigd.measure.types import SlipSample
+from rigd.measure.types import Reason, SlipSample
 
 CSV_COLUMNS = ("frame", "t_s", "slip", "v_tyre_px_s", "v_road_px_s", "contact_y_px", "n_tyre",
                "n_road", "n_outlier", "valid", "reason", "dt_s", "road_fit_rms_px_s",
@@ -83,6 +84,8 @@ class AnalysisResult:
     figure3: PairDebug | None = None  # one representative pair for the paper's Figure 3
     figure3_image: Image | None = None
     frames: int = 0
+    bad_frames: int = 0  # frames that could not be measured at all (BAD_FRAME): counted
+    declared_frames: int | None = None  # how many the container said it holds
 
     @property
     def valid_fraction(self) -> float:
@@ -95,16 +98,22 @@ def analyze(path: Path, estimator: SlipEstimator, fps: float | None = None,
     from tqdm import tqdm
 
     frames, total = iter_source(path, fps)
-    result = AnalysisResult()
+    result = AnalysisResult(declared_frames=total)
     show = sys.stderr.isatty() if progress is None else progress
     bar = tqdm(total=total, unit="frame", desc=path.name, disable=not show, leave=False)
     try:
         for f in frames:
             if result.frames == 0:
                 _check_calibration_size(path, f.image, estimator)
-            features = estimator.extract(f.image)
-            sample = estimator.update(features, f.t_ns, f.index)
+            try:
+                features = estimator.extract(f.image)
+            except (ValueError, cv2.error):
+                # an empty or unusable image (a corrupt recording): one invalid sample
+                sample = estimator.invalid(f.t_ns, f.index, Reason.BAD_FRAME)
+            else:
+                sample = estimator.update(features, f.t_ns, f.index)
             result.frames += 1
+            result.bad_frames += sample.reason is Reason.BAD_FRAME
             if sample.reason.name != "STARTING":
                 result.samples.append(sample)
                 if on_sample is not None:

@@ -133,3 +133,116 @@ def test_analyze_simulated_scene(simulated: Path, tmp_path: Path,
     assert np.median(errors) < 0.05
     image = cv2.imread(str(plot))
     assert image is not None and image.shape[0] > 300 and image.shape[1] > 600
+
+
+def _frames(folder: Path, sizes: list[tuple[int, int]]) -> Path:
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i, (w, h) in enumerate(sizes):
+        cv2.imwrite(str(folder / f"frame_{i:04d}.png"), rng.integers(0, 255, (h, w), np.uint8))
+    return folder
+
+
+def _calibration_for(path: Path, size: tuple[int, int]) -> Path:
+    from rigd.measure.undistort import Calibration
+
+    k = np.array([[100.0, 0.0, size[0] / 2], [0.0, 100.0, size[1] / 2], [0.0, 0.0, 1.0]])
+    Calibration(k, np.zeros(5), size, 0.1).save(path)
+    return path
+
+
+def test_the_configs_calibration_is_applied(tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """`--config`'s [calibration] file is used (recorded failure: ignored, a distorted
+    lens measured uncalibrated, RMS 1.84 against 0.20 points, valid): shown here by a
+    calibration for another image size, which is refused naming both sizes. Without any
+    calibration the user is told the frames go undistorted."""
+    folder = _frames(tmp_path / "frames", [(64, 48)] * 3)
+    cal = _calibration_for(tmp_path / "cal.json", (128, 96))
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text(f'[calibration]\nfile = "{cal}"\n')
+    assert main(["analyze", str(folder), "-o", str(tmp_path / "o.csv"), "--config",
+                 str(cfg)]) == 2
+    err = capsys.readouterr().err
+    assert "64x48" in err and "128x96" in err
+    assert main(["analyze", str(folder), "-o", str(tmp_path / "o.csv")]) == 0
+    assert "no calibration" in capsys.readouterr().err
+
+
+def test_a_recording_is_measured_with_the_calibration_it_was_made_with(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from drivers.camera.base import Frame
+    from rigd.record.writer import Recorder
+
+    cal = _calibration_for(tmp_path / "cal.json", (128, 96))
+    rec = Recorder(tmp_path / "rec", config={"calibration": {"file": str(cal)}}).start()
+    rng = np.random.default_rng(1)
+    for i in range(3):
+        t = 1_000_000_000 + i * 10_000_000
+        rec.log("/camera/image", Frame(i, t, t, rng.integers(0, 255, (48, 64), np.uint8)),
+                t, t)
+    assert rec.close()
+    path = rec.paths[0]
+    assert main(["analyze", str(path), "-o", str(tmp_path / "o.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "64x48" in err and "128x96" in err  # the recorded calibration was applied
+    cal.unlink()
+    assert main(["analyze", str(path), "-o", str(tmp_path / "o.csv")]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and str(cal) in err and "--calibration" in err
+
+
+@pytest.mark.parametrize("case", ["mixed-size", "output-is-input", "output-not-creatable",
+                                  "config-binary", "config-section-not-a-table"])
+def test_more_bad_inputs_exit_cleanly(tmp_path: Path, case: str,
+                                      capsys: pytest.CaptureFixture[str]) -> None:
+    """Recorded failures (tracebacks): a 32 x 24 frame among 64 x 48 ones (OpenCV's LK on
+    two sizes), an output its folder takes no file for (/proc: found after the whole
+    analysis), a
+    binary config, `measure = 5`; and the input overwritten by its own CSV."""
+    sizes = [(64, 48)] * 6
+    if case == "mixed-size":
+        sizes[3] = (96, 72)
+    folder = _frames(tmp_path / "frames", sizes)
+    out = tmp_path / "o.csv"
+    argv = ["analyze", str(folder), "-o", str(out)]
+    if case == "output-is-input":
+        argv = ["analyze", str(folder / "frame_0000.png"), "-o", str(folder / "frame_0000.png")]
+    elif case == "output-not-creatable":
+        argv[-1] = "/proc/rigd-analyze.csv"
+    elif case.startswith("config"):
+        cfg = tmp_path / "c.toml"
+        if case == "config-binary":
+            cfg.write_bytes(b"\xff\xfe\x00garbage")
+        else:
+            cfg.write_text("measure = 5\n")
+        argv += ["--config", str(cfg)]
+    status = main(argv)
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    if case == "mixed-size":
+        assert status == 0 and "1 frames could not be measured" in err
+        with out.open() as fh:
+            rows = list(csv.DictReader(fh))
+        assert [r["reason"] for r in rows if r["frame"] == "3"] == ["BAD_FRAME"]
+        return
+    assert status == 2
+    assert argv[-1] in err
+    if case == "output-is-input":
+        assert (folder / "frame_0000.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_a_folder_with_a_missing_image_keeps_the_others_times(tmp_path: Path) -> None:
+    """Frame numbers come from the images' names: a missing file is a gap, not a shift of
+    every frame after it (recorded failure: samples stamped a frame early, valid)."""
+    from drivers.camera.file import FileCamera
+
+    folder = _frames(tmp_path / "frames", [(64, 48)] * 5)
+    (folder / "frame_0002.png").unlink()
+    cam = FileCamera(folder, fps=100.0)
+    cam.open()
+    frames = [cam.read_frame() for _ in range(4)]
+    cam.close()
+    assert [f.seq for f in frames] == [0, 1, 3, 4]
+    assert [f.t_ns for f in frames] == [0, 10_000_000, 30_000_000, 40_000_000]
+    assert cam.counters()["seq_gaps"] == 1

@@ -1,13 +1,16 @@
 """`file` backend: a video file (anything OpenCV reads) or a folder of images.
 
 Frames are numbered from 0 and stamped at `index / fps` (a video has no trigger clock);
-`realtime=True` paces them at that rate, otherwise they come as fast as they are read.
-Unreadable images in a folder are counted (`unreadable`) and skipped; a video that ends
-early ends the stream.
+in a folder whose image names all end in a number (frame_000123.png), that number is the
+frame's index, so a missing file leaves a gap instead of shifting the times of every
+frame after it. `realtime=True` paces them at that rate, otherwise they come as fast as
+they are read. Unreadable images in a folder are counted (`unreadable`) and skipped; a
+video that ends early ends the stream (`frame_count` says how many it declared).
 """
 
 from __future__ import annotations
 
+import re
 import time
 from pathlib import Path
 
@@ -35,6 +38,7 @@ class FileCamera(Camera):
         self.loop = loop
         self._capture: cv2.VideoCapture | None = None
         self._images: list[Path] = []
+        self._numbers: list[int] | None = None  # the images' indices from their names
         self._index = 0
         self._t0_ns = 0
         self.fps = fps or 100.0
@@ -48,6 +52,11 @@ class FileCamera(Camera):
             if not self._images:
                 raise CameraError(f"{self.path}: folder holds no image files "
                                   f"({', '.join(IMAGE_SUFFIXES)})")
+            self._numbers = _numbered(self._images)
+            if self._numbers is not None:
+                order = sorted(range(len(self._images)), key=self._numbers.__getitem__)
+                self._images = [self._images[i] for i in order]
+                self._numbers = [self._numbers[i] for i in order]
         else:
             if self.path.stat().st_size == 0:
                 raise CameraError(f"{self.path}: file is empty")
@@ -100,13 +109,25 @@ class FileCamera(Camera):
     def _read_internal(self, timeout_s: float) -> Frame:
         image = self._next_image()
         index = self._index
+        first = 0
+        if self._numbers is not None and not self.loop:
+            index, first = self._numbers[index], self._numbers[0]
         self._index += 1
-        t_ns = round(index * 1e9 / self.fps)
+        t_ns = round((index - first) * 1e9 / self.fps)  # the first frame at 0, as a video's
         if self.realtime:
             delay = (self._t0_ns + t_ns - host_now_ns()) * 1e-9
             if delay > 0:
                 time.sleep(delay)
         return Frame(seq=index, t_device_ns=t_ns, t_host_ns=host_now_ns(), image=image)
+
+
+def _numbered(images: list[Path]) -> list[int] | None:
+    """The number each image's name ends in, if every name ends in a distinct one."""
+    found = [re.search(r"(\d+)$", p.stem) for p in images]
+    numbers = [int(m.group(1)) for m in found if m is not None]
+    if len(numbers) != len(images) or len(set(numbers)) != len(numbers):
+        return None
+    return numbers
 
 
 def _gray(image: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:

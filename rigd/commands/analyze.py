@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-import tomllib
 from pathlib import Path
+from typing import Any
 
 from rigd.commands._args import FPS, count
 
@@ -17,8 +17,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("input", type=Path, help="video (.avi/.mp4/.mkv), image folder or .mcap")
     p.add_argument("-o", "--output", type=Path, required=True, help="CSV file to write")
     p.add_argument("--fps", type=FPS, help="frame rate when the input has none (default 100)")
-    p.add_argument("--calibration", type=Path, help="camera calibration (rigd calibrate)")
-    p.add_argument("--config", type=Path, help="TOML file; its [measure] table is used")
+    p.add_argument("--calibration", type=Path, help="camera calibration (rigd calibrate; "
+                   "default: the --config's [calibration], or a recording's own)")
+    p.add_argument("--config", type=Path, help="rigd configuration (TOML); its [measure] and "
+                   "[calibration] are used (default for a recording: the one it was made with)")
     p.add_argument("--tracker", choices=("lk", "sift"), help="override the tracker")
     p.add_argument("--plot", type=Path, help="PNG: slip and contact height, and Figure 3")
     p.add_argument("--truth", type=Path, help="truth.csv of a simulated scene, for the plot "
@@ -45,35 +47,30 @@ def _run(args: argparse.Namespace) -> int:
     import math
 
     from rigd.analysis import analyze, write_csv
-    from rigd.errors import ConfigError, InputError
-    from rigd.measure.config import MeasureConfig
+    from rigd.errors import InputError
     from rigd.measure.estimator import SlipEstimator
 
     # what is written and read besides the input, checked before the (long) analysis
-    _check_writable(args.output, "-o")
-    if args.plot is not None:
-        _check_writable(args.plot, "--plot")
+    for option, out in (("-o", args.output), ("--plot", args.plot)):
+        if out is None:
+            continue
+        if args.input.exists() and out.resolve() == args.input.resolve():
+            raise InputError(f"{option} {out}: is the input; write the results elsewhere")
+        _check_writable(out, option)
     if args.truth is not None and not args.truth.is_file():
         raise InputError(f"--truth {args.truth}: no such file")
     beside = args.input.parent if args.input.is_file() else args.input
     truth = _load_truth(args.truth or beside / "truth.csv")
 
-    config = MeasureConfig()
-    if args.config is not None:
-        try:
-            table = tomllib.loads(args.config.read_text()).get("measure", {})
-        except (OSError, tomllib.TOMLDecodeError) as err:
-            raise ConfigError(str(args.config), "-", str(err)) from err
-        config = MeasureConfig.from_mapping(table, file=str(args.config))
+    config, calibration, source = _measurement_setup(args)
     if args.tracker:
         config = dataclasses.replace(config, tracker=args.tracker)
-    calibration = None
-    if args.calibration is not None:
-        try:
-            from rigd.measure.undistort import Calibration
-        except ImportError as err:
-            raise InputError(f"calibration support missing: {err}") from err
-        calibration = Calibration.load(args.calibration)
+    if calibration is None:
+        # a distorted lens left uncalibrated makes valid samples points wrong: say so
+        print(f"rigd analyze: no calibration ({source}): frames measured without "
+              "undistortion; give --calibration for a real lens", file=sys.stderr)
+    else:
+        print(f"calibration: {source}")
     if args.view is None:
         estimator = SlipEstimator(config, calibration)
         result = analyze(args.input, estimator, fps=args.fps)
@@ -104,6 +101,15 @@ def _run(args: argparse.Namespace) -> int:
             worst = max(abs(e) for e in errors)
             line += f", vs truth RMS {100 * rms:.2f} points, max {100 * worst:.2f}"
     print(line)
+    if result.bad_frames:
+        print(f"rigd analyze: {result.bad_frames} frames could not be measured (BAD_FRAME: "
+              "empty, or another size than the frames before)", file=sys.stderr)
+    if result.declared_frames is not None and result.frames < result.declared_frames:
+        # a decoder skips what it cannot decode: the frames after a loss are numbered and
+        # timed as if none was lost
+        print(f"rigd analyze: {args.input} declares {result.declared_frames} frames, "
+              f"{result.frames} were read: a damaged or truncated file; after a loss the "
+              "frames' numbers and times are shifted", file=sys.stderr)
     print(f"wrote {args.output}")
     if args.plot is not None:
         from rigd.plots import plot_analysis
@@ -119,18 +125,81 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_writable(path: Path, option: str) -> None:
-    """InputError naming `option` unless `path` can be written (its folder made)."""
-    import os
+def _measurement_setup(args: argparse.Namespace) -> tuple[Any, Any, str]:
+    """(MeasureConfig, calibration or None, where the calibration came from): from
+    --config (validated as `rigd run` validates it: errors name the file and key) and
+    --calibration, which wins; with neither, a recording's own (as it was measured live;
+    `rigd replay` does the same)."""
+    from rigd.config import load_config
+    from rigd.errors import InputError
+    from rigd.measure.config import MeasureConfig
+    from rigd.measure.undistort import Calibration
+    from rigd.runtime.daemon import load_calibration
 
+    config = MeasureConfig()
+    calibration: Any = None
+    source = "none given"
+    if args.config is not None:
+        cfg = load_config(args.config)
+        config = MeasureConfig.from_mapping(dict(cfg.measure.overrides), cfg.source, "measure")
+        if cfg.calibration.file and args.calibration is None:
+            calibration = load_calibration(cfg)
+            source = f"{cfg.calibration.file}, from {args.config} [calibration] file"
+    elif args.input.suffix.lower() == ".mcap" and args.input.is_file():
+        recorded = _recorded_config(args.input)
+        measure = recorded.get("measure")
+        if isinstance(measure, dict):
+            config = MeasureConfig.from_mapping(dict(measure), f"{args.input} (its config)",
+                                                "measure")
+        calib = recorded.get("calibration")
+        file = calib.get("file") if isinstance(calib, dict) else None
+        if isinstance(file, str) and file and args.calibration is None:
+            try:
+                calibration = Calibration.load(Path(file))
+            except (OSError, ValueError, KeyError, InputError) as err:
+                raise InputError(f"{args.input}: the calibration it was recorded with, "
+                                 f"{file}: {err}; give --calibration") from err
+            source = f"{file}, as recorded in {args.input}"
+    if args.calibration is not None:
+        calibration = Calibration.load(args.calibration)
+        source = str(args.calibration)
+    return config, calibration, source
+
+
+def _recorded_config(path: Path) -> dict[str, Any]:
+    """The configuration a recording was made with (its `rigd` metadata), or {}."""
+    import json
+
+    from rigd.record.reader import open_recording
+
+    meta = open_recording(path).metadata().get("rigd", {})
+    try:
+        cfg = json.loads(meta["config"])
+    except (KeyError, TypeError, ValueError):
+        return {}
+    return cfg if isinstance(cfg, dict) else {}
+
+
+def _check_writable(path: Path, option: str) -> None:
+    """InputError naming `option` unless `path` can be written (its folder made): tried by
+    opening it, so a file that exists read-only, or a folder that takes no files (/proc),
+    is found before the analysis, not after it."""
     from rigd.errors import InputError
 
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise InputError(f"{option} {path}: cannot make its folder: {err.strerror}") from err
-    if path.is_dir() or not os.access(path.parent, os.W_OK):
-        raise InputError(f"{option} {path}: cannot write there")
+    if path.is_dir():
+        raise InputError(f"{option} {path}: is a folder")
+    existed = path.exists()
+    try:
+        with path.open("a"):
+            pass
+    except OSError as err:
+        raise InputError(f"{option} {path}: cannot write there: {err.strerror}") from err
+    if not existed:
+        path.unlink()
 
 
 def _load_truth(path: Path | None) -> dict[int, tuple[float, float]] | None:

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from rigd.commands._args import DURATION_S, FPS, count
+from rigd.commands._args import DURATION_S, count, number
 
 NAME = "simulate"
 HELP = "render a synthetic tyre/road scene: video, truth.csv, scene.json, checkerboards"
@@ -29,7 +29,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="braking-ramp", choices=SCENARIOS,
                    help="named preset (default braking-ramp)")
     p.add_argument("--duration", type=DURATION_S, help="seconds (default: the scenario's)")
-    p.add_argument("--fps", type=FPS, help="frame rate (default 100)")
+    # a video's frame rate is stored as a ratio its readers take up to ~1000 (3000 came
+    # back as 600 frames/s, a fifth of the frames)
+    p.add_argument("--fps", type=number(0.0, 1000.0, lo_open=True),
+                   help="frame rate, at most 1000 (default 100)")
     p.add_argument("--size", type=_size, help="WIDTHxHEIGHT (default 640x480; the field "
                    "of view is kept)")
     p.add_argument("--codec", default="ffv1", choices=("ffv1", "mjpg", "png"),

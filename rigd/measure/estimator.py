@@ -208,6 +208,7 @@ _SLIP_NOISE_FLOOR = 0.002
 #: the pairs in the candidate lines of `_slip_lag`'s ICI rule, and its interval half-width
 #: in standard errors (2 let a line through two pairs follow one 2 points off: seed 114)
 _ICI_SIZES = (2, 3, 4, 6, 8, 12, 16, 20)
+_MIN_IMAGE_PX = 32  # a frame smaller than this a side is not an image of the contact
 _ICI_GAMMA = 2.5
 
 
@@ -380,6 +381,11 @@ class SlipEstimator:
     # -- per frame, parallel ---------------------------------------------------------------
     def extract(self, image: npt.NDArray[np.uint8]) -> FrameFeatures:
         t0 = time.perf_counter()
+        if image.ndim not in (2, 3) or min(image.shape[:2], default=0) < _MIN_IMAGE_PX:
+            # an empty or degenerate frame (a corrupt recording's 0 x 0 image): OpenCV's
+            # own error would say less; callers count it as a BAD_FRAME
+            raise ValueError(f"a {'x'.join(map(str, image.shape))} image: too small to "
+                             f"measure (at least {_MIN_IMAGE_PX} px a side)")
         if image.ndim == 3:
             image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         if self.calibration is not None:
@@ -430,6 +436,11 @@ class SlipEstimator:
     def update(self, features: FrameFeatures, t_ns: int, frame: int) -> SlipSample:
         """The sample of the pair ending with this frame (steps 2-10)."""
         self._incoming = None
+        if self._history and self._history[-1].features.image.shape != features.image.shape:
+            # another image size (the camera's region or binning changed, a mixed folder):
+            # nothing to pair with, and the tracking would mix the two; BAD_FRAME, the
+            # next frame of its size starts afresh
+            return self.invalid(t_ns, frame, Reason.BAD_FRAME)
         self._start_contact(features.image.shape[:2])
         if (self.tracker.detects_in_region and self.contact is not None
                 and features.region is None):

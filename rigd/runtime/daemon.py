@@ -152,7 +152,7 @@ def build_estimator(cfg: Config, *, lossless: bool = False) -> Estimator:
     measure = MeasureConfig.from_mapping(dict(cfg.measure.overrides), cfg.source, "measure")
     calibration = None
     if cfg.calibration.file:
-        calibration = _load_calibration(cfg)
+        calibration = load_calibration(cfg)
     elif cfg.camera.backend != "sim":
         log.warning(_NO_CALIBRATION, cfg.source)
     aside = cfg.pipeline.bootstrap_aside and not lossless
@@ -176,7 +176,8 @@ def build_estimator(cfg: Config, *, lossless: bool = False) -> Estimator:
     return BootstrapAside(est) if aside else est
 
 
-def _load_calibration(cfg: Config) -> Any:
+def load_calibration(cfg: Config) -> Any:
+    """The `[calibration] file` of `cfg`; ConfigError naming the file and key."""
     from rigd.measure.undistort import Calibration
 
     try:

@@ -316,6 +316,54 @@ def _fault_config(tmp_path: Path, camera: dict[str, Any], extra: str = "") -> tu
     return parse_config(text, "fault.toml"), channel
 
 
+def test_configured_can_ids_and_recording_settings_reach_the_bus_and_the_file(
+        tmp_path: Path) -> None:
+    """`[can] slip_id`/`status_id` are the identifiers the brake controller hears (the E2E
+    data IDs stay fixed, as the DBC says), and `[recording] image_every_n` and
+    `compression` are what the file holds."""
+    from mcap.reader import make_reader
+
+    channel = f"e2e-{uuid.uuid4().hex}"
+    cfg = parse_config(
+        "[camera]\nbackend = \"sim\"\n"
+        f"[can]\ninterface = \"virtual\"\nchannel = \"{channel}\"\n"
+        "slip_id = 0x200\nstatus_id = 0x201\n"
+        f"[recording]\ndirectory = \"{tmp_path / 'rec'}\"\nimage_every_n = 4\n"
+        "compression = \"lz4\"\n"
+        + "".join(f"[sensors.{n}]\nsource = \"off\"\n" for n in ("gps", "laser", "wft")),
+        "ids.toml")
+    cam = SimCamera("constant", fps=25.0, realtime=False, duration_s=2.0)
+    brake = BrakeController(channel)
+    daemon = Daemon(cfg, camera=cam, lossless=True)
+
+    class StopAfter:
+        def publish(self, out: Output) -> None:
+            if out.frame is not None and out.frame.seq >= 40:
+                daemon.request_stop()
+
+    daemon._extra.append(StopAfter())
+    try:
+        summary = daemon.run(duration_s=60)
+    finally:
+        brake.stop()
+    ids = {h.msg.arbitration_id for h in brake.heard}
+    assert {0x200, 0x201} <= ids and not {SLIP_ID, STATUS_ID} & ids
+    slip = DB.get_message_by_name("RigdSlip")
+    frames = [slip.decode(bytes(h.msg.data)) for h in brake.heard
+              if h.msg.arbitration_id == 0x200]
+    assert len(frames) == summary.samples > 20
+    assert set(brake.e2e(0x200, SLIP_DATA_ID)[1:]) == {E2eStatus.OK}
+    assert set(brake.e2e(0x201, STATUS_DATA_ID)[1:]) <= {E2eStatus.OK}
+    rec = _only_recording(tmp_path / "rec")
+    counts = open_recording(rec).message_counts()
+    n_frames = counts["/camera/frame_info"]
+    assert counts["/camera/image"] == -(-n_frames // 4)  # every 4th image, the first kept
+    with rec.open("rb") as fh:
+        summary_section = make_reader(fh).get_summary()
+    assert summary_section is not None and summary_section.chunk_indexes
+    assert {c.compression for c in summary_section.chunk_indexes} == {"lz4"}
+
+
 def test_camera_stall_and_disconnect_then_valid_again(tmp_path: Path) -> None:
     # a virtual-clock camera and a lossless queue: every frame is measured, so the
     # sequence of reasons on CAN is the camera's story, not the machine's load

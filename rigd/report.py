@@ -171,6 +171,17 @@ def _time_of(obj: Any, log_ns: int) -> int:
     return int(t) if isinstance(t, (int, float)) and math.isfinite(t) and t > 0 else log_ns
 
 
+def _drops_of(health: dict[str, Any]) -> dict[str, Any] | None:
+    """A health message's drop counters by name ({} if it has none); None if `drops` is
+    something else (a list, a number): the message is malformed."""
+    drops = health.get("drops")
+    if drops is None:
+        return {}
+    if isinstance(drops, dict) and all(isinstance(k, str) for k in drops):
+        return drops
+    return None
+
+
 def load(path: Path) -> ReportData:
     """Read the series the figures need (images are read later, only the few needed)."""
     from rigd.record.reader import open_recording
@@ -218,13 +229,18 @@ def load(path: Path) -> ReportData:
         data.frame_info = _series(fi, ("seq",), t0)
     per_frame = [(tn, o) for tn, o in rows["/diagnostics"] if "fps" not in o]
     health = [(tn, o) for tn, o in rows["/diagnostics"] if "fps" in o]
+    well_formed = [(tn, o) for tn, o in health if _drops_of(o) is not None]
+    if len(well_formed) < len(health):
+        data.notes.append(f"{len(health) - len(well_formed)} malformed /diagnostics messages "
+                          "skipped (drops not a table of counters)")
+        health = well_formed
     if per_frame:
         data.diag_frame = _series(per_frame, ("frame_to_can_latency_ms",), t0)
     if health:
         data.diag_health = _series(health, ("fps", "frame_to_can_latency_ms"), t0)
-        keys = sorted({k for _, o in health for k in (o.get("drops") or {})})
-        for k in keys:
-            vals = np.array([_num((o.get("drops") or {}).get(k)) for _, o in health])
+        drops = [_drops_of(o) or {} for _, o in health]
+        for k in sorted({k for d in drops for k in d}):
+            vals = np.array([_num(d.get(k)) for d in drops])
             data.drops[k] = vals[np.argsort([tn for tn, _ in health], kind="stable")]
     for _, o in rows["/events"]:
         if o.get("kind") == "config" and isinstance(o.get("data"), dict):

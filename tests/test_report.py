@@ -18,7 +18,15 @@ from drivers.sim.scene import Scene
 from rigd.cli import main
 from rigd.errors import InputError
 from rigd.record.writer import Recorder
-from rigd.report import FIGURES, fit_linear, fit_scale, make_report, phase_lag, quiet_window
+from rigd.report import (
+    FIGURES,
+    fit_linear,
+    fit_scale,
+    load,
+    make_report,
+    phase_lag,
+    quiet_window,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -244,3 +252,36 @@ def test_truncated_recording_is_reported_from_what_survives(truth_rec: Path,
     assert survived.get("/slip", 0) > 0  # the first chunk is complete
     assert result.summary["topics"] == ", ".join(f"{t} ({n})" for t, n in survived.items())
     assert f"{survived['/slip'] - 1} (" in result.summary["camera samples"]  # less STARTING
+
+
+def _slip_recording(directory: Path, slips: list[float]) -> Recorder:
+    """A started recorder holding valid camera slip samples 10 ms apart (the caller adds
+    what the test is about, then closes it)."""
+    from rigd.measure.types import Reason, SlipSample
+
+    rec = Recorder(directory, prefix="odd").start()
+    for i, slip in enumerate(slips, start=1):
+        t_ns = 10**12 + i * 10_000_000
+        rec.log("/slip", SlipSample(i, t_ns, 0.01, slip, 950.0, 1000.0, 240.0, 30, 60, 3,
+                                    1.0, 1.0, 0.0, True, Reason.OK), t_ns, t_ns)
+    return rec
+
+
+def test_malformed_diagnostics_are_skipped_and_said(tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    """Fuzzed: a health message whose drops were a list next to one with a dict of
+    counters ended the report in a TypeError (sorting str and int keys)."""
+    rec = _slip_recording(tmp_path / "rec", [-0.05] * 40)
+    for j, drops in enumerate([{"queue": 0}, [1, 2], {"queue": 3}, "many"]):
+        rec.log("/diagnostics", {"t_ns": 10**12 + j * 100_000_000, "fps": 100.0,
+                                 "drops": drops, "frame_to_can_latency_ms": 4.0},
+                10**12 + j * 100_000_000)
+    assert rec.close()
+    out = tmp_path / "out"
+    assert main(["report", str(rec.paths[0]), "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "2 malformed /diagnostics messages skipped" in printed
+    _check_outputs(out)
+    data = load(rec.paths[0])
+    assert data.diag_health is not None and len(data.diag_health) == 2  # the two good ones
+    assert data.drops["queue"].tolist() == [0.0, 3.0]

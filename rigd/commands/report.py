@@ -25,7 +25,7 @@ def run(args: argparse.Namespace) -> int:
     except RigdError as err:
         print(f"rigd report: {err}", file=sys.stderr)
         return 2
-    for key in ("camera samples", "traditional samples", "phase lag"):
+    for key in ("camera samples", "traditional samples", "phase lag", "notes"):
         if key in result.summary:
             print(f"{key}: {result.summary[key]}")
     for fig in result.figures:

@@ -29,7 +29,9 @@ has no well-defined lag (a shift looks like an offset): `PhaseLag.reliable` is F
 when the correlation peak is weak or at the end of the search range.
 
 A missing topic makes its figures say what is missing instead of failing; a file that
-is not a readable MCAP recording is an `InputError` naming it.
+is not a readable MCAP recording is an `InputError` naming it. A recorded value that is
+infinite or beyond +-1e12 (corrupt: no rig quantity comes near) is treated as missing,
+and the page's notes count them per topic; so is a malformed /diagnostics message.
 """
 
 from __future__ import annotations
@@ -69,6 +71,9 @@ QUIET_WINDOW_S = 3.0
 MAX_LAG_S = 0.3
 LAG_GRID_S = 0.001
 _MAX_GAP_S = 0.1  # a signal is not interpolated across a longer gap
+# No recorded quantity (px/s, N, m, frame numbers, counts) comes near this; a larger one
+# is corrupt, and scaling it for a figure (100 * 1e308) overflows to inf.
+_MAX_ABS = 1e12
 _DPI = 90
 _IMAGE_TOPIC = "/camera/image"
 _SERIES_TOPICS = ("/slip", "/slip/reference", "/wft", "/laser", "/gps", "/diagnostics",
@@ -157,12 +162,22 @@ def _num(v: Any) -> float:
         return math.nan
 
 
-def _series(rows: Sequence[tuple[int, dict[str, Any]]], names: Iterable[str],
-            t0_ns: int) -> Series:
+def _column(values: Iterable[Any], topic: str, wild: dict[str, int]) -> F64:
+    """`values` as floats, NaN where not a number; an infinite or absurd one (beyond
+    `_MAX_ABS`) is NaN too (missing, as an unmeasured value is) and counted in `wild`."""
+    col = np.array([_num(v) for v in values], np.float64)
+    bad = np.abs(col) > _MAX_ABS  # inf included; NaN is not
+    if bad.any():
+        wild[topic] = wild.get(topic, 0) + int(bad.sum())
+        col[bad] = np.nan
+    return col
+
+
+def _series(topic: str, rows: Sequence[tuple[int, dict[str, Any]]], names: Iterable[str],
+            t0_ns: int, wild: dict[str, int]) -> Series:
     t = np.array([(tn - t0_ns) * 1e-9 for tn, _ in rows], np.float64)
     order = np.argsort(t, kind="stable")
-    cols = {n: np.array([_num(obj.get(n)) for _, obj in rows], np.float64)[order]
-            for n in names}
+    cols = {n: _column((obj.get(n) for _, obj in rows), topic, wild)[order] for n in names}
     return Series(t[order], cols)
 
 
@@ -211,22 +226,25 @@ def load(path: Path) -> ReportData:
     if rec.last_read.decode_errors or rec.last_read.corrupt_records:
         data.notes.append(f"{rec.last_read.decode_errors} messages did not decode, "
                           f"{rec.last_read.corrupt_records} corrupt records skipped")
+    wild: dict[str, int] = {}  # topic -> values treated as missing
     slip_rows = [(tn, o) for tn, o in rows["/slip"] if o.get("reason_name") != "STARTING"]
     if slip_rows:
-        data.slip = _series(slip_rows, ("slip", "valid", "v_tyre_px_s", "v_road_px_s",
-                                        "contact_y_px", "frame", "n_tyre", "n_road"), t0)
+        data.slip = _series("/slip", slip_rows, ("slip", "valid", "v_tyre_px_s", "v_road_px_s",
+                                                 "contact_y_px", "frame", "n_tyre", "n_road"),
+                            t0, wild)
     if rows["/slip/reference"]:
-        data.reference = _series(rows["/slip/reference"],
-                                 ("slip", "valid", "omega_rad_s", "r_e_m", "speed_m_s"), t0)
+        data.reference = _series("/slip/reference", rows["/slip/reference"],
+                                 ("slip", "valid", "omega_rad_s", "r_e_m", "speed_m_s"), t0,
+                                 wild)
     if rows["/wft"]:
-        data.wft = _series(rows["/wft"], ("fx_n", "fy_n", "fz_n"), t0)
+        data.wft = _series("/wft", rows["/wft"], ("fx_n", "fy_n", "fz_n"), t0, wild)
     if rows["/laser"]:
-        data.laser = _series(rows["/laser"], ("distance_m", "valid"), t0)
+        data.laser = _series("/laser", rows["/laser"], ("distance_m", "valid"), t0, wild)
     if rows["/gps"]:
-        data.gps = _series(rows["/gps"], ("speed_m_s", "valid"), t0)
+        data.gps = _series("/gps", rows["/gps"], ("speed_m_s", "valid"), t0, wild)
     if rows["/camera/frame_info"]:
         fi = [(int(o.get("t_host_ns") or tn), o) for tn, o in rows["/camera/frame_info"]]
-        data.frame_info = _series(fi, ("seq",), t0)
+        data.frame_info = _series("/camera/frame_info", fi, ("seq",), t0, wild)
     per_frame = [(tn, o) for tn, o in rows["/diagnostics"] if "fps" not in o]
     health = [(tn, o) for tn, o in rows["/diagnostics"] if "fps" in o]
     well_formed = [(tn, o) for tn, o in health if _drops_of(o) is not None]
@@ -235,13 +253,18 @@ def load(path: Path) -> ReportData:
                           "skipped (drops not a table of counters)")
         health = well_formed
     if per_frame:
-        data.diag_frame = _series(per_frame, ("frame_to_can_latency_ms",), t0)
+        data.diag_frame = _series("/diagnostics", per_frame, ("frame_to_can_latency_ms",), t0,
+                                  wild)
     if health:
-        data.diag_health = _series(health, ("fps", "frame_to_can_latency_ms"), t0)
+        data.diag_health = _series("/diagnostics", health, ("fps", "frame_to_can_latency_ms"),
+                                   t0, wild)
         drops = [_drops_of(o) or {} for _, o in health]
         for k in sorted({k for d in drops for k in d}):
-            vals = np.array([_num(d.get(k)) for d in drops])
+            vals = _column((d.get(k) for d in drops), "/diagnostics", wild)
             data.drops[k] = vals[np.argsort([tn for tn, _ in health], kind="stable")]
+    for topic, n in wild.items():
+        data.notes.append(f"{topic}: {n} values infinite or beyond +-{_MAX_ABS:.0e} treated "
+                          "as missing")
     for _, o in rows["/events"]:
         if o.get("kind") == "config" and isinstance(o.get("data"), dict):
             measure = o["data"].get("measure")

@@ -285,3 +285,29 @@ def test_malformed_diagnostics_are_skipped_and_said(tmp_path: Path,
     data = load(rec.paths[0])
     assert data.diag_health is not None and len(data.diag_health) == 2  # the two good ones
     assert data.drops["queue"].tolist() == [0.0, 3.0]
+
+
+@pytest.mark.parametrize("slips, wild", [
+    ([1e308 if i % 2 else -1e308 for i in range(40)], 40),  # every sample absurd
+    ([1e308 if i == 20 else -0.05 + 1e-3 * i for i in range(40)], 1),  # one among good ones
+    ([-1e13 if i == 5 else -0.05 for i in range(40)], 1),  # (the recorder writes inf as null)
+])
+def test_absurd_slip_values_are_treated_as_missing(tmp_path: Path, slips: list[float],
+                                                   wild: int,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """Fuzzed: valid samples with a slip of +-1e308 ended the report in matplotlib's "Axis
+    limits cannot be NaN or Inf" (100 * 1e308 is inf)."""
+    rec = _slip_recording(tmp_path / "rec", slips)
+    assert rec.close()
+    out = tmp_path / "out"
+    assert main(["report", str(rec.paths[0]), "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert f"/slip: {wild} values infinite or beyond" in printed
+    _check_outputs(out)
+    data = load(rec.paths[0])
+    assert data.slip is not None
+    got = data.slip.col("slip")
+    assert int(np.isnan(got).sum()) == wild
+    assert np.all(np.abs(got[np.isfinite(got)]) < 1)  # the good ones kept
+    valid = f"{100 * (len(slips) - wild) / len(slips):.1f} % valid"
+    assert valid in make_report(rec.paths[0], out).summary["camera samples"]

@@ -29,7 +29,8 @@ has no well-defined lag (a shift looks like an offset): `PhaseLag.reliable` is F
 when the correlation peak is weak or at the end of the search range.
 
 A missing topic makes its figures say what is missing instead of failing; a file that
-is not a readable MCAP recording is an `InputError` naming it. A recorded value that is
+is not a readable MCAP recording, or holds no message at all (a run cut off before its
+first chunk was written), is an `InputError` naming it. A recorded value that is
 infinite or beyond +-1e12 (corrupt: no rig quantity comes near) is treated as missing,
 and the page's notes count them per topic; so is a malformed /diagnostics message.
 """
@@ -208,6 +209,11 @@ def load(path: Path) -> ReportData:
         counts = rec.message_counts()
     except Exception as err:  # corrupt beyond what the reader salvages
         raise InputError(f"{path}: not a readable recording: {err}") from err
+    if not any(counts.values()):  # six figures of nothing would look like a report
+        how = "" if rec.finished or rec.salvage is None else (
+            f" (unfinished: {rec.salvage.complete_bytes} of {rec.salvage.file_bytes} bytes "
+            f"readable, then {rec.salvage.stop_reason})")
+        raise InputError(f"{path}: the recording holds no messages{how}")
     rows: dict[str, list[tuple[int, dict[str, Any]]]] = {t: [] for t in _SERIES_TOPICS}
     wanted = [t for t in _SERIES_TOPICS if t in counts]
     try:

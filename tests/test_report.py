@@ -194,10 +194,40 @@ def test_missing_topics_are_named_not_fatal(sim: ModuleType, tmp_path: Path) -> 
 
 def test_an_empty_recording_still_gives_a_page(tmp_path: Path) -> None:
     rec = Recorder(tmp_path / "rec", prefix="empty").start()
-    assert rec.close()
+    assert rec.close()  # (the recorder's own config event is its one message)
     result = make_report(rec.paths[0], tmp_path / "out")
     _check_outputs(tmp_path / "out")
     assert all(f.missing for f in result.figures)
+
+
+def _no_messages(tmp_path: Path, how: str) -> Path:
+    path = tmp_path / f"{how}.mcap"
+    if how == "truncated":  # as a crash leaves it: not one chunk complete
+        rec = Recorder(tmp_path / "rec", prefix="cut").start()
+        for i in range(200):
+            rec.log("/gps", {"t_ns": i, "speed_m_s": 1.0, "fix_quality": 4, "valid": True}, i)
+        assert rec.close()
+        path.write_bytes(rec.paths[0].read_bytes()[:1000])
+    else:  # finished, by another tool, with nothing in it
+        from mcap.writer import Writer
+
+        with path.open("wb") as f:
+            w = Writer(f)
+            w.start()
+            w.finish()
+    return path
+
+
+@pytest.mark.parametrize("how", ["truncated", "finished"])
+def test_a_recording_without_messages_exits_2_saying_so(
+        tmp_path: Path, how: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """An MCAP file without a single message (cut at byte 1000) gave six figures of
+    nothing, "wrote 6 figures" and exit 0."""
+    path = _no_messages(tmp_path, how)
+    assert main(["report", str(path), "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and "holds no messages" in err
+    assert not (tmp_path / "out").exists()  # no page of empty figures
 
 
 def test_figure3_from_recorded_features(tmp_path: Path) -> None:

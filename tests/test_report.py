@@ -4,6 +4,7 @@ against known answers; missing topics and bad files."""
 from __future__ import annotations
 
 import importlib.util
+import os
 import re
 import shutil
 import sys
@@ -266,6 +267,21 @@ def test_missing_file_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     assert "none.mcap" in capsys.readouterr().err
     with pytest.raises(InputError):
         make_report(tmp_path / "none.mcap", tmp_path / "o")
+
+
+def test_a_directory_or_fifo_is_named_as_one(tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                     ) -> None:
+    """`rigd report DIR.mcap` on a directory said "no such recording"; so did a FIFO."""
+    folder = tmp_path / "run.mcap"
+    folder.mkdir()
+    assert main(["report", str(folder), "-o", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert str(folder) in err and "is a directory" in err and "no such" not in err
+    fifo = tmp_path / "pipe.mcap"
+    os.mkfifo(fifo)  # (opened, it would block until a writer came)
+    assert main(["report", str(fifo), "-o", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert str(fifo) in err and "not a regular file" in err
 
 
 def test_truncated_recording_is_reported_from_what_survives(truth_rec: Path,

@@ -74,6 +74,10 @@ def run(args: argparse.Namespace) -> int:
           f"{path} (reference slip recomputed: {daemon.sensors.references} samples; "
           f"{n['recorded_references']} recorded ones left out; {n['malformed']} malformed "
           f"and {camera.undecodable} undecodable messages skipped)")
+    if camera.skipped_unframed or camera.gaps_shortened:  # wild times (ReplayCamera's doc)
+        print(f"{camera.skipped_unframed} sensor messages recorded more than "
+              f"{camera.max_gap_s:g} s from every frame skipped; {camera.gaps_shortened} "
+              f"longer recorded silences replayed as {camera.max_gap_s:g} s")
     if camera.corrupt is not None:
         print(f"rigd replay: stopped early: {camera.corrupt}", file=sys.stderr)
         return 2

@@ -7,6 +7,16 @@ a stall, as it was live); `fast` mode reads as fast as the pipeline takes frames
 frame queue blocks instead of dropping, and there are no timeouts, so the same file gives
 the same slip samples every time.
 
+Wild times: live, the daemon records sensor messages many times a second even while the
+camera stalls, so a recorded silence (no frame and no sensor message) longer than
+`max_gap_s` (5 s) is not something to wait out: it is a wild timestamp (a /gps message
+logged 11.6 days after the run) or a time when nothing ran. Sensor messages such a
+silence cuts off from every frame (before the first frame, after the last, or between two
+such silences) are skipped, counted in `skipped_unframed` and warned about, in both modes.
+A frame is never skipped: paced, a silence before one is replayed as a `max_gap_s` stall
+(`gaps_shortened`). A camera stall while the sensors go on is no silence and keeps its
+recorded length.
+
 Sensor messages (GPS, laser, WFT, and the recorded reference slip) are passed to
 `on_message` in recorded order as the frames around them are read. The daemon turns the
 GPS, laser and WFT messages back into readings (`reading_from_record`) and sends them
@@ -39,7 +49,14 @@ log = logging.getLogger(__name__)
 #: topics replayed besides the images (the sensor inputs of a run)
 SENSOR_TOPICS = ("/gps", "/laser", "/wft", "/slip/reference")
 
+#: a recorded silence longer than this is not waited out (see "Wild times" above)
+MAX_GAP_S = 5.0
+#: sensor messages held at most while waiting to see whether a frame follows a silence
+#: (beyond, they are replayed: never more memory than this for a long frameless stretch)
+_MAX_HELD = 100_000
+
 MessageHook = Callable[[str, int, int, Any], None]
+Message = tuple[str, int, int, Any]  # topic, log time, publish time, decoded message
 
 Reading = GpsReading | LaserReading | WftReading
 #: topic -> reading type: the SensorHub's own map, read backwards
@@ -89,7 +106,8 @@ def _typed(value: Any, annotation: str) -> Any:
 
 
 class ReplayCamera(Camera):
-    """Frames from a recording. `fast`: no pacing; else paced by the recorded host times."""
+    """Frames from a recording. `fast`: no pacing; else paced by the recorded host times,
+    no recorded silence waited for longer than `max_gap_s` (the module's "Wild times")."""
 
     backend = "replay"
 
@@ -99,18 +117,26 @@ class ReplayCamera(Camera):
         *,
         fast: bool = False,
         on_message: MessageHook | None = None,
+        max_gap_s: float = MAX_GAP_S,
     ) -> None:
         super().__init__()
         self.path = Path(path)
         self.fast = fast
+        self.max_gap_s = max_gap_s
+        self._max_gap_ns = round(max_gap_s * 1e9)
         self._on_message = on_message
         self._recording: Recording | None = None
-        self._messages: Iterator[tuple[str, int, int, Any]] | None = None
-        self._pending: tuple[str, int, int, Any] | None = None
+        self._messages: Iterator[Message] | None = None
+        self._pending: Message | None = None
         self._t0_rec_ns: int | None = None
         self._t0_host_ns = 0
+        self._last_rec_ns = 0  # log time of the message paced last
         self.frames_read = 0
         self.messages_forwarded = 0
+        #: sensor messages skipped: a silence > max_gap_s cuts them off from every frame
+        self.skipped_unframed = 0
+        #: recorded silences > max_gap_s before a frame, replayed as max_gap_s (paced)
+        self.gaps_shortened = 0
         #: why the replay stopped before the recording's end (a corrupt chunk), if it did
         self.corrupt: str | None = None
 
@@ -120,7 +146,7 @@ class ReplayCamera(Camera):
         self._recording = open_recording(self.path)
         if IMAGE_TOPIC not in self._recording.topics():
             raise InputError(f"{self.path}: no {IMAGE_TOPIC} messages to replay")
-        self._messages = self._recording.iter([IMAGE_TOPIC, *SENSOR_TOPICS])
+        self._messages = self._framed(self._recording.iter([IMAGE_TOPIC, *SENSOR_TOPICS]))
 
     def _close(self) -> None:
         pass
@@ -140,7 +166,46 @@ class ReplayCamera(Camera):
             return None
         return cfg if isinstance(cfg, dict) else None
 
-    def _next(self) -> tuple[str, int, int, Any] | None:
+    def _framed(self, messages: Iterator[Message]) -> Iterator[Message]:
+        """`messages` less the sensor messages a silence longer than `max_gap_s` cuts off
+        from every frame. After such a silence (and before the first frame) sensor
+        messages are held until a frame comes (then replayed) or the next silence or the
+        end (then skipped): whether a frame follows is not known before."""
+        held: list[Message] = []
+        framed = False  # a frame since the last silence: messages go straight through
+        prev_ns: int | None = None
+        try:
+            for msg in messages:
+                topic, log_ns = msg[0], msg[1]
+                if prev_ns is not None and log_ns - prev_ns > self._max_gap_ns:
+                    self._skip(held)  # silences (or the start) on both sides, no frame
+                    held, framed = [], False
+                prev_ns = log_ns
+                if topic == IMAGE_TOPIC:
+                    yield from held  # the frame vouches for what came since the silence
+                    held, framed = [], True
+                elif not framed:
+                    held.append(msg)
+                    if len(held) > _MAX_HELD:  # a long frameless stretch: as recorded
+                        yield from held
+                        held, framed = [], True
+                    continue
+                yield msg
+        except InputError:  # a corrupt chunk ends the replay: no frame after these
+            self._skip(held)
+            raise
+        self._skip(held)  # after the last frame
+
+    def _skip(self, held: list[Message]) -> None:
+        if not held:
+            return
+        self.skipped_unframed += len(held)
+        log.warning("%s: %d sensor messages (%s) skipped: more than %g s of recorded "
+                    "silence away from every frame (wild timestamps? log times %d..%d ns)",
+                    self.path, len(held), ", ".join(sorted({m[0] for m in held})),
+                    self.max_gap_s, held[0][1], held[-1][1])
+
+    def _next(self) -> Message | None:
         if self._pending is not None:
             msg, self._pending = self._pending, None
             return msg
@@ -183,12 +248,22 @@ class ReplayCamera(Camera):
             )
 
     def _wait_until(self, log_ns: int, timeout_s: float) -> bool:
-        """Sleep until the message is due (recorded offset from the first); False if it is
-        more than `timeout_s` away (then only `timeout_s` was slept)."""
+        """Sleep until the message is due (recorded offset from the first, a silence longer
+        than `max_gap_s` counted as `max_gap_s`); False if it is more than `timeout_s` away
+        (then only `timeout_s` was slept: it is asked again for the same message)."""
         now = time.monotonic_ns()
         if self._t0_rec_ns is None:
             self._t0_rec_ns = log_ns
             self._t0_host_ns = now
+        elif log_ns - self._last_rec_ns > self._max_gap_ns:
+            # a wild frame time (days late) would stall the replay for days: move the
+            # recorded clock's origin on, once (asked again, the message is no gap)
+            silence_s = (log_ns - self._last_rec_ns) * 1e-9
+            self._t0_rec_ns += log_ns - self._last_rec_ns - self._max_gap_ns
+            self.gaps_shortened += 1
+            log.warning("%s: a recorded silence of %.1f s (until %d ns) is replayed as "
+                        "%g s", self.path, silence_s, log_ns, self.max_gap_s)
+        self._last_rec_ns = log_ns
         due = self._t0_host_ns + (log_ns - self._t0_rec_ns)
         wait_s = (due - now) * 1e-9
         if wait_s > timeout_s:

@@ -75,6 +75,7 @@ _MAX_GAP_S = 0.1  # a signal is not interpolated across a longer gap
 # No recorded quantity (px/s, N, m, frame numbers, counts) comes near this; a larger one
 # is corrupt, and scaling it for a figure (100 * 1e308) overflows to inf.
 _MAX_ABS = 1e12
+_MAX_BINS = 10_000  # frame-rate bins: 0.5 s wide, wider over a longer (or wild) span
 _DPI = 90
 _IMAGE_TOPIC = "/camera/image"
 _SERIES_TOPICS = ("/slip", "/slip/reference", "/wft", "/laser", "/gps", "/diagnostics",
@@ -182,9 +183,13 @@ def _series(topic: str, rows: Sequence[tuple[int, dict[str, Any]]], names: Itera
     return Series(t[order], cols)
 
 
-def _time_of(obj: Any, log_ns: int) -> int:
-    t = obj.get("t_ns") if isinstance(obj, dict) else None
-    return int(t) if isinstance(t, (int, float)) and math.isfinite(t) and t > 0 else log_ns
+def _time_of(obj: Any, log_ns: int, key: str = "t_ns") -> int:
+    """The message's own time `key` [ns], else its log time: a string, NaN or a number
+    beyond uint64 (MCAP's time) is no time."""
+    t = obj.get(key) if isinstance(obj, dict) else None
+    if isinstance(t, (int, float)) and not isinstance(t, bool) and 0 < t < 2**64:
+        return int(t)
+    return log_ns
 
 
 def _drops_of(health: dict[str, Any]) -> dict[str, Any] | None:
@@ -253,7 +258,7 @@ def load(path: Path) -> ReportData:
     if rows["/gps"]:
         data.gps = _series("/gps", rows["/gps"], ("speed_m_s", "valid"), t0, wild)
     if rows["/camera/frame_info"]:
-        fi = [(int(o.get("t_host_ns") or tn), o) for tn, o in rows["/camera/frame_info"]]
+        fi = [(_time_of(o, tn, "t_host_ns"), o) for tn, o in rows["/camera/frame_info"]]
         data.frame_info = _series("/camera/frame_info", fi, ("seq",), t0, wild)
     per_frame = [(tn, o) for tn, o in rows["/diagnostics"] if "fps" not in o]
     health = [(tn, o) for tn, o in rows["/diagnostics"] if "fps" in o]
@@ -804,11 +809,13 @@ def fig_health(d: ReportData, out: Path) -> FigureResult:
     fi = d.frame_info
     if fi is not None and len(fi) >= 2:
         t = fi.t_s
-        bins = np.arange(float(t.min()), float(t.max()), 0.5)  # full bins only
+        # one arrival stamped years off must not ask for billions of bins
+        width = max(0.5, float(t.max() - t.min()) / _MAX_BINS)
+        bins = np.arange(float(t.min()), float(t.max()), width)  # full bins only
         if bins.size >= 2:
             counts, edges = np.histogram(t, bins)
-            ax1.step(edges[:-1], counts / 0.5, where="post", color="tab:blue",
-                     label="frames received (0.5 s bins)")
+            ax1.step(edges[:-1], counts / width, where="post", color="tab:blue",
+                     label=f"frames received ({width:.3g} s bins)")
     if d.diag_health is not None:
         ax1.plot(d.diag_health.t_s, d.diag_health.col("fps"), "o-", ms=3, color="tab:orange",
                  label="daemon fps")

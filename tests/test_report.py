@@ -10,6 +10,7 @@ import shutil
 import sys
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import numpy as np
 import pytest
@@ -357,3 +358,38 @@ def test_absurd_slip_values_are_treated_as_missing(tmp_path: Path, slips: list[f
     assert np.all(np.abs(got[np.isfinite(got)]) < 1)  # the good ones kept
     valid = f"{100 * (len(slips) - wild) / len(slips):.1f} % valid"
     assert valid in make_report(rec.paths[0], out).summary["camera samples"]
+
+
+@pytest.mark.parametrize("t_host_ns", [2**63, "soon", 10**30])
+def test_a_wild_frame_arrival_time_does_not_end_the_report(tmp_path: Path, t_host_ns: Any,
+                                                           capsys: pytest.CaptureFixture[str]
+                                                           ) -> None:
+    """Found with the fuzzed cases: a /camera/frame_info t_host_ns of 2**63 asked the
+    health figure for 18e9 half-second bins (MemoryError), one of "soon" was int()ed
+    (ValueError); one beyond uint64 is no time either (the log time is used instead)."""
+    rec = _slip_recording(tmp_path / "rec", [-0.05] * 150)
+    for i in range(1, 151):  # 1.5 s: three frame-rate bins
+        t_ns = 10**12 + i * 10_000_000
+        rec.log("/camera/frame_info", {"seq": i, "t_device_ns": t_ns, "status": 0,
+                                       "t_host_ns": t_host_ns if i == 20 else t_ns}, t_ns)
+    assert rec.close()
+    out = tmp_path / "out"
+    assert main(["report", str(rec.paths[0]), "-o", str(out)]) == 0
+    _check_outputs(out)
+    fi = load(rec.paths[0]).frame_info
+    assert fi is not None and len(fi) == 150
+    if not isinstance(t_host_ns, int) or t_host_ns >= 2**64:
+        assert float(fi.t_s.max()) < 2.0  # its log time, inside the run
+
+
+def test_a_sensor_time_beyond_uint64_is_its_log_time(tmp_path: Path) -> None:
+    """A /gps t_ns of 10**400 made the whole report an InputError ("int too large", from
+    math.isfinite) instead of one message falling back on its log time."""
+    rec = _slip_recording(tmp_path / "rec", [-0.05] * 40)
+    for i in range(1, 41):
+        t_ns = 10**12 + i * 10_000_000
+        rec.log("/gps", {"t_ns": 10**400 if i == 7 else t_ns, "speed_m_s": 3.0,
+                         "fix_quality": 4, "valid": True}, t_ns)
+    assert rec.close()
+    gps = load(rec.paths[0]).gps
+    assert gps is not None and len(gps) == 40 and float(gps.t_s.max()) < 1.0

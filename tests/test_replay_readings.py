@@ -62,3 +62,28 @@ def test_every_reading_comes_back_from_its_recording_unchanged(tmp_path: Path) -
 ])
 def test_a_message_that_is_not_a_reading_gives_none(topic: str, message: object) -> None:
     assert reading_from_record(topic, message) is None
+
+
+@pytest.mark.parametrize("recorded", [
+    {"measure": {"bogus_key": 1}},
+    {"calibration": {"file": "/nonexistent/rigd-calibration.json"}},
+], ids=["unknown-measure-key", "missing-calibration"])
+def test_a_bad_recorded_configuration_is_blamed_on_the_recording(
+        tmp_path: Path, recorded: dict[str, object],
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """Replay measures as the file was recorded; what is wrong in that configuration names
+    the recording (it named "<embedded sim.toml>", a file the user never wrote)."""
+    import numpy as np
+
+    from drivers.camera.base import Frame
+    from rigd.cli import main
+
+    rec = Recorder(tmp_path / "rec", config=recorded).start()
+    t = 1_000_000_000
+    rec.log("/camera/image", Frame(0, t, t, np.zeros((48, 64), np.uint8)), t, t)
+    assert rec.close()
+    path = rec.paths[0]
+    assert main(["replay", str(path), "--fast", "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    key = "measure.bogus_key" if "measure" in recorded else "calibration.file"
+    assert str(path) in err and key in err and "embedded" not in err

@@ -47,7 +47,9 @@ def run(args: argparse.Namespace) -> int:
         camera = ReplayCamera(path, fast=args.fast, on_message=forward)
         recorded = camera.recorded_config()
         if args.config is None and recorded:
-            # the measurement as it was configured when the file was recorded
+            # the measurement as it was configured when the file was recorded (its errors
+            # name the recording, not the default configuration)
+            cfg = dataclasses.replace(cfg, source=f"{path} (the configuration recorded in it)")
             if isinstance(recorded.get("measure"), dict):
                 cfg = dataclasses.replace(cfg, measure=MeasureSection(dict(recorded["measure"])))
             calib = recorded.get("calibration")

@@ -160,11 +160,18 @@ class ReplayCamera(Camera):
         """The configuration stored in the recording's `rigd` metadata, if any."""
         rec = self._recording or open_recording(self.path)
         meta = rec.metadata().get("rigd", {})
+        if "config" not in meta:
+            return None
         try:
             cfg = json.loads(meta["config"])
-        except (KeyError, ValueError):
+        except ValueError as err:
+            cfg = err
+        if not isinstance(cfg, dict):
+            log.warning("%s: the configuration recorded in it is unreadable (%s): replayed "
+                        "with the default measurement", self.path,
+                        cfg if isinstance(cfg, ValueError) else type(cfg).__name__)
             return None
-        return cfg if isinstance(cfg, dict) else None
+        return cfg
 
     def _framed(self, messages: Iterator[Message]) -> Iterator[Message]:
         """`messages` less the sensor messages a silence longer than `max_gap_s` cuts off

@@ -383,7 +383,7 @@ def test_a_grown_frames_ring_stays_until_the_child_has_attached(
     an answer to a request sent after it: an answer to an earlier one can come from the
     child's ordered thread before its reader has attached (recorded failure: a replay
     whose frames grew from 320 x 240 to 640 x 480 lost the child 1 run in 6-10: its attach
-    found no such file)."""
+    found no such file, or died of SIGSEGV: the old ring closed under a copy in flight)."""
     images, times = scene_frames
     small = [np.ascontiguousarray(im[::2, ::2]) for im in images[:3]]
     with MeasureProcess() as mp:
@@ -393,7 +393,9 @@ def test_a_grown_frames_ring_stays_until_the_child_has_attached(
         grown = mp.extract(images[3])  # a new, larger ring: its message sent now
         ring = mp.ring_name
         assert _in_dev_shm(ring)
-        mp.collect(before)  # answered for a request sent before the ring: kept
+        # answered for a request sent before the ring: kept; and measured from the old
+        # ring, not lost with it
+        assert mp.collect(before).reason is not Reason.BAD_FRAME
         assert _in_dev_shm(ring)
         sample = mp.collect(mp.submit_update(grown, times[3], 3))
         assert sample.frame == 3 and sample.reason is Reason.BAD_FRAME  # another size

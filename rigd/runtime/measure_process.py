@@ -213,6 +213,7 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
     change_own_priority(nice, warn=False)
     import queue
     from concurrent.futures import ThreadPoolExecutor
+    from concurrent.futures import wait as futures_wait
 
     try:
         import cv2
@@ -316,6 +317,11 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
             elif isinstance(msg, _Discard):
                 state.drop(msg.token)
             elif isinstance(msg, _Ring):
+                # the frames sent before this message are in the old ring: copied out
+                # before it is let go (closed under a copy in flight, the child died of
+                # SIGSEGV now and then when the frames grew; a frame still queued was
+                # read from the new ring, BAD_FRAME)
+                futures_wait(list(state.futures.values()))
                 _attach(state, msg)
     except (EOFError, OSError):
         pass  # the daemon is gone: nothing left to measure for
@@ -333,7 +339,7 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
 
 
 def _attach(state: _ChildState, msg: _Ring) -> None:
-    """Attach a (new) ring; frames of an older ring still queued are lost (bad frames)."""
+    """Attach a (new) ring, once the frames of the old one are copied out (the caller)."""
     state.headers = state.data = None
     if state.shm is not None:
         with contextlib.suppress(BufferError):

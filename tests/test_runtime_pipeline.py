@@ -392,10 +392,9 @@ def test_frames_that_waited_too_long_are_sent_at_once_unmeasured(mode: str) -> N
     spans them, as it spans a dropped frame); they are counted, every frame still has
     its sample in order, and after them the samples are measured, valid and fresh again
     (none STALE but the slow one). With the measurement in another process (pipelined)
-    the slow frame itself does not hold the CAN output: once it is `max_sample_age_s`
-    old it goes out unmeasured (OVERLOAD), and so does the frame whose request was
-    already out behind it; their late samples are dropped. Lossless replay measures
-    every frame."""
+    the slow frame itself does not hold the CAN output: once its sample has been waited
+    for `max_sample_age_s` it goes out unmeasured (OVERLOAD), its late sample dropped.
+    Lossless replay measures every frame."""
     n = 60
     est = (_PipelinedSlowUpdate(slow_frame=10, hold_s=0.3) if mode == "pipelined"
            else _SlowUpdate(slow_frame=10, hold_s=0.3))
@@ -429,7 +428,10 @@ def test_frames_that_waited_too_long_are_sent_at_once_unmeasured(mode: str) -> N
         assert slow.times is not None and slow.times.latency_ms < 1e3 * est.hold_s
     assert all(not s.valid and math.isnan(s.slip) for s in can.sent if s.frame in shed)
     stale = [s.frame for s in can.sent if s.reason is Reason.STALE]
-    assert stale == ([] if mode == "pipelined" else [10])
+    if mode == "pipelined":  # the slow one given up; one sent during the hold may be late
+        assert 10 not in stale and set(stale) <= set(est.update_order) - set(given_up)
+    else:
+        assert stale == [10]
     after = [s for s in can.sent if s.frame > max(shed)]
     assert after and all(s.valid for s in after)  # paired across the shed frames
 

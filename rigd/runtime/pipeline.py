@@ -595,20 +595,20 @@ class Pipeline:
         self.outputs += 1
 
     def _collect_in_time(self, b: _Begun, item: Item) -> SlipSample:
-        """The request's sample, waited for until the frame is `max_sample_age_s` old:
-        a sample later than that could only go out STALE, and waiting on would leave the
-        brake controller hearing nothing while one update takes long (a first pair's
-        contact search on a loaded machine: 1.2 s of silence on CAN). Then the frame goes
-        out unmeasured now, as the frames shed meanwhile (OVERLOAD: the measurement was
-        behind), or with its own reason (a stall); its late sample is dropped. Lossless
+        """The request's sample, waited for at most `max_sample_age_s`: by then it could
+        only go out STALE, and waiting on would leave the brake controller hearing nothing
+        while one update takes long (a first pair's contact search on a loaded machine:
+        1.2 s of silence on CAN). Then the frame goes out unmeasured now, as the frames shed
+        meanwhile (OVERLOAD: the measurement was behind), or with its own reason (a stall);
+        its late sample is dropped. (Counted from now, not from the frame's arrival: a
+        backlog's samples, each a frame's update away, still come, late: STALE.) Lossless
         runs (replay) wait for every sample."""
         est = cast(PipelinedEstimator, self.estimator)
         limit = self.options.max_sample_age_s
         if limit is None or self.options.lossless:
             sample = est.collect(b.ticket)
         else:
-            left_s = limit - (time.monotonic_ns() - item.t_recv_ns) * 1e-9
-            sample = est.collect(b.ticket, max(0.0, left_s))
+            sample = est.collect(b.ticket, limit)
         if sample is None:
             sample = SlipSample.unmeasured(*_sample_time(item), b.reason or Reason.OVERLOAD)
         return sample

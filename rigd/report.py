@@ -238,9 +238,12 @@ def load(path: Path) -> ReportData:
                               "/camera/frame_info") for tn, _ in rows[topic]]
     t0 = min(times) if times else 0
     data = ReportData(path, counts, t0)
-    if rec.last_read.decode_errors or rec.last_read.corrupt_records:
-        data.notes.append(f"{rec.last_read.decode_errors} messages did not decode, "
-                          f"{rec.last_read.corrupt_records} corrupt records skipped")
+    read = rec.last_read
+    if read.decode_errors or read.corrupt_records or read.orphan_messages:
+        data.notes.append(f"{read.decode_errors} messages did not decode, "
+                          f"{read.corrupt_records} corrupt records skipped"
+                          + (f", {read.orphan_messages} messages whose channel was defined "
+                             "only in a corrupt record" if read.orphan_messages else ""))
     wild: dict[str, int] = {}  # topic -> values treated as missing
     slip_rows = [(tn, o) for tn, o in rows["/slip"] if o.get("reason_name") != "STARTING"]
     if slip_rows:

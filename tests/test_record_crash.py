@@ -13,7 +13,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
+from mcap.records import Chunk, ChunkIndex, Message
+from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
 from test_record_writer import doctor, frames  # sibling module (rootdir-less import)
 
@@ -232,3 +235,97 @@ def test_same_input_and_output_is_refused(tmp_path: Path) -> None:
     assert os.path.getsize(path) > 0
     assert np.array_equal(next(open_recording(path).iter(["/camera/image"]))[3].image,
                           frames(1)[0].image)
+
+
+def _messages(path: Path) -> list[tuple[str, int, int]]:
+    """(topic, log time, sequence) of every message, read by mcap's own indexed reader."""
+    with open(path, "rb") as f:
+        return sorted((c.topic, m.log_time, m.sequence)
+                      for _, c, m in make_reader(f).iter_messages())
+
+
+def _chunk_messages(path: Path, index: ChunkIndex) -> list[tuple[str, int, int]]:
+    """(topic, log time, sequence) of the messages of one chunk of a finished file."""
+    with open(path, "rb") as f:
+        channels = make_reader(f).get_summary().channels  # type: ignore[union-attr]
+        f.seek(index.chunk_start_offset + 9)  # past opcode and length
+        chunk = Chunk.read(ReadDataStream(f))
+    return sorted((channels[r.channel_id].topic, r.log_time, r.sequence)
+                  for r in breakup_chunk(chunk) if isinstance(r, Message))
+
+
+def _flip(path: Path, offset: int, name: str) -> Path:
+    data = bytearray(path.read_bytes())
+    data[offset] ^= 0xFF
+    out = path.with_name(name)
+    out.write_bytes(bytes(data))
+    return out
+
+
+def _two_topic_recording(tmp_path: Path) -> Path:
+    """Images from the start, /laser only from the sixth frame: the first chunk defines
+    the image channel, a later one the laser's (each is written once, where first used)."""
+    with Recorder(tmp_path, chunk_size=600_000) as rec:
+        for i, frame in enumerate(frames(12)):
+            rec.log_image(frame)
+            if i >= 5:
+                rec.log("/laser", {"distance_m": 0.25 + i, "valid": True}, frame.t_host_ns)
+    return rec.paths[0]
+
+
+def test_corrupt_first_chunk_loses_only_its_messages_channels_from_the_summary(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Recorded failure: a byte flipped in the chunk holding the schema and channel
+    records of a finished file: recover salvaged 1 message and called the other 2835
+    corrupt. The summary section (intact, CRC checked) defines them all as well."""
+    path = _two_topic_recording(tmp_path)
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and len(summary.chunk_indexes) >= 4
+    first = summary.chunk_indexes[0]
+    lost = _chunk_messages(path, first)
+    assert ("/camera/image", frames(1)[0].t_host_ns, 100) in lost
+    bad = _flip(path, first.chunk_start_offset + first.chunk_length // 2, "bad-first.mcap")
+    out = tmp_path / "fixed.mcap"
+    assert rigd_main(["recover", str(bad), "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    everything = _messages(path)
+    kept = sorted(set(everything) - set(lost))
+    assert _messages(out) == kept
+    assert f"salvaged {len(kept)} messages" in printed
+    assert f"skipped 1 corrupt record at offset {first.chunk_start_offset}: its messages " \
+        "are lost" in printed
+    assert f"lost {len(lost)} of the {len(everything)} messages" in printed
+    assert doctor(out).returncode == 0
+    report = recover(bad, tmp_path / "fixed2.mcap")
+    assert (report.messages, report.corrupt_records, report.orphan_messages) == \
+        (len(kept), 1, 0)
+    assert report.expected_messages == len(everything)
+
+
+def test_corrupt_first_chunk_of_an_unfinished_file_is_reported_per_channel(
+        tmp_path: Path) -> None:
+    """No summary: a channel is defined only where the writer first used it, so the
+    camera's channels die with the first chunk; the laser's, in an intact chunk, does not.
+    The camera's messages of the intact chunks are counted as such, not as corrupt
+    records."""
+    path = _two_topic_recording(tmp_path)
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    first, last = summary.chunk_indexes[0], summary.chunk_indexes[-1]
+    data = bytearray(path.read_bytes()[: last.chunk_start_offset + last.chunk_length])
+    data[first.chunk_start_offset + first.chunk_length // 2] ^= 0xFF
+    bad = tmp_path / "bad-unfinished.mcap"
+    bad.write_bytes(bytes(data))
+    report = recover(bad, tmp_path / "fixed.mcap")
+    assert not report.src_finished and report.expected_messages is None
+    lasers = [m for m in _messages(path) if m[0] == "/laser"]
+    assert _messages(report.dst) == lasers
+    # the camera's (image, frame info) after the first chunk: their channels were in it
+    orphans = set(_messages(path)) - set(_chunk_messages(path, first)) - set(lasers)
+    assert {topic for topic, _, _ in orphans} == {"/camera/image", "/camera/frame_info"}
+    assert report.corrupt_records == 1 and report.orphan_messages == len(orphans)
+    assert f"skipped {len(orphans)} messages whose channel was defined only in a corrupt " \
+        "record" in report.lines()
+

@@ -393,3 +393,30 @@ def test_a_sensor_time_beyond_uint64_is_its_log_time(tmp_path: Path) -> None:
     assert rec.close()
     gps = load(rec.paths[0]).gps
     assert gps is not None and len(gps) == 40 and float(gps.t_s.max()) < 1.0
+
+
+def test_a_corrupt_chunk_of_an_unfinished_recording_is_noted(tmp_path: Path) -> None:
+    """Its channels die with it (no summary defines them again): the messages after it on
+    those channels are counted in the notes, with the chunk, not silently left out."""
+    from mcap.reader import make_reader
+
+    from rigd.measure.types import Reason, SlipSample
+
+    with Recorder(tmp_path / "rec", prefix="slip", chunk_size=4096) as rec:
+        for i in range(1, 200):
+            t_ns = 10**12 + i * 10_000_000
+            rec.log("/slip", SlipSample(i, t_ns, 0.01, -0.05, 950.0, 1000.0, 240.0, 30, 60, 3,
+                                        1.0, 1.0, 0.0, True, Reason.OK), t_ns, t_ns)
+    path = rec.paths[0]
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes  # type: ignore[union-attr]
+    first, last = chunks[0], chunks[-1]
+    assert len(chunks) > 3
+    data = bytearray(path.read_bytes()[: last.chunk_start_offset + last.chunk_length])
+    data[first.chunk_start_offset + first.chunk_length // 2] ^= 0xFF
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    result = make_report(bad, tmp_path / "out")
+    note = result.summary["notes"]
+    assert re.search(r"1 corrupt records skipped, [1-9]\d* messages whose channel was "
+                     r"defined only in a corrupt record", note), note

@@ -4,7 +4,10 @@ A finished file (footer, summary, chunk index) is read with `mcap.reader.make_re
 An unfinished one (the recorder was killed, the machine lost power) has no summary:
 `make_reader` fails on it. It is read record by record from the start, up to the end of
 its last complete record, tolerating a truncated tail; a complete but corrupt chunk
-(CRC mismatch, bad compression) is skipped and counted. This is what
+(CRC mismatch, bad compression) is skipped and counted. A finished file read this way
+(`recover`) takes its schemas and channels from its summary section too, when that
+section's CRC holds: the writer defines each only once, in the chunk where it was first
+used, so that one chunk's damage would otherwise orphan every later message. This is what
 `NonSeekingReader(f).iter_messages(log_time_order=False)` does, done here with mcap's
 record classes directly so each chunk's place in the file is known (for the order below)
 and one bad chunk does not end the salvage.
@@ -32,7 +35,7 @@ from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema, Statistics
 from mcap.stream_reader import breakup_chunk
 from mcap.summary import Summary
 
@@ -70,9 +73,15 @@ class ReadCounters:
     """Counted while iterating (one iteration's worth)."""
 
     messages: int = 0
-    corrupt_records: int = 0  # complete records that failed to parse (skipped)
+    corrupt_offsets: list[int] = field(default_factory=list)  # of records skipped as corrupt
+    orphan_messages: int = 0  # skipped: no intact record defines their channel
     decode_errors: int = 0  # messages whose payload did not decode (skipped by `iter`)
     by_topic: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def corrupt_records(self) -> int:
+        """Complete records that failed to parse (skipped)."""
+        return len(self.corrupt_offsets)
 
 
 @dataclass(frozen=True, slots=True)
@@ -86,6 +95,15 @@ class RawMessage:
     schema: Schema | None
     channel: Channel
     data: bytes
+
+
+@dataclass(frozen=True, slots=True)
+class _SummarySection:
+    """What a salvage uses of a finished file's summary section (its CRC held)."""
+
+    schemas: dict[int, Schema]
+    channels: dict[int, Channel]
+    message_count: int | None  # its Statistics record's, if it has one
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,6 +129,8 @@ class Recording:
         #: counters of the last completed `iter`/`iter_raw` pass
         self.last_read = ReadCounters()
         self._topics: dict[str, str] | None = None
+        self._section: _SummarySection | None = None
+        self._section_read = False
 
     @property
     def indexed(self) -> bool:
@@ -173,6 +193,23 @@ class Recording:
                 raise InputError(f"{self.path}: corrupt metadata record: {err}") from err
         return out
 
+    @property
+    def summary_message_count(self) -> int | None:
+        """How many messages the file's summary says it holds; None without an intact
+        summary (an unfinished file): what a salvage missed is then not known."""
+        if self._summary is not None:
+            stats = self._summary.statistics
+            return stats.message_count if stats is not None else None
+        section = self._summary_section()
+        return section.message_count if section is not None else None
+
+    def _summary_section(self) -> _SummarySection | None:
+        if not self._section_read:
+            with self._open() as f:
+                self._section = _read_summary_section(f, self.path, self._records or [])
+            self._section_read = True
+        return self._section
+
     # -- messages ---------------------------------------------------------------------
     def iter(self, topics: Iterable[str] | None = None
              ) -> Iterator[tuple[str, int, int, Any]]:
@@ -231,8 +268,11 @@ class Recording:
         suffix_min[-1] = 2**64
         for i in range(len(data_records) - 1, -1, -1):
             suffix_min[i] = min(data_records[i].start_time_ns, suffix_min[i + 1])
-        schemas_by_id: dict[int, Schema] = {}
-        channels: dict[int, Channel] = {}
+        # The summary's definitions first: those of a corrupt chunk are there too. A
+        # chunk's own (CRC checked as well) replace them as they come; they are the same.
+        section = self._summary_section()
+        schemas_by_id = dict(section.schemas) if section is not None else {}
+        channels = dict(section.channels) if section is not None else {}
         heap: list[tuple[int, int, RawMessage]] = []
         order = 0
         next_data = 0
@@ -244,7 +284,7 @@ class Recording:
                 try:
                     loaded = _read_record(f, rec)
                 except _CORRUPT as err:
-                    counters.corrupt_records += 1
+                    counters.corrupt_offsets.append(rec.start)
                     log.warning("%s: skipped corrupt record at offset %d: %s",
                                 self.path, rec.start, err)
                     loaded = []
@@ -256,7 +296,9 @@ class Recording:
                     elif isinstance(item, Message):
                         channel = channels.get(item.channel_id)
                         if channel is None:
-                            counters.corrupt_records += 1  # message before its channel
+                            # its channel was defined only in a corrupt record (or after
+                            # it, which no writer does): its topic cannot even be named
+                            counters.orphan_messages += 1
                             continue
                         if wanted is not None and channel.topic not in wanted:
                             continue
@@ -305,7 +347,65 @@ def _read_record(f: IO[bytes], rec: _Record) -> list[Any]:
         return [Schema.read(stream)]
     if rec.opcode == Opcode.CHANNEL:
         return [Channel.read(stream)]
+    if rec.opcode == Opcode.STATISTICS:
+        return [Statistics.read(stream)]
+    if rec.opcode == Opcode.FOOTER:
+        return [Footer.read(stream)]
     return []
+
+
+def _crc32(f: IO[bytes], start: int, end: int) -> int:
+    crc = 0
+    f.seek(start)
+    while start < end:
+        block = f.read(min(end - start, 1 << 20))
+        if not block:
+            break
+        crc = zlib.crc32(block, crc)
+        start += len(block)
+    return crc
+
+
+def _read_summary_section(f: IO[bytes], path: Path,
+                          records: list[_Record]) -> _SummarySection | None:
+    """The schemas, channels and message count of the summary section of a file that
+    ends in a footer, if it has one and its CRC holds (or it has no CRC: a file written
+    without CRCs, whose chunks go unchecked as well). None otherwise."""
+    if not records or records[-1].opcode != Opcode.FOOTER:
+        return None
+    footer_rec = records[-1]
+    try:
+        [footer] = _read_record(f, footer_rec)
+    except _CORRUPT:
+        return None
+    if footer.summary_start == 0:
+        return None
+    # the CRC covers the section and the footer up to (not including) the CRC itself
+    if footer.summary_crc != 0 and footer.summary_crc != _crc32(
+            f, footer.summary_start, footer_rec.end - 4):
+        log.warning("%s: summary section fails its CRC; its schemas and channels not used",
+                    path)
+        return None
+    schemas_by_id: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    message_count: int | None = None
+    for rec in records:
+        if rec.start < footer.summary_start or rec.opcode not in (
+                Opcode.SCHEMA, Opcode.CHANNEL, Opcode.STATISTICS):
+            continue
+        try:
+            [item] = _read_record(f, rec)
+        except _CORRUPT as err:  # only without a CRC
+            log.warning("%s: corrupt summary section (record at offset %d: %s); not used",
+                        path, rec.start, err)
+            return None
+        if isinstance(item, Schema):
+            schemas_by_id[item.id] = item
+        elif isinstance(item, Channel):
+            channels[item.id] = item
+        elif isinstance(item, Statistics):
+            message_count = item.message_count
+    return _SummarySection(schemas_by_id, channels, message_count)
 
 
 def decode_message(msg: RawMessage) -> Any:

@@ -1,7 +1,9 @@
 """Rewrite a crashed (unfinished) recording into a finished, indexed MCAP file.
 
 Every message of every complete, intact chunk is kept, with its channel, schema, log
-and publish time and sequence number; metadata records are copied. Messages are written
+and publish time and sequence number (a finished file's channels and schemas come from
+its summary section too, so a corrupt chunk costs only its own messages); metadata
+records are copied. Messages are written
 in the reader's total order (log time, then file position). The output is written to a
 temporary file beside `dst` and renamed into place, so a failed recovery leaves no half
 file behind.
@@ -36,8 +38,10 @@ class RecoverReport:
     stop_reason: str  # why the scan of the input ended
     chunks: int
     messages: int
-    corrupt_records: int  # complete but damaged records skipped
+    corrupt_offsets: tuple[int, ...]  # of the complete but damaged records skipped
+    orphan_messages: int  # skipped: their channel was defined only in a damaged record
     metadata_records: int
+    expected_messages: int | None  # what the input's intact summary counts, if it has one
     first_log_time_ns: int | None
     last_log_time_ns: int | None
     messages_by_topic: Mapping[str, int] = field(default_factory=dict)
@@ -45,6 +49,10 @@ class RecoverReport:
     @property
     def lost_tail_bytes(self) -> int:
         return self.file_bytes - self.salvaged_bytes
+
+    @property
+    def corrupt_records(self) -> int:
+        return len(self.corrupt_offsets)
 
     def lines(self) -> list[str]:
         """A human summary, one line each."""
@@ -58,11 +66,26 @@ class RecoverReport:
             f"({self.salvaged_bytes} bytes); lost tail {self.lost_tail_bytes} bytes "
             f"({self.stop_reason})",
         ]
-        if self.corrupt_records:
-            out.append(f"skipped {self.corrupt_records} corrupt records")
+        if self.corrupt_offsets:
+            offsets = ", ".join(str(o) for o in self.corrupt_offsets[:5])
+            more = ", ..." if len(self.corrupt_offsets) > 5 else ""
+            out.append(f"skipped {_n(self.corrupt_records, 'corrupt record')} at "
+                       f"{'offset' if self.corrupt_records == 1 else 'offsets'} "
+                       f"{offsets}{more}: {'its' if self.corrupt_records == 1 else 'their'} "
+                       "messages are lost")
+        if self.orphan_messages:
+            out.append(f"skipped {_n(self.orphan_messages, 'message')} whose channel was "
+                       "defined only in a corrupt record")
+        if self.expected_messages is not None and self.expected_messages > self.messages:
+            out.append(f"lost {self.expected_messages - self.messages} of the "
+                       f"{self.expected_messages} messages the input's summary counts")
         out += [f"  {topic}: {n}" for topic, n in self.messages_by_topic.items()]
         out.append(f"wrote {self.dst}")
         return out
+
+
+def _n(count: int, noun: str) -> str:
+    return f"{count} {noun}{'' if count == 1 else 's'}"
 
 
 def default_output(src: str | os.PathLike[str]) -> Path:
@@ -130,7 +153,9 @@ def recover(
             if counters.messages == 0:
                 raise InputError(
                     f"{src_p}: no salvageable message ({recording.salvage.stop_reason}, "
-                    f"{recording.salvage.chunks} complete chunks)"
+                    f"{recording.salvage.chunks} complete chunks, "
+                    f"{counters.corrupt_records} corrupt records, {counters.orphan_messages} "
+                    "messages whose channel was defined only in a corrupt record)"
                 )
             writer.finish()
             out.flush()
@@ -145,7 +170,9 @@ def recover(
     return RecoverReport(
         src=src_p, dst=dst_p, src_finished=recording.finished, file_bytes=info.file_bytes,
         salvaged_bytes=info.complete_bytes, stop_reason=info.stop_reason, chunks=info.chunks,
-        messages=counters.messages, corrupt_records=counters.corrupt_records,
-        metadata_records=len(metadata), first_log_time_ns=first, last_log_time_ns=last,
+        messages=counters.messages, corrupt_offsets=tuple(counters.corrupt_offsets),
+        orphan_messages=counters.orphan_messages, metadata_records=len(metadata),
+        expected_messages=recording.summary_message_count,
+        first_log_time_ns=first, last_log_time_ns=last,
         messages_by_topic=dict(sorted(counters.by_topic.items())),
     )

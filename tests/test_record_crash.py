@@ -22,9 +22,10 @@ from test_record_writer import doctor, frames  # sibling module (rootdir-less im
 
 from rigd.cli import main as rigd_main
 from rigd.errors import InputError
-from rigd.record.reader import open_recording
+from rigd.record.reader import ReadCounters, open_recording
 from rigd.record.recover import default_output, recover
 from rigd.record.writer import Recorder
+from rigd.runtime.replay import ReplayCamera
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -329,3 +330,31 @@ def test_corrupt_first_chunk_of_an_unfinished_file_is_reported_per_channel(
     assert f"skipped {len(orphans)} messages whose channel was defined only in a corrupt " \
         "record" in report.lines()
 
+
+def test_corrupt_metadata_record_is_skipped_not_fatal(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        caplog: pytest.LogCaptureFixture) -> None:
+    """Recorded failure: a byte flipped in the `rigd` metadata record (an invalid UTF-8
+    byte in the recorded configuration) made recover and replay refuse the whole file,
+    while report and analyze read every message. The record is skipped and said to be."""
+    path = _small_recording(tmp_path, 4)
+    with open(path, "rb") as f:
+        [meta] = make_reader(f).get_summary().metadata_indexes  # type: ignore[union-attr]
+    bad = _flip(path, meta.offset + meta.length // 2, "bad-meta.mcap")
+    for recording in (open_recording(bad), open_recording(bad, salvage=True)):
+        caplog.clear()
+        counters = ReadCounters()
+        assert recording.metadata(counters=counters) == {}
+        assert counters.corrupt_metadata == 1
+        assert f"bad-meta.mcap: skipped corrupt metadata record at offset {meta.offset}" \
+            in caplog.text
+    # replay: the recorded configuration is gone; the default or --config one is used
+    assert ReplayCamera(bad).recorded_config() is None
+    out = tmp_path / "fixed.mcap"
+    assert rigd_main(["recover", str(bad), "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "skipped 1 corrupt metadata record" in printed
+    assert _messages(out) == _messages(path)
+    with open(out, "rb") as f:
+        assert list(make_reader(f).iter_metadata()) == []
+    assert doctor(out).returncode == 0

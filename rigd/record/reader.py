@@ -70,17 +70,18 @@ class SalvageInfo:
 
 @dataclass(slots=True)
 class ReadCounters:
-    """Counted while iterating (one iteration's worth)."""
+    """Counted while iterating (one iteration's worth) and reading metadata."""
 
     messages: int = 0
     corrupt_offsets: list[int] = field(default_factory=list)  # of records skipped as corrupt
     orphan_messages: int = 0  # skipped: no intact record defines their channel
     decode_errors: int = 0  # messages whose payload did not decode (skipped by `iter`)
+    corrupt_metadata: int = 0  # metadata records that failed to parse (skipped by `metadata`)
     by_topic: dict[str, int] = field(default_factory=dict)
 
     @property
     def corrupt_records(self) -> int:
-        """Complete records that failed to parse (skipped)."""
+        """Complete records that failed to parse (skipped), metadata records aside."""
         return len(self.corrupt_offsets)
 
 
@@ -175,22 +176,31 @@ class Recording:
             pass
         return dict(sorted(counters.by_topic.items()))
 
-    def metadata(self) -> dict[str, dict[str, str]]:
-        """Metadata records by name (the recorder writes ``rigd``: version, config)."""
+    def metadata(self, *, counters: ReadCounters | None = None) -> dict[str, dict[str, str]]:
+        """Metadata records by name (the recorder writes ``rigd``: version, config).
+
+        A corrupt one is skipped with a warning and counted in `counters`: it holds no
+        message, and the recorded configuration it carries has a default to fall back on
+        (replay, analyze), so it must not cost the messages.
+        """
+        counters = counters if counters is not None else ReadCounters()
+        if self._summary is not None:
+            where = [_Record(Opcode.METADATA, m.offset, m.offset + m.length, 0)
+                     for m in self._summary.metadata_indexes]
+        else:
+            where = [r for r in self._records or [] if r.opcode == Opcode.METADATA]
         out: dict[str, dict[str, str]] = {}
         with self._open() as f:
-            try:
-                if self._summary is not None:
-                    for rec in make_reader(f).iter_metadata():
-                        out[rec.name] = dict(rec.metadata)
-                else:
-                    for r in self._records or []:
-                        if r.opcode == Opcode.METADATA:
-                            f.seek(r.start + _RECORD_HEADER.size)
-                            rec = Metadata.read(ReadDataStream(f))
-                            out[rec.name] = dict(rec.metadata)
-            except _CORRUPT as err:
-                raise InputError(f"{self.path}: corrupt metadata record: {err}") from err
+            for r in where:
+                try:
+                    [rec] = _read_record(f, r)
+                except _CORRUPT as err:
+                    counters.corrupt_metadata += 1
+                    log.warning("%s: skipped corrupt metadata record at offset %d (%s): the "
+                                "recorded configuration it holds is not used", self.path,
+                                r.start, err)
+                    continue
+                out[rec.name] = dict(rec.metadata)
         return out
 
     @property
@@ -332,9 +342,12 @@ class Recording:
 
 
 def _read_record(f: IO[bytes], rec: _Record) -> list[Any]:
-    """Parse the complete record `rec` (a chunk is broken up, its CRC checked)."""
-    f.seek(rec.start + _RECORD_HEADER.size)
+    """Parse the complete record `rec` (a chunk is broken up, its CRC checked). Its
+    framing is checked too: a metadata record's place comes from an index."""
+    f.seek(rec.start)
     length = rec.end - rec.start - _RECORD_HEADER.size
+    if _RECORD_HEADER.unpack(f.read(_RECORD_HEADER.size)) != (rec.opcode, length):
+        raise ValueError(f"no record of opcode 0x{rec.opcode:02x} and length {length} there")
     body = f.read(length)
     if len(body) != length:
         raise EOFError(f"record at {rec.start} shorter than its length")
@@ -347,6 +360,8 @@ def _read_record(f: IO[bytes], rec: _Record) -> list[Any]:
         return [Schema.read(stream)]
     if rec.opcode == Opcode.CHANNEL:
         return [Channel.read(stream)]
+    if rec.opcode == Opcode.METADATA:
+        return [Metadata.read(stream)]
     if rec.opcode == Opcode.STATISTICS:
         return [Statistics.read(stream)]
     if rec.opcode == Opcode.FOOTER:

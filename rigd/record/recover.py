@@ -2,8 +2,8 @@
 
 Every message of every complete, intact chunk is kept, with its channel, schema, log
 and publish time and sequence number (a finished file's channels and schemas come from
-its summary section too, so a corrupt chunk costs only its own messages); metadata
-records are copied. Messages are written
+its summary section too, so a corrupt chunk costs only its own messages); intact metadata
+records are copied, a corrupt one is skipped and said to be. Messages are written
 in the reader's total order (log time, then file position). The output is written to a
 temporary file beside `dst` and renamed into place, so a failed recovery leaves no half
 file behind.
@@ -41,6 +41,7 @@ class RecoverReport:
     corrupt_offsets: tuple[int, ...]  # of the complete but damaged records skipped
     orphan_messages: int  # skipped: their channel was defined only in a damaged record
     metadata_records: int
+    corrupt_metadata: int  # damaged metadata records skipped (not copied)
     expected_messages: int | None  # what the input's intact summary counts, if it has one
     first_log_time_ns: int | None
     last_log_time_ns: int | None
@@ -79,6 +80,9 @@ class RecoverReport:
         if self.expected_messages is not None and self.expected_messages > self.messages:
             out.append(f"lost {self.expected_messages - self.messages} of the "
                        f"{self.expected_messages} messages the input's summary counts")
+        if self.corrupt_metadata:
+            out.append(f"skipped {_n(self.corrupt_metadata, 'corrupt metadata record')} "
+                       "(not copied)")
         out += [f"  {topic}: {n}" for topic, n in self.messages_by_topic.items()]
         out.append(f"wrote {self.dst}")
         return out
@@ -111,8 +115,8 @@ def recover(
         raise InputError(f"{src_p}: compression {compression!r} not one of {sorted(COMPRESSIONS)}")
     recording = open_recording(src_p, salvage=True)
     assert recording.salvage is not None
-    metadata = recording.metadata()
     counters = ReadCounters()
+    metadata = recording.metadata(counters=counters)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{dst_p.name}.", suffix=".tmp",
                                     dir=dst_p.parent if str(dst_p.parent) else ".")
     tmp = Path(tmp_name)
@@ -172,6 +176,7 @@ def recover(
         salvaged_bytes=info.complete_bytes, stop_reason=info.stop_reason, chunks=info.chunks,
         messages=counters.messages, corrupt_offsets=tuple(counters.corrupt_offsets),
         orphan_messages=counters.orphan_messages, metadata_records=len(metadata),
+        corrupt_metadata=counters.corrupt_metadata,
         expected_messages=recording.summary_message_count,
         first_log_time_ns=first, last_log_time_ns=last,
         messages_by_topic=dict(sorted(counters.by_topic.items())),

@@ -358,3 +358,26 @@ def test_corrupt_metadata_record_is_skipped_not_fatal(
     with open(out, "rb") as f:
         assert list(make_reader(f).iter_metadata()) == []
     assert doctor(out).returncode == 0
+
+
+def test_corrupt_footer_or_metadata_index_costs_nothing(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """Fuzzed: a flipped high byte of the footer's summary start, or of a metadata index's
+    offset, sent a seek far past the end of the file (OSError, ValueError tracebacks).
+    Neither holds a message: the summary is not used, the metadata record is skipped."""
+    path = _small_recording(tmp_path, 4)
+    data = path.read_bytes()
+    with open(path, "rb") as f:
+        [meta] = make_reader(f).get_summary().metadata_indexes  # type: ignore[union-attr]
+    summary_start_field = len(data) - 8 - 20 + 7  # its most significant byte
+    bad_footer = _flip(path, summary_start_field, "bad-footer.mcap")
+    report = recover(bad_footer, tmp_path / "fixed.mcap")
+    assert report.messages == len(_messages(path)) and report.expected_messages is None
+    assert "bad-footer.mcap: corrupt footer" in caplog.text
+    index_offset_field = data.rindex(meta.offset.to_bytes(8, "little")) + 7
+    bad_index = _flip(path, index_offset_field, "bad-index.mcap")
+    recording = open_recording(bad_index)
+    assert recording.indexed  # the index parses: only what it points at is wrong
+    counters = ReadCounters()
+    assert recording.metadata(counters=counters) == {} and counters.corrupt_metadata == 1
+    assert "not inside the file" in caplog.text

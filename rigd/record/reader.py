@@ -343,9 +343,11 @@ class Recording:
 
 def _read_record(f: IO[bytes], rec: _Record) -> list[Any]:
     """Parse the complete record `rec` (a chunk is broken up, its CRC checked). Its
-    framing is checked too: a metadata record's place comes from an index."""
-    f.seek(rec.start)
+    place and framing are checked too: a metadata record's place comes from an index."""
     length = rec.end - rec.start - _RECORD_HEADER.size
+    if rec.start < len(MAGIC) or length < 0 or rec.end > os.fstat(f.fileno()).st_size:
+        raise ValueError(f"record at {rec.start} to {rec.end} not inside the file")
+    f.seek(rec.start)
     if _RECORD_HEADER.unpack(f.read(_RECORD_HEADER.size)) != (rec.opcode, length):
         raise ValueError(f"no record of opcode 0x{rec.opcode:02x} and length {length} there")
     body = f.read(length)
@@ -394,6 +396,10 @@ def _read_summary_section(f: IO[bytes], path: Path,
     except _CORRUPT:
         return None
     if footer.summary_start == 0:
+        return None
+    if not len(MAGIC) <= footer.summary_start <= footer_rec.start:
+        log.warning("%s: corrupt footer (summary start %d); summary section not used", path,
+                    footer.summary_start)
         return None
     # the CRC covers the section and the footer up to (not including) the CRC itself
     if footer.summary_crc != 0 and footer.summary_crc != _crc32(

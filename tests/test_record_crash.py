@@ -363,21 +363,49 @@ def test_corrupt_metadata_record_is_skipped_not_fatal(
 def test_corrupt_footer_or_metadata_index_costs_nothing(
         tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     """Fuzzed: a flipped high byte of the footer's summary start, or of a metadata index's
-    offset, sent a seek far past the end of the file (OSError, ValueError tracebacks).
-    Neither holds a message: the summary is not used, the metadata record is skipped."""
+    offset in a summary without a CRC, sent a seek far past the end of the file (OSError,
+    ValueError tracebacks). Neither holds a message: the summary is not used, the metadata
+    record is skipped."""
     path = _small_recording(tmp_path, 4)
-    data = path.read_bytes()
-    with open(path, "rb") as f:
-        [meta] = make_reader(f).get_summary().metadata_indexes  # type: ignore[union-attr]
-    summary_start_field = len(data) - 8 - 20 + 7  # its most significant byte
+    summary_start_field = path.stat().st_size - 8 - 20 + 7  # its most significant byte
     bad_footer = _flip(path, summary_start_field, "bad-footer.mcap")
     report = recover(bad_footer, tmp_path / "fixed.mcap")
     assert report.messages == len(_messages(path)) and report.expected_messages is None
-    assert "bad-footer.mcap: corrupt footer" in caplog.text
-    index_offset_field = data.rindex(meta.offset.to_bytes(8, "little")) + 7
-    bad_index = _flip(path, index_offset_field, "bad-index.mcap")
+    assert "bad-footer.mcap: corrupt summary section (fails its CRC) or footer" in caplog.text
+    # a summary without a CRC (not rigd's writer) is trusted as far as it parses
+    buf = io.BytesIO()
+    writer = Writer(buf, compression=CompressionType.NONE, enable_crcs=False)
+    writer.start()
+    writer.add_metadata("rigd", {"rigd_version": "0"})
+    writer.add_message(writer.register_channel("/x", "json", 0), 1, b"{}", 1)
+    writer.finish()
+    no_crc = tmp_path / "no-crc.mcap"
+    no_crc.write_bytes(buf.getvalue())
+    with open(no_crc, "rb") as f:
+        [meta] = make_reader(f).get_summary().metadata_indexes  # type: ignore[union-attr]
+    bad_index = _flip(no_crc, buf.getvalue().rindex(meta.offset.to_bytes(8, "little")) + 7,
+                      "bad-index.mcap")
     recording = open_recording(bad_index)
     assert recording.indexed  # the index parses: only what it points at is wrong
     counters = ReadCounters()
     assert recording.metadata(counters=counters) == {} and counters.corrupt_metadata == 1
     assert "not inside the file" in caplog.text
+    assert len(list(recording.iter())) == 1
+
+
+def test_corrupt_chunk_index_is_read_as_unfinished(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """Fuzzed: a flipped high byte of a chunk index's offset made every reader of the
+    finished file (report, analyze, replay) die in mcap's seek, an OSError traceback. The
+    summary fails its CRC: the file is read record by record, every message kept."""
+    path = _small_recording(tmp_path, 4)
+    data = path.read_bytes()
+    with open(path, "rb") as f:
+        chunk = make_reader(f).get_summary().chunk_indexes[-1]  # type: ignore[union-attr]
+    bad = _flip(path, data.rindex(chunk.chunk_start_offset.to_bytes(8, "little")) + 7,
+                "bad-chunk-index.mcap")
+    recording = open_recording(bad)
+    assert recording.finished and not recording.indexed
+    assert "bad-chunk-index.mcap: corrupt summary section" in caplog.text
+    assert [o.seq for _, _, _, o in recording.iter(["/camera/image"])] == [100, 101, 102, 103]
+    assert recording.last_read.corrupt_records == 0

@@ -383,11 +383,20 @@ def _crc32(f: IO[bytes], start: int, end: int) -> int:
     return crc
 
 
+def _summary_intact(f: IO[bytes], footer_start: int, footer: Footer) -> bool:
+    """True if the footer's summary start is inside the file and the summary's CRC holds
+    (or it has none: a file written without CRCs, whose chunks go unchecked as well)."""
+    if not len(MAGIC) <= footer.summary_start <= footer_start:
+        return False
+    # the CRC covers the section and the footer up to (not including) the CRC itself
+    return footer.summary_crc in (0, _crc32(f, footer.summary_start,
+                                             footer_start + _FOOTER_RECORD_BYTES - 4))
+
+
 def _read_summary_section(f: IO[bytes], path: Path,
                           records: list[_Record]) -> _SummarySection | None:
     """The schemas, channels and message count of the summary section of a file that
-    ends in a footer, if it has one and its CRC holds (or it has no CRC: a file written
-    without CRCs, whose chunks go unchecked as well). None otherwise."""
+    ends in a footer, if it has one and it is intact (`_summary_intact`). None otherwise."""
     if not records or records[-1].opcode != Opcode.FOOTER:
         return None
     footer_rec = records[-1]
@@ -397,15 +406,9 @@ def _read_summary_section(f: IO[bytes], path: Path,
         return None
     if footer.summary_start == 0:
         return None
-    if not len(MAGIC) <= footer.summary_start <= footer_rec.start:
-        log.warning("%s: corrupt footer (summary start %d); summary section not used", path,
-                    footer.summary_start)
-        return None
-    # the CRC covers the section and the footer up to (not including) the CRC itself
-    if footer.summary_crc != 0 and footer.summary_crc != _crc32(
-            f, footer.summary_start, footer_rec.end - 4):
-        log.warning("%s: summary section fails its CRC; its schemas and channels not used",
-                    path)
+    if not _summary_intact(f, footer_rec.start, footer):
+        log.warning("%s: corrupt summary section (fails its CRC) or footer; its schemas and "
+                    "channels not used", path)
         return None
     schemas_by_id: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
@@ -509,12 +512,22 @@ def open_recording(path: str | os.PathLike[str], *, salvage: bool = False) -> Re
         if f.read(len(MAGIC)) != MAGIC:
             raise InputError(f"{p}: not an MCAP file (bad magic)")
         if not salvage and _looks_finished(f, size):
-            f.seek(0)
-            try:
-                summary = make_reader(f).get_summary()
-            except _CORRUPT as err:
-                log.warning("%s: summary unreadable (%s); reading it as unfinished", p, err)
-                summary = None
+            start = size - len(MAGIC) - _FOOTER_RECORD_BYTES
+            [footer] = _read_record(f, _Record(Opcode.FOOTER, start,
+                                               start + _FOOTER_RECORD_BYTES, 0))
+            summary = None
+            # mcap trusts its chunk index: one flipped offset there is a seek past the
+            # end (an OSError traceback) where the scan would read every message
+            if footer.summary_start and not _summary_intact(f, start, footer):
+                log.warning("%s: corrupt summary section (fails its CRC); reading it as "
+                            "unfinished", p)
+            else:
+                f.seek(0)
+                try:
+                    summary = make_reader(f).get_summary()
+                except _CORRUPT as err:
+                    log.warning("%s: summary unreadable (%s); reading it as unfinished", p,
+                                err)
             if summary is not None and summary.chunk_indexes:
                 return Recording(p, summary=summary, records=None, salvage=None, finished=True)
         records, info = _scan(f, p, size)

@@ -205,7 +205,7 @@ def _drops_of(health: dict[str, Any]) -> dict[str, Any] | None:
 
 def load(path: Path) -> ReportData:
     """Read the series the figures need (images are read later, only the few needed)."""
-    from rigd.record.reader import open_recording
+    from rigd.record.reader import ReadCounters, open_recording
 
     if path.is_dir():
         raise InputError(f"{path}: is a directory, not a recording (give one .mcap file)")
@@ -214,15 +214,25 @@ def load(path: Path) -> ReportData:
     if not path.is_file():  # a FIFO or a device: opening it could block forever
         raise InputError(f"{path}: not a regular file, not a recording")
     rec = open_recording(path)
+    counted = ReadCounters()  # an unfinished file's: what its reading skipped
     try:
-        counts = rec.message_counts()
+        if rec.finished:
+            counts = rec.message_counts()
+        else:
+            for _ in rec.iter_raw(counters=counted):
+                pass
+            counts = dict(sorted(counted.by_topic.items()))
     except Exception as err:  # corrupt beyond what the reader salvages
         raise InputError(f"{path}: not a readable recording: {err}") from err
     if not any(counts.values()):  # six figures of nothing would look like a report
         how = "" if rec.finished or rec.salvage is None else (
             f" (unfinished: {rec.salvage.complete_bytes} of {rec.salvage.file_bytes} bytes "
             f"readable, then {rec.salvage.stop_reason})")
-        raise InputError(f"{path}: the recording holds no messages{how}")
+        if counted.corrupt_records or counted.orphan_messages:
+            how += (f"; {counted.corrupt_records} corrupt records skipped, "
+                    f"{counted.orphan_messages} messages whose channel was defined only in "
+                    "a corrupt record")
+        raise InputError(f"{path}: the recording holds no readable messages{how}")
     rows: dict[str, list[tuple[int, dict[str, Any]]]] = {t: [] for t in _SERIES_TOPICS}
     wanted = [t for t in _SERIES_TOPICS if t in counts]
     try:

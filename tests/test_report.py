@@ -228,7 +228,7 @@ def test_a_recording_without_messages_exits_2_saying_so(
     path = _no_messages(tmp_path, how)
     assert main(["report", str(path), "-o", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
-    assert str(path) in err and "holds no messages" in err
+    assert str(path) in err and "holds no readable messages" in err
     assert not (tmp_path / "out").exists()  # no page of empty figures
 
 
@@ -397,7 +397,8 @@ def test_a_sensor_time_beyond_uint64_is_its_log_time(tmp_path: Path) -> None:
 
 def test_a_corrupt_chunk_of_an_unfinished_recording_is_noted(tmp_path: Path) -> None:
     """Its channels die with it (no summary defines them again): the messages after it on
-    those channels are counted in the notes, with the chunk, not silently left out."""
+    those channels are counted, with the chunk, not silently left out (in the notes, or,
+    as here where nothing readable is left, in the refusal)."""
     from mcap.reader import make_reader
 
     from rigd.measure.types import Reason, SlipSample
@@ -416,7 +417,8 @@ def test_a_corrupt_chunk_of_an_unfinished_recording_is_noted(tmp_path: Path) -> 
     data[first.chunk_start_offset + first.chunk_length // 2] ^= 0xFF
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data))
-    result = make_report(bad, tmp_path / "out")
-    note = result.summary["notes"]
-    assert re.search(r"1 corrupt records skipped, [1-9]\d* messages whose channel was "
-                     r"defined only in a corrupt record", note), note
+    # the only channel was defined in that chunk: nothing readable is left, and the
+    # refusal says what was lost, and why
+    with pytest.raises(InputError, match=r"1 corrupt records skipped, [1-9]\d* messages "
+                       r"whose channel was defined only in a corrupt record"):
+        make_report(bad, tmp_path / "out")

@@ -68,6 +68,9 @@ def _iter_recording(path: Path) -> tuple[Iterator[SourceFrame], int | None]:
     except ImportError as err:  # pragma: no cover - the recorder ships with rigd
         raise InputError(f"{path}: reading recordings needs rigd.record ({err})") from err
     recording = open_recording(path)
+    note = recording.unfinished_note()
+    if note is not None:  # analysed as far as it reads, and the user told so
+        print(f"rigd analyze: {note}", file=sys.stderr)
 
     def frames() -> Iterator[SourceFrame]:
         messages = recording.iter(topics=["/camera/image"])

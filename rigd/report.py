@@ -248,6 +248,9 @@ def load(path: Path) -> ReportData:
                               "/camera/frame_info") for tn, _ in rows[topic]]
     t0 = min(times) if times else 0
     data = ReportData(path, counts, t0)
+    note = rec.unfinished_note()
+    if note is not None:
+        data.notes.append(note.removeprefix(f"{path}: "))
     read = rec.last_read
     if read.decode_errors or read.corrupt_records or read.orphan_messages:
         data.notes.append(f"{read.decode_errors} messages did not decode, "

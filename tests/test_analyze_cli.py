@@ -246,3 +246,33 @@ def test_a_folder_with_a_missing_image_keeps_the_others_times(tmp_path: Path) ->
     assert [f.seq for f in frames] == [0, 1, 3, 4]
     assert [f.t_ns for f in frames] == [0, 10_000_000, 30_000_000, 40_000_000]
     assert cam.counters()["seq_gaps"] == 1
+
+
+def test_a_cut_recording_is_read_as_far_as_it_goes_and_said_to_be_unfinished(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        caplog: pytest.LogCaptureFixture) -> None:
+    """Recorded failure: a recording cut (or broken) mid-file was analysed, replayed and
+    reported from its first part, exit 0, without a word about the rest."""
+    from drivers.camera.base import Frame
+    from rigd.record.writer import Recorder
+    from rigd.report import load
+    from rigd.runtime.replay import ReplayCamera
+
+    rec = Recorder(tmp_path / "rec", chunk_size=64 * 1024).start()
+    rng = np.random.default_rng(2)
+    for i in range(40):
+        t = 1_000_000_000 + i * 10_000_000
+        rec.log("/camera/image", Frame(i, t, t, rng.integers(0, 255, (96, 128), np.uint8)),
+                t, t)
+    assert rec.close()
+    whole = rec.paths[0].read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(whole[: len(whole) * 6 // 10])
+    assert main(["analyze", str(cut), "-o", str(tmp_path / "o.csv")]) == 0
+    err = capsys.readouterr().err
+    assert f"{cut}: unfinished recording" in err and f"of {len(whole) * 6 // 10}" in err
+    assert any("unfinished recording" in n for n in load(cut).notes)
+    camera = ReplayCamera(cut, fast=True)
+    camera.open()
+    camera.close()
+    assert any("unfinished recording" in r.getMessage() for r in caplog.records)

@@ -133,6 +133,19 @@ class Recording:
         self._section: _SummarySection | None = None
         self._section_read = False
 
+    def unfinished_note(self) -> str | None:
+        """What a reader of this file is to be told: None if it is finished; else that it
+        is not, and where its reading stops (a crash's torn tail, or a break in the
+        middle: what follows is not read)."""
+        if self.finished or self.salvage is None:
+            return None
+        s = self.salvage
+        unread = (f", the last {s.tail_bytes} bytes not read ({s.stop_reason})"
+                  if s.tail_bytes else "")
+        return (f"{self.path}: unfinished recording (no summary): read to byte "
+                f"{s.complete_bytes} of {s.file_bytes}{unread}; `rigd recover` writes a "
+                "finished copy of what is readable")
+
     @property
     def indexed(self) -> bool:
         """True if read through its summary and chunk index (`make_reader`)."""

@@ -144,6 +144,9 @@ class ReplayCamera(Camera):
         if self._recording is not None:
             return  # reopened after a (replayed) disconnect: continue where we were
         self._recording = open_recording(self.path)
+        note = self._recording.unfinished_note()
+        if note is not None:  # replayed as far as it reads, and the user told so
+            log.warning("%s", note)
         if IMAGE_TOPIC not in self._recording.topics():
             raise InputError(f"{self.path}: no {IMAGE_TOPIC} messages to replay")
         self._messages = self._framed(self._recording.iter([IMAGE_TOPIC, *SENSOR_TOPICS]))

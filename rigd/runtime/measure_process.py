@@ -184,6 +184,8 @@ class _ChildState:
     shm: SharedMemory | None = None
     futures: dict[int, Any] = field(default_factory=dict)
     slots: dict[int, int] = field(default_factory=dict)  # token -> the ring slot it is in
+    #: extractions not finished yet (still reading their ring), whoever holds their future
+    extracting: set[Any] = field(default_factory=set)
 
     def drop(self, token: int) -> None:
         """Frame `token`'s extraction will not be asked for: cancelled if it has not
@@ -304,7 +306,10 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
             if isinstance(msg, _Stop):
                 break
             if isinstance(msg, _Extract):
-                state.futures[msg.token] = pool.submit(extract, msg)
+                fut = pool.submit(extract, msg)
+                state.extracting.add(fut)
+                fut.add_done_callback(state.extracting.discard)
+                state.futures[msg.token] = fut
                 state.slots[msg.token] = msg.slot
                 if len(state.futures) > _MAX_PENDING:
                     # a frame the daemon never asked the sample of (it gave up on it) would
@@ -321,7 +326,7 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
                 # before it is let go (closed under a copy in flight, the child died of
                 # SIGSEGV now and then when the frames grew; a frame still queued was
                 # read from the new ring, BAD_FRAME)
-                futures_wait(list(state.futures.values()))
+                futures_wait(state.extracting.copy())  # (the ordered thread may hold some)
                 _attach(state, msg)
     except (EOFError, OSError):
         pass  # the daemon is gone: nothing left to measure for

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -151,6 +152,22 @@ def _calibration_for(path: Path, size: tuple[int, int]) -> Path:
     return path
 
 
+def _image_recording(directory: Path, n: int, size: tuple[int, int], seed: int,
+                     **recorder: Any) -> Path:
+    """A finished recording of `n` random frames of `size` (w, h), 10 ms apart."""
+    from drivers.camera.base import Frame
+    from rigd.record.writer import Recorder
+
+    rec = Recorder(directory, **recorder).start()
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        t = 1_000_000_000 + i * 10_000_000
+        image = rng.integers(0, 255, (size[1], size[0]), np.uint8)
+        rec.log("/camera/image", Frame(i, t, t, image), t, t)
+    assert rec.close()
+    return rec.paths[0]
+
+
 def test_the_configs_calibration_is_applied(tmp_path: Path,
                                             capsys: pytest.CaptureFixture[str]) -> None:
     """`--config`'s [calibration] file is used (recorded failure: ignored, a distorted
@@ -171,18 +188,9 @@ def test_the_configs_calibration_is_applied(tmp_path: Path,
 
 def test_a_recording_is_measured_with_the_calibration_it_was_made_with(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from drivers.camera.base import Frame
-    from rigd.record.writer import Recorder
-
     cal = _calibration_for(tmp_path / "cal.json", (128, 96))
-    rec = Recorder(tmp_path / "rec", config={"calibration": {"file": str(cal)}}).start()
-    rng = np.random.default_rng(1)
-    for i in range(3):
-        t = 1_000_000_000 + i * 10_000_000
-        rec.log("/camera/image", Frame(i, t, t, rng.integers(0, 255, (48, 64), np.uint8)),
-                t, t)
-    assert rec.close()
-    path = rec.paths[0]
+    path = _image_recording(tmp_path / "rec", 3, (64, 48), 1,
+                            config={"calibration": {"file": str(cal)}})
     assert main(["analyze", str(path), "-o", str(tmp_path / "o.csv")]) == 2
     err = capsys.readouterr().err
     assert "64x48" in err and "128x96" in err  # the recorded calibration was applied
@@ -253,19 +261,11 @@ def test_a_cut_recording_is_read_as_far_as_it_goes_and_said_to_be_unfinished(
         caplog: pytest.LogCaptureFixture) -> None:
     """Recorded failure: a recording cut (or broken) mid-file was analysed, replayed and
     reported from its first part, exit 0, without a word about the rest."""
-    from drivers.camera.base import Frame
-    from rigd.record.writer import Recorder
     from rigd.report import load
     from rigd.runtime.replay import ReplayCamera
 
-    rec = Recorder(tmp_path / "rec", chunk_size=64 * 1024).start()
-    rng = np.random.default_rng(2)
-    for i in range(40):
-        t = 1_000_000_000 + i * 10_000_000
-        rec.log("/camera/image", Frame(i, t, t, rng.integers(0, 255, (96, 128), np.uint8)),
-                t, t)
-    assert rec.close()
-    whole = rec.paths[0].read_bytes()
+    whole = _image_recording(tmp_path / "rec", 40, (128, 96), 2,
+                             chunk_size=64 * 1024).read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(whole[: len(whole) * 6 // 10])
     assert main(["analyze", str(cut), "-o", str(tmp_path / "o.csv")]) == 0

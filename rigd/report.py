@@ -214,14 +214,9 @@ def load(path: Path) -> ReportData:
     if not path.is_file():  # a FIFO or a device: opening it could block forever
         raise InputError(f"{path}: not a regular file, not a recording")
     rec = open_recording(path)
-    counted = ReadCounters()  # an unfinished file's: what its reading skipped
+    counted = ReadCounters()  # what its reading skipped, if it was read to count
     try:
-        if rec.finished:
-            counts = rec.message_counts()
-        else:
-            for _ in rec.iter_raw(counters=counted):
-                pass
-            counts = dict(sorted(counted.by_topic.items()))
+        counts = rec.message_counts(counters=counted)
     except Exception as err:  # corrupt beyond what the reader salvages
         raise InputError(f"{path}: not a readable recording: {err}") from err
     if not any(counts.values()):  # six figures of nothing would look like a report

@@ -146,7 +146,9 @@ def _measurement_setup(args: argparse.Namespace) -> tuple[Any, Any, str]:
             calibration = load_calibration(cfg)
             source = f"{cfg.calibration.file}, from {args.config} [calibration] file"
     elif args.input.suffix.lower() == ".mcap" and args.input.is_file():
-        recorded = _recorded_config(args.input)
+        from rigd.record.reader import open_recording
+
+        recorded = open_recording(args.input).recorded_config() or {}
         measure = recorded.get("measure")
         if isinstance(measure, dict):
             config = MeasureConfig.from_mapping(dict(measure), f"{args.input} (its config)",
@@ -164,20 +166,6 @@ def _measurement_setup(args: argparse.Namespace) -> tuple[Any, Any, str]:
         calibration = Calibration.load(args.calibration)
         source = str(args.calibration)
     return config, calibration, source
-
-
-def _recorded_config(path: Path) -> dict[str, Any]:
-    """The configuration a recording was made with (its `rigd` metadata), or {}."""
-    import json
-
-    from rigd.record.reader import open_recording
-
-    meta = open_recording(path).metadata().get("rigd", {})
-    try:
-        cfg = json.loads(meta["config"])
-    except (KeyError, TypeError, ValueError):
-        return {}
-    return cfg if isinstance(cfg, dict) else {}
 
 
 def _check_writable(path: Path, option: str) -> None:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import heapq
 import io
+import json
 import logging
 import os
 import struct
@@ -175,8 +176,9 @@ class Recording:
     def _schema_name(schema: Schema | None) -> str:
         return schema.name if schema is not None else ""
 
-    def message_counts(self) -> dict[str, int]:
-        """Messages per topic: from the statistics if finished, else by reading."""
+    def message_counts(self, *, counters: ReadCounters | None = None) -> dict[str, int]:
+        """Messages per topic: from the statistics if finished, else by reading (what the
+        reading skipped counted in `counters`)."""
         if self._summary is not None and self._summary.statistics is not None:
             channels = self._summary.channels
             out: dict[str, int] = {}
@@ -184,10 +186,27 @@ class Recording:
                 if cid in channels:
                     out[channels[cid].topic] = out.get(channels[cid].topic, 0) + n
             return dict(sorted(out.items()))
-        counters = ReadCounters()
+        counters = counters if counters is not None else ReadCounters()
         for _ in self.iter_raw(counters=counters):
             pass
         return dict(sorted(counters.by_topic.items()))
+
+    def recorded_config(self) -> dict[str, Any] | None:
+        """The configuration the file was recorded with (its ``rigd`` metadata), if it has
+        one; one that does not parse is warned about and not used."""
+        meta = self.metadata().get("rigd", {})
+        if "config" not in meta:
+            return None
+        try:
+            cfg = json.loads(meta["config"])
+        except ValueError as err:
+            cfg = err
+        if not isinstance(cfg, dict):
+            log.warning("%s: the configuration recorded in it is unreadable (%s): not used, "
+                        "the default measurement instead", self.path,
+                        cfg if isinstance(cfg, ValueError) else type(cfg).__name__)
+            return None
+        return cfg
 
     def metadata(self, *, counters: ReadCounters | None = None) -> dict[str, dict[str, str]]:
         """Metadata records by name (the recorder writes ``rigd``: version, config).

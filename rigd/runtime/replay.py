@@ -27,7 +27,6 @@ reference slip is computed again, not copied (the recorded one is left out).
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import time
 from collections.abc import Callable, Iterator, Mapping
@@ -161,20 +160,7 @@ class ReplayCamera(Camera):
 
     def recorded_config(self) -> dict[str, Any] | None:
         """The configuration stored in the recording's `rigd` metadata, if any."""
-        rec = self._recording or open_recording(self.path)
-        meta = rec.metadata().get("rigd", {})
-        if "config" not in meta:
-            return None
-        try:
-            cfg = json.loads(meta["config"])
-        except ValueError as err:
-            cfg = err
-        if not isinstance(cfg, dict):
-            log.warning("%s: the configuration recorded in it is unreadable (%s): replayed "
-                        "with the default measurement", self.path,
-                        cfg if isinstance(cfg, ValueError) else type(cfg).__name__)
-            return None
-        return cfg
+        return (self._recording or open_recording(self.path)).recorded_config()
 
     def _framed(self, messages: Iterator[Message]) -> Iterator[Message]:
         """`messages` less the sensor messages a silence longer than `max_gap_s` cuts off

@@ -37,7 +37,7 @@ from rigd.canbus.e2e import SLIP_DATA_ID, STATUS_DATA_ID, E2eReceiver, E2eStatus
 from rigd.config import Config, parse_config
 from rigd.measure.types import Reason
 from rigd.record.reader import open_recording
-from rigd.runtime.daemon import Daemon, format_summary
+from rigd.runtime.daemon import Daemon, RunSummary, format_summary
 from rigd.runtime.pipeline import EventKind, Output
 
 DB = load_dbc()
@@ -316,6 +316,25 @@ def _fault_config(tmp_path: Path, camera: dict[str, Any], extra: str = "") -> tu
     return parse_config(text, "fault.toml"), channel
 
 
+def _run_until(daemon: Daemon, brake: BrakeController, done: Callable[[Frame], bool],
+               seen: list[Output] | None = None) -> RunSummary:
+    """Run a daemon on a virtual-clock camera until a published frame is `done`, then stop
+    it and the brake controller; every output published is appended to `seen`."""
+
+    class Watch:
+        def publish(self, out: Output) -> None:
+            if seen is not None:
+                seen.append(out)
+            if out.kind is EventKind.FRAME and out.frame is not None and done(out.frame):
+                daemon.request_stop()
+
+    daemon._extra.append(Watch())
+    try:
+        return daemon.run(duration_s=60)
+    finally:
+        brake.stop()
+
+
 def test_configured_can_ids_and_recording_settings_reach_the_bus_and_the_file(
         tmp_path: Path) -> None:
     """`[can] slip_id`/`status_id` are the identifiers the brake controller hears (the E2E
@@ -334,18 +353,8 @@ def test_configured_can_ids_and_recording_settings_reach_the_bus_and_the_file(
         "ids.toml")
     cam = SimCamera("constant", fps=25.0, realtime=False, duration_s=2.0)
     brake = BrakeController(channel)
-    daemon = Daemon(cfg, camera=cam, lossless=True)
-
-    class StopAfter:
-        def publish(self, out: Output) -> None:
-            if out.frame is not None and out.frame.seq >= 40:
-                daemon.request_stop()
-
-    daemon._extra.append(StopAfter())
-    try:
-        summary = daemon.run(duration_s=60)
-    finally:
-        brake.stop()
+    summary = _run_until(Daemon(cfg, camera=cam, lossless=True), brake,
+                         lambda frame: frame.seq >= 40)
     ids = {h.msg.arbitration_id for h in brake.heard}
     assert {0x200, 0x201} <= ids and not {SLIP_ID, STATUS_ID} & ids
     slip = DB.get_message_by_name("RigdSlip")
@@ -371,21 +380,9 @@ def test_camera_stall_and_disconnect_then_valid_again(tmp_path: Path) -> None:
     cam = SimCamera("slow-drive", fps=25.0, realtime=False,
                     stall_s=(0.5, 0.8), disconnect_s=(1.3, 1.6), duration_s=4.0)
     brake = BrakeController(channel)
-    daemon = Daemon(cfg, camera=cam, lossless=True)
     seen: list[Output] = []
-
-    class Watch:
-        def publish(self, out: Output) -> None:
-            seen.append(out)
-            if out.kind is EventKind.FRAME and out.frame is not None \
-                    and cam.trigger_time_s(out.frame.seq) > 2.1:
-                daemon.request_stop()
-
-    daemon._extra.append(Watch())
-    try:
-        summary = daemon.run(duration_s=60)
-    finally:
-        brake.stop()
+    summary = _run_until(Daemon(cfg, camera=cam, lossless=True), brake,
+                         lambda frame: cam.trigger_time_s(frame.seq) > 2.1, seen)
     frames = brake.decoded(SLIP_ID)
     assert len(frames) == summary.samples == len(seen)
     assert set(brake.e2e(SLIP_ID, SLIP_DATA_ID)[1:]) == {E2eStatus.OK}

@@ -125,7 +125,8 @@ def test_a_frame_days_late_comes_after_a_bounded_stall(tmp_path: Path) -> None:
 def test_a_camera_stall_with_sensors_running_keeps_its_recorded_time(tmp_path: Path) -> None:
     """Frames stop for 1.5 s while GPS goes on at 20 Hz: no silence, so nothing is skipped
     or shortened, even with a `max_gap_s` shorter than the stall; the stall lasts as
-    recorded."""
+    recorded, and it is a stall: each 0.1 s read times out, the GPS messages coming in
+    meanwhile notwithstanding (they had kept one read waiting the whole 1.5 s)."""
     frames = [*_frames(10), *_frames(10, T0_NS + 9 * FRAME_NS + 1_500_000_000)]
     gps = list(range(T0_NS, frames[-1], 50_000_000))
     got, cam = _replay(_recording(tmp_path, frames, gps), max_gap_s=0.5)
@@ -133,6 +134,7 @@ def test_a_camera_stall_with_sensors_running_keeps_its_recorded_time(tmp_path: P
     assert got.gps_seqs == list(range(len(gps)))
     assert cam.skipped_unframed == 0 and cam.gaps_shortened == 0
     assert 1.5 < got.seconds < 3.0  # the recorded 1.5 s stall, not 0.5 s
+    assert 12 <= got.stalls <= 15  # 1.5 s in 0.1 s reads (one each side may be cut short)
 
 
 def test_rigd_replay_paced_of_a_wild_gps_timestamp_finishes(tmp_path: Path) -> None:

@@ -15,7 +15,8 @@ silence cuts off from every frame (before the first frame, after the last, or be
 such silences) are skipped, counted in `skipped_unframed` and warned about, in both modes.
 A frame is never skipped: paced, a silence before one is replayed as a `max_gap_s` stall
 (`gaps_shortened`). A camera stall while the sensors go on is no silence and keeps its
-recorded length.
+recorded length; it is a stall as it was live (a read's timeout counts from the call,
+whatever sensor messages are forwarded meanwhile).
 
 Sensor messages (GPS, laser, WFT, and the recorded reference slip) are passed to
 `on_message` in recorded order as the frames around them are read. The daemon turns the
@@ -219,14 +220,18 @@ class ReplayCamera(Camera):
     def _read_internal(self, timeout_s: float) -> Frame:
         if self._messages is None:
             raise EndOfStream(f"{self.path}: not open")
+        # The timeout counts from the call, as a camera's does: sensor messages forwarded
+        # meanwhile do not extend it (a camera stall with the sensors running is a stall)
+        deadline_ns = time.monotonic_ns() + round(timeout_s * 1e9)
         while True:
             msg = self._next()
             if msg is None:
                 raise EndOfStream(f"{self.path}: end of recording")
             topic, log_ns, pub_ns, obj = msg
-            if not self.fast and not self._wait_until(log_ns, timeout_s):
+            if not self.fast and not self._wait_until(log_ns, deadline_ns):
                 self._pending = msg  # not due yet: a stall, as it was when recorded
-                raise CameraTimeout(f"{self.path}: recorded gap")
+                raise CameraTimeout(f"{self.path}: no frame recorded within "
+                                    f"{timeout_s:g} s")
             if topic != IMAGE_TOPIC:
                 if self._on_message is not None:
                     self._on_message(topic, log_ns, pub_ns, obj)
@@ -243,10 +248,11 @@ class ReplayCamera(Camera):
                 status=FrameStatus.OK,
             )
 
-    def _wait_until(self, log_ns: int, timeout_s: float) -> bool:
+    def _wait_until(self, log_ns: int, deadline_ns: int) -> bool:
         """Sleep until the message is due (recorded offset from the first, a silence longer
-        than `max_gap_s` counted as `max_gap_s`); False if it is more than `timeout_s` away
-        (then only `timeout_s` was slept: it is asked again for the same message)."""
+        than `max_gap_s` counted as `max_gap_s`); False if it is due after `deadline_ns`
+        (monotonic; then it slept until the deadline: it is asked again for the same
+        message)."""
         now = time.monotonic_ns()
         if self._t0_rec_ns is None:
             self._t0_rec_ns = log_ns
@@ -261,10 +267,9 @@ class ReplayCamera(Camera):
                         "%g s", self.path, silence_s, log_ns, self.max_gap_s)
         self._last_rec_ns = log_ns
         due = self._t0_host_ns + (log_ns - self._t0_rec_ns)
-        wait_s = (due - now) * 1e-9
-        if wait_s > timeout_s:
-            time.sleep(timeout_s)
+        if due > deadline_ns:
+            time.sleep(max(0, deadline_ns - now) * 1e-9)
             return False
-        if wait_s > 0:
-            time.sleep(wait_s)
+        if due > now:
+            time.sleep((due - now) * 1e-9)
         return True

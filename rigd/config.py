@@ -88,6 +88,14 @@ class PipelineConfig:
     #: two cores -5 starved the camera's reader and renderer (frames dropped in 2 of 3 A/B
     #: runs, none at 0). Threads inside a process are never reniced: drivers/priority.py
     measure_nice: int = field(default=0, metadata=_range(-20, 19))
+    #: the measurement process alone on one CPU (`measure_cpu`), the rest of the rig (the
+    #: daemon's threads, the simulated camera's renderer) on the other CPUs the daemon may
+    #: use, so its updates never wait behind them (drivers/cpu_affinity.py; `rigd bench`
+    #: 60 s on two cores: frame-to-CAN p99 15 ms against 26 ms shared). Skipped, and said,
+    #: with fewer than two CPUs or without the measurement process
+    isolate_measure: bool = True
+    #: the CPU the measurement process gets; -1: the highest-numbered the daemon may use
+    measure_cpu: int = field(default=-1, metadata=_range(-1, 4095))
     #: the measurement process's estimator overlaps its tyre and road tracking and the next
     #: pair's keypoint detection on two threads (true) or runs them in turn (false: the
     #: same results). Off by default: on the simulated rig's two busy cores the threads

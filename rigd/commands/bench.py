@@ -89,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
     if summary.error:
         return 1  # a pipeline thread died: systemd's Restart=on-failure must see it
     print(f"workers {cfg.pipeline.workers}, queue depth {cfg.pipeline.queue_depth}, "
-          f"recording {'off' if args.no_record else f'on ({rec_bytes / mib:.0f} MiB)'}")
+          f"recording {'off' if args.no_record else f'on ({rec_bytes / mib:.0f} MiB)'}; "
+          f"{summary.cpus or 'every process on every CPU (not isolated)'}")
     print(f"RSS MiB: start {summary.rss_start_bytes / mib:.1f}, "
           f"end {summary.rss_end_bytes / mib:.1f}", end="")
     growth_mib = float("nan")

@@ -33,6 +33,7 @@ import can
 from drivers.camera import open_camera
 from drivers.camera.base import Camera
 from drivers.camera.errors import BackendUnavailable, CameraError
+from drivers.cpu_affinity import allowed_cpus, cpu_list, pin_process
 from rigd.canbus.error_frames import BusState, BusStateTracker
 from rigd.canbus.link_state import LinkState, LinkStateError, LinkStatePoller
 from rigd.config import Config, to_dict
@@ -124,6 +125,8 @@ class RunSummary:
     overload: int = 0
     #: invalid samples by reason name: a measurement's BAD_FRAME as well as the camera's
     invalid_by_reason: dict[str, int] = field(default_factory=dict)
+    #: where the processes ran (`CpuSplit.describe`; empty: not isolated)
+    cpus: str = ""
 
     @property
     def fps(self) -> float:
@@ -142,11 +145,47 @@ _NO_CALIBRATION = ("%s: [calibration] file is empty: frames are measured without
                    "points wrong; make one with `rigd calibrate`")
 
 
-def build_estimator(cfg: Config, *, lossless: bool = False) -> Estimator:
+@dataclass(frozen=True, slots=True)
+class CpuSplit:
+    """The measurement process's CPU, and the others for the rest of the rig."""
+
+    measure: frozenset[int]
+    rest: frozenset[int]
+
+    def describe(self) -> str:
+        return (f"measurement process on CPU {cpu_list(self.measure)} alone, the rest of "
+                f"the rig on {cpu_list(self.rest)}")
+
+
+def plan_cpu_split(cfg: Config) -> CpuSplit | None:
+    """`[pipeline] isolate_measure`: the CPU of the measurement process and those of the
+    rest, from the CPUs this process may run on; None (logged) where there is nothing to
+    split (one CPU, no affinities on this platform, or the measurement in-process).
+    ConfigError naming `pipeline.measure_cpu` if that CPU is not one of them."""
+    p = cfg.pipeline
+    if not (p.isolate_measure and p.measure_process):
+        return None
+    allowed = allowed_cpus()
+    if len(allowed) < 2:
+        log.info("[pipeline] isolate_measure: this process may run on %s CPU(s) (%s): "
+                 "the measurement process shares it", len(allowed) or "no known",
+                 cpu_list(allowed))
+        return None
+    cpu = max(allowed) if p.measure_cpu < 0 else p.measure_cpu
+    if cpu not in allowed:
+        raise ConfigError(cfg.source, "pipeline.measure_cpu",
+                          f"CPU {cpu} is not one this process may run on "
+                          f"({cpu_list(allowed)}); -1 picks the highest of them")
+    return CpuSplit(frozenset({cpu}), allowed - {cpu})
+
+
+def build_estimator(cfg: Config, *, lossless: bool = False,
+                    cpus: frozenset[int] | None = None) -> Estimator:
     """The measurement's stateful estimator, configured from `[measure]` and `[calibration]`:
-    in a process of its own (`[pipeline] measure_process`, started here) or in this one.
-    Live, its bootstrapping pairs run beside the stream (`[pipeline] bootstrap_aside`);
-    `lossless` (replay --fast): every frame measured in turn, the output deterministic."""
+    in a process of its own (`[pipeline] measure_process`, started here; on `cpus` if
+    given) or in this one. Live, its bootstrapping pairs run beside the stream
+    (`[pipeline] bootstrap_aside`); `lossless` (replay --fast): every frame measured in
+    turn, the output deterministic."""
     from rigd.measure.config import MeasureConfig
 
     measure = MeasureConfig.from_mapping(dict(cfg.measure.overrides), cfg.source, "measure")
@@ -164,7 +203,7 @@ def build_estimator(cfg: Config, *, lossless: bool = False) -> Estimator:
         # child's, waking its workers for small calls) on the rig's two busy cores.
         return MeasureProcess(measure, calibration, workers=cfg.pipeline.workers,
                               debug=cfg.view.mode != "off", cv_threads=1,
-                              nice=cfg.pipeline.measure_nice,
+                              nice=cfg.pipeline.measure_nice, cpus=cpus,
                               overlap=cfg.pipeline.measure_overlap,
                               bootstrap_aside=aside).start()
     # imported only here: with the measurement process, this process never loads the
@@ -269,6 +308,8 @@ class Daemon:
         self.recorder: Any = None
         self.view: Any = None  # rigd.view.LiveViewPublisher when [view] is on
         self.pipeline: Pipeline | None = None
+        #: the measurement process's CPU and the rest's, once isolated (`_isolate`)
+        self.cpu_split: CpuSplit | None = None
         self._closers: list[tuple[str, Callable[[], Any]]] = []
         self._threads: list[threading.Thread] = []
         self._sender: Any = None
@@ -304,7 +345,11 @@ class Daemon:
 
         # the camera first: a bad option is reported before the measurement process starts
         camera = self._camera or build_camera(cfg)
-        estimator = self._estimator or build_estimator(cfg, lossless=self._lossless)
+        split = plan_cpu_split(cfg) if self._estimator is None else None
+        estimator = self._estimator or build_estimator(
+            cfg, lossless=self._lossless, cpus=None if split is None else split.measure)
+        if split is not None:
+            self._isolate(split)
         close_estimator = getattr(estimator, "close", None)
         if self._estimator is None and close_estimator is not None:
             self._closers.append(("measurement process", close_estimator))
@@ -462,6 +507,16 @@ class Daemon:
             self.notifier.close()
         return self._summary(elapsed, rss_start)
 
+    def _isolate(self, split: CpuSplit) -> None:
+        """This process's threads, those it starts later and its children (the simulated
+        camera's renderer) off the measurement's CPU; back where they were at close (a
+        test process goes on after the daemon)."""
+        before = allowed_cpus()
+        if pin_process(split.rest):
+            self.cpu_split = split
+            log.info("%s", split.describe())
+            self._closers.insert(0, ("CPU affinity", lambda: pin_process(before)))
+
     def _close_all(self) -> None:
         for name, close in reversed(self._closers):
             try:
@@ -509,6 +564,7 @@ class Daemon:
             can_rx=dict(self.can_rx),
             can_bus=self.can_bus.as_dict(),
             invalid_by_reason=s.invalid_by_reason,
+            cpus="" if self.cpu_split is None else self.cpu_split.describe(),
         )
 
     # -- CAN receive ------------------------------------------------------------------

@@ -16,9 +16,9 @@ small. Protocol (two pipes):
   features in the child's worker pool), `_Update(token, t_ns, frame, req)`, `_Invalid(t_ns,
   frame, reason, req)` (in frame order, as the pipeline calls them), `_Discard(token)`
   (frame `token` will not be measured: the pipeline shed it), `_Stop()`.
-* child -> parent, read by the ordered stage only: `_Ready(pid, nice)`, then one `_Result`
-  per `_Update` / `_Invalid`, in order, carrying its request's `req`, or `_Failed(text)`
-  before exiting.
+* child -> parent, read by the ordered stage only: `_Ready(pid, nice, cpus)`, then one
+  `_Result` per `_Update` / `_Invalid`, in order, carrying its request's `req`, or
+  `_Failed(text)` before exiting.
 
 Updates may be pipelined (`submit_update` / `submit_invalid`, then `collect` each ticket
 in turn): the next frame's request reaches the child while the parent still reads,
@@ -57,6 +57,7 @@ from typing import Any, overload
 import numpy as np
 import numpy.typing as npt
 
+from drivers.cpu_affinity import cpu_list
 from rigd.errors import RigdError
 from rigd.measure.types import Reason, SlipSample
 from rigd.runtime.rate_log import RateLimitedLog
@@ -133,6 +134,7 @@ class _Stop:
 class _Ready:
     pid: int
     nice: int  # the child's niceness once it applied `nice` (or failed to)
+    cpus: tuple[int, ...]  # the CPUs it may run on once it applied `cpus` (or failed to)
 
 
 @dataclass(frozen=True, slots=True)
@@ -200,7 +202,8 @@ class _ChildState:
 
 
 def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: bool,
-                cv_threads: int | None, nice: int, overlap: bool, bootstrap_aside: bool,
+                cv_threads: int | None, nice: int, cpus: frozenset[int] | None,
+                overlap: bool, bootstrap_aside: bool,
                 requests: Connection, replies: Connection) -> None:
     """Build the estimator, then serve: extractions in a pool, updates in order."""
     # Ctrl-C and a service stop reach the whole process group / cgroup: they are for the
@@ -208,11 +211,15 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
     # then stops it; if the daemon dies instead, the pipe's EOF ends this process.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    # Before any thread starts (the pool's, OpenCV's): they inherit this thread's priority.
-    # Refused (no privilege): the daemon logs it from _Ready.nice, naming the config key.
+    # Before any thread starts (the pool's, OpenCV's): they inherit this thread's priority
+    # and CPUs. Refused (no privilege, a CPU outside the cpuset): the daemon logs it from
+    # _Ready, naming the config key.
+    from drivers.cpu_affinity import allowed_cpus, pin_calling_thread
     from drivers.priority import change_own_priority
 
     change_own_priority(nice, warn=False)
+    if cpus:
+        pin_calling_thread(cpus)
     import queue
     from concurrent.futures import ThreadPoolExecutor
     from concurrent.futures import wait as futures_wait
@@ -299,7 +306,8 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
 
     worker = threading.Thread(target=ordered_loop, name="measure-ordered", daemon=True)
     try:
-        replies.send(_Ready(os.getpid(), os.getpriority(os.PRIO_PROCESS, 0)))
+        replies.send(_Ready(os.getpid(), os.getpriority(os.PRIO_PROCESS, 0),
+                            tuple(sorted(allowed_cpus()))))
         worker.start()
         while True:
             msg = requests.recv()
@@ -367,8 +375,8 @@ class MeasureProcess:
     def __init__(self, config: Any = None, calibration: Any = None, *, seed: int = 0,
                  workers: int = 2, slots: int = 8, debug: bool = False,
                  cv_threads: int | None = None, start_timeout_s: float = _START_TIMEOUT_S,
-                 hang_s: float = 5.0, nice: int = 0, overlap: bool = True,
-                 bootstrap_aside: bool = False,
+                 hang_s: float = 5.0, nice: int = 0, cpus: frozenset[int] | None = None,
+                 overlap: bool = True, bootstrap_aside: bool = False,
                  start_notice_s: float = _START_NOTICE_S) -> None:
         if slots < 2:
             raise MeasureProcessError(f"measurement process: slots must be >= 2, got {slots}")
@@ -384,6 +392,10 @@ class MeasureProcess:
         #: priority, where permitted; drivers/priority.py), and what it got (`child_nice`)
         self.nice = int(nice)
         self.child_nice: int | None = None
+        #: the CPUs the child runs on (None: those of the thread that starts it;
+        #: drivers/cpu_affinity.py), and those it got (`child_cpus`)
+        self.cpus = frozenset(cpus) if cpus else None
+        self.child_cpus: tuple[int, ...] | None = None
         #: the child's estimator overlaps its OpenCV steps on two threads (estimator.py
         #: set_step_overlap); off: the same results, less CPU on busy cores
         self.overlap = bool(overlap)
@@ -465,7 +477,8 @@ class MeasureProcess:
         rep_r, rep_w = ctx.Pipe(duplex=False)
         proc = ctx.Process(target=_child_main, name="rigd-measure", daemon=True,
                            args=(self.config, self.calibration, self.seed, self.workers,
-                                 self.debug, self.cv_threads, self.nice, self.overlap,
+                                 self.debug, self.cv_threads, self.nice, self.cpus,
+                                 self.overlap,
                                  self.bootstrap_aside, req_r, rep_w))
         proc.start()
         req_r.close()  # the child's ends: ours would hide the child's exit (no EOF)
@@ -495,6 +508,11 @@ class MeasureProcess:
                         "([pipeline] measure_nice %+d): raising a priority needs root, "
                         "CAP_SYS_NICE or LimitNICE= in the service", msg.nice, wanted,
                         self.nice)
+        self.child_cpus = msg.cpus
+        if self.cpus and set(msg.cpus) != self.cpus and self.restarts == 0:
+            log.warning("measurement process runs on CPUs %s, not %s as asked ([pipeline] "
+                        "measure_cpu): outside this process's cpuset?", cpu_list(msg.cpus),
+                        cpu_list(self.cpus))
         self._release_ring_locked()  # a new child attaches a new ring
 
     def _stop_child_locked(self) -> None:

@@ -207,13 +207,7 @@ def load(path: Path) -> ReportData:
     """Read the series the figures need (images are read later, only the few needed)."""
     from rigd.record.reader import ReadCounters, open_recording
 
-    if path.is_dir():
-        raise InputError(f"{path}: is a directory, not a recording (give one .mcap file)")
-    if not path.exists():
-        raise InputError(f"{path}: no such recording")
-    if not path.is_file():  # a FIFO or a device: opening it could block forever
-        raise InputError(f"{path}: not a regular file, not a recording")
-    rec = open_recording(path)
+    rec = open_recording(path)  # a directory, a FIFO, a missing file: InputError naming it
     counted = ReadCounters()  # what its reading skipped, if it was read to count
     try:
         counts = rec.message_counts(counters=counted)

@@ -154,6 +154,24 @@ def test_missing_file_is_an_input_error(tmp_path: Path) -> None:
         open_recording(tmp_path / "nothing.mcap")
 
 
+@pytest.mark.parametrize("command", [["replay"], ["replay", "--fast"], ["recover"],
+                                     ["analyze", "-o", "out.csv"]])
+def test_a_directory_or_fifo_given_as_the_recording_is_named_as_one(
+        tmp_path: Path, command: list[str], capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every command reading a recording: a directory was `[Errno 21] Is a directory`;
+    a FIFO would have blocked the command until a writer came."""
+    folder = tmp_path / "run.mcap"
+    folder.mkdir()
+    fifo = tmp_path / "pipe.mcap"
+    os.mkfifo(fifo)
+    monkeypatch.chdir(tmp_path)  # analyze's out.csv
+    for path, said in ((folder, "is a directory"), (fifo, "not a regular file")):
+        assert rigd_main([*command, str(path)]) == 2
+        err = capsys.readouterr().err
+        assert str(path) in err and said in err and "Errno" not in err
+
+
 def _small_recording(tmp_path: Path, n: int = 12, compression: str = "none") -> Path:
     # about two frames per chunk
     with Recorder(tmp_path, chunk_size=600_000, compression=compression) as rec:

@@ -533,6 +533,12 @@ def open_recording(path: str | os.PathLike[str], *, salvage: bool = False) -> Re
     unreadable. With `salvage`, even a finished file is read record by record (skipping
     corrupt chunks instead of failing), as `recover` does."""
     p = Path(path)
+    if p.is_dir():  # `[Errno 21] Is a directory` said less
+        raise InputError(f"{p}: is a directory, not a recording (give one .mcap file)")
+    if not p.exists():
+        raise InputError(f"{p}: no such recording")
+    if not p.is_file():  # a FIFO or a device: opening it could block forever
+        raise InputError(f"{p}: not a regular file, not a recording")
     try:
         f = open(p, "rb")  # noqa: SIM115  (closed by the `with` below; open errors named)
     except OSError as err:

@@ -1,10 +1,12 @@
 """The measurement process alone on a CPU, the rest of the rig on the others
-([pipeline] isolate_measure; drivers/cpu_affinity.py), and everything back where it was
-when the daemon closes."""
+([pipeline] isolate_measure; drivers/cpu_affinity.py), the start-up objects out of the
+garbage collector's walks (drivers/gc_freeze.py), and everything back as it was when the
+daemon closes."""
 
 from __future__ import annotations
 
 import dataclasses
+import gc
 import os
 import threading
 import uuid
@@ -98,10 +100,12 @@ class _Spy:
         self.daemon = daemon
         self.ordered_cpus: set[int] | None = None
         self.child_cpus: set[int] | None = None
+        self.frozen = 0  # objects out of the garbage collector's walks, during the run
 
     def publish(self, out: Output) -> None:
         self.daemon.request_stop()  # one look is enough
         if self.ordered_cpus is None:
+            self.frozen = gc.get_freeze_count()
             self.ordered_cpus = os.sched_getaffinity(0)
             pipeline = self.daemon.pipeline
             assert pipeline is not None
@@ -110,7 +114,7 @@ class _Spy:
 
 
 @needs_two
-def test_the_daemon_isolates_its_measurement_and_restores_affinity_at_close(
+def test_the_daemon_isolates_its_measurement_and_restores_all_at_close(
         tmp_path: Path) -> None:
     cfg = parse_config(
         f'[can]\ninterface = "virtual"\nchannel = "aff-{uuid.uuid4().hex}"\n'
@@ -126,3 +130,6 @@ def test_the_daemon_isolates_its_measurement_and_restores_affinity_at_close(
     assert spy.ordered_cpus == MINE - {measure}
     assert f"CPU {measure} alone" in summary.cpus
     assert os.sched_getaffinity(0) == MINE  # the test process goes on as it was
+    # its start-up objects were frozen while it ran (drivers/gc_freeze.py), thawed after
+    assert spy.frozen > 1000 and gc.get_freeze_count() == 0
+

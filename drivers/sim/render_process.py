@@ -43,6 +43,7 @@ from typing import NoReturn
 import numpy as np
 import numpy.typing as npt
 
+from drivers.gc_freeze import freeze_startup_objects
 from drivers.priority import change_own_priority
 from drivers.sim.config import SceneConfig
 
@@ -138,6 +139,7 @@ def _serve(config: SceneConfig, shm_name: str, slots: int, shape: tuple[int, int
         return
     todo: deque[_Render] = deque()
     floor = -1
+    freeze_startup_objects()  # no full collection's walk (tens of ms) between frames
     try:
         conn.send(_Ready(os.getpid()))
         while True:

@@ -34,6 +34,7 @@ from drivers.camera import open_camera
 from drivers.camera.base import Camera
 from drivers.camera.errors import BackendUnavailable, CameraError
 from drivers.cpu_affinity import allowed_cpus, cpu_list, pin_process
+from drivers.gc_freeze import freeze_startup_objects, thaw
 from rigd.canbus.error_frames import BusState, BusStateTracker
 from rigd.canbus.link_state import LinkState, LinkStateError, LinkStatePoller
 from rigd.config import Config, to_dict
@@ -481,6 +482,10 @@ class Daemon:
             self.sensors.start(camera)
             self._closers.append(("sensors", self.sensors.stop))
             self._start_can_rx()
+            # what start-up built lives as long as the run: out of the collector's walks
+            # (a full one, ~30 ms holding the GIL, had stalled every thread of the daemon)
+            freeze_startup_objects()
+            self._closers.append(("frozen objects", thaw))
             t0 = time.monotonic()
             pipeline.start()
             health_thread = threading.Thread(

@@ -215,6 +215,7 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
     # and CPUs. Refused (no privilege, a CPU outside the cpuset): the daemon logs it from
     # _Ready, naming the config key.
     from drivers.cpu_affinity import allowed_cpus, pin_calling_thread
+    from drivers.gc_freeze import freeze_startup_objects
     from drivers.priority import change_own_priority
 
     change_own_priority(nice, warn=False)
@@ -305,6 +306,9 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
                 prepare_errors(err)
 
     worker = threading.Thread(target=ordered_loop, name="measure-ordered", daemon=True)
+    # the imports' and the estimator's objects out of every later collection: a full one
+    # walked them for 64-68 ms, holding the GIL, in the middle of an update
+    freeze_startup_objects()
     try:
         replies.send(_Ready(os.getpid(), os.getpriority(os.PRIO_PROCESS, 0),
                             tuple(sorted(allowed_cpus()))))

@@ -3,14 +3,16 @@
 A finished file (footer, summary, chunk index) is read with `mcap.reader.make_reader`.
 An unfinished one (the recorder was killed, the machine lost power) has no summary:
 `make_reader` fails on it. It is read record by record from the start, up to the end of
-its last complete record, tolerating a truncated tail; a complete but corrupt chunk
-(CRC mismatch, bad compression) is skipped and counted. A finished file read this way
-(`recover`) takes its schemas and channels from its summary section too, when that
-section's CRC holds: the writer defines each only once, in the chunk where it was first
-used, so that one chunk's damage would otherwise orphan every later message. This is what
-`NonSeekingReader(f).iter_messages(log_time_order=False)` does, done here with mcap's
-record classes directly so each chunk's place in the file is known (for the order below)
-and one bad chunk does not end the salvage.
+its last complete record, tolerating a truncated or zeroed tail; a complete but corrupt
+chunk (CRC mismatch, bad compression) is skipped and counted. Damage mid-file (garbage,
+zeros, a broken length field) does not end the walk: it goes on from the next intact
+chunk (`rigd.record.resync`), the stretch skipped said in `SalvageInfo.skipped`. A
+finished file read this way (`recover`) takes its schemas and channels from its summary
+section too, when that section's CRC holds: the writer defines each only once, in the
+chunk where it was first used, so that one chunk's damage would otherwise orphan every
+later message. This is what `NonSeekingReader(f).iter_messages(log_time_order=False)`
+does, done here with mcap's record classes directly so each chunk's place in the file is
+known (for the order below) and one bad chunk does not end the salvage.
 
 Messages come in one deterministic total order on both paths: log time, then position in
 the file (chunk offset, then place in the chunk), the order of `make_reader`'s merged
@@ -23,6 +25,7 @@ import heapq
 import io
 import json
 import logging
+import mmap
 import os
 import struct
 import zlib
@@ -41,17 +44,37 @@ from mcap.stream_reader import breakup_chunk
 from mcap.summary import Summary
 
 from rigd.errors import InputError
-from rigd.record import schemas
+from rigd.record import resync, schemas
 
 log = logging.getLogger(__name__)
 
 MAGIC = b"\x89MCAP0\r\n"
-_RECORD_HEADER = struct.Struct("<BQ")  # opcode, record length
+_RECORD_HEADER = resync.RECORD_HEADER  # opcode, record length
+_U64 = struct.Struct("<Q")
+# what the scan reads of each record: its header and a chunk's fields up to its records
+_HEAD_BYTES = 64
+# Records not suspected of a wrong length when garbage follows them: chunks and message
+# indexes have theirs checked against their fields (`resync.record_fits`); the header is
+# never dropped (the scan requires one first).
+_LENGTH_TRUSTED = frozenset({Opcode.CHUNK, Opcode.MESSAGE_INDEX, Opcode.HEADER})
 _FOOTER_RECORD_BYTES = 1 + 8 + 20  # opcode, length, summary_start, offset_start, crc
-_MAX_RECORD_BYTES = 4 * 2**30  # a longer length field is garbage (and would exhaust memory)
 # Errors mcap and the record parsers raise on corrupt bytes.
 _CORRUPT = (McapError, struct.error, ValueError, EOFError, UnicodeDecodeError, zlib.error,
             RuntimeError, IndexError, KeyError)
+
+
+@dataclass(frozen=True, slots=True)
+class SkippedStretch:
+    """Bytes mid-file the scan could not read as records: from the first that is none to
+    the intact chunk it read on from. What they held is lost."""
+
+    start: int  # offset of the first byte skipped
+    end: int  # offset of the intact chunk after them
+    reason: str  # why the record at `start` is none
+
+    @property
+    def n_bytes(self) -> int:
+        return self.end - self.start
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,11 +85,30 @@ class SalvageInfo:
     complete_bytes: int  # up to the end of the last complete record
     chunks: int  # complete chunk records
     stop_reason: str  # why the scan ended: "end of file", "truncated record", ...
+    skipped: tuple[SkippedStretch, ...] = ()  # damaged stretches mid-file, in file order
 
     @property
     def tail_bytes(self) -> int:
         """Bytes after the last complete record: the part lost to the crash."""
         return self.file_bytes - self.complete_bytes
+
+    @property
+    def skipped_bytes(self) -> int:
+        return sum(s.n_bytes for s in self.skipped)
+
+
+def describe_skipped(stretches: tuple[SkippedStretch, ...]) -> str:
+    """One clause for the damaged stretches a scan skipped ("" if none)."""
+    if not stretches:
+        return ""
+    if len(stretches) == 1:
+        [s] = stretches
+        return (f"skipped {s.n_bytes} bytes at offset {s.start}, up to the intact chunk at "
+                f"offset {s.end} ({s.reason})")
+    where = ", ".join(f"{s.start} ({s.n_bytes} bytes)" for s in stretches[:5])
+    more = ", ..." if len(stretches) > 5 else ""
+    return (f"skipped {sum(s.n_bytes for s in stretches)} bytes in {len(stretches)} damaged "
+            f"stretches, at offsets {where}{more}")
 
 
 @dataclass(slots=True)
@@ -135,17 +177,24 @@ class Recording:
         self._section_read = False
 
     def unfinished_note(self) -> str | None:
-        """What a reader of this file is to be told: None if it is finished; else that it
-        is not, and where its reading stops (a crash's torn tail, or a break in the
-        middle: what follows is not read)."""
-        if self.finished or self.salvage is None:
+        """What a reader of this file is to be told: None if it is finished and was read
+        whole; else that it is unfinished, where its reading stops (a crash's torn tail:
+        what follows is not read), and which damaged stretches mid-file were skipped."""
+        if self.salvage is None:
             return None
         s = self.salvage
+        skipped = describe_skipped(s.skipped)
+        if self.finished:
+            if not skipped:
+                return None
+            return (f"{self.path}: damaged recording: {skipped}; `rigd recover` writes a "
+                    "clean copy of what is readable")
         unread = (f", the last {s.tail_bytes} bytes not read ({s.stop_reason})"
                   if s.tail_bytes else "")
         return (f"{self.path}: unfinished recording (no summary): read to byte "
-                f"{s.complete_bytes} of {s.file_bytes}{unread}; `rigd recover` writes a "
-                "finished copy of what is readable")
+                f"{s.complete_bytes} of {s.file_bytes}{unread}"
+                f"{'; ' + skipped if skipped else ''}; `rigd recover` writes a finished "
+                "copy of what is readable")
 
     @property
     def indexed(self) -> bool:
@@ -486,46 +535,92 @@ def _looks_finished(f: IO[bytes], size: int) -> bool:
 
 
 def _scan(f: IO[bytes], path: Path, size: int) -> tuple[list[_Record], SalvageInfo]:
-    """Walk the record framing from the header on; stop at the first incomplete record."""
+    """Walk the record framing from the header on.
+
+    At a record that is none mid-file (garbage, an impossible length or one its fields
+    contradict, one running past the end) search on for the next intact chunk and walk on
+    from there (`resync`), the stretch skipped recorded; stop where none follows: the
+    torn or zeroed tail a crash leaves. Only each record's first bytes are read (`pread`:
+    on a clean 1 GB file half the time of page faults through a memory map)."""
+    fd = f.fileno()
     records: list[_Record] = []
+    skipped: list[SkippedStretch] = []
     pos = len(MAGIC)
     chunks = 0
     reason = "end of file"
     while pos < size:
-        f.seek(pos)
-        head = f.read(_RECORD_HEADER.size)
-        if len(head) < _RECORD_HEADER.size:
-            reason = "truncated record header"
-            break
-        opcode, length = _RECORD_HEADER.unpack(head)
-        # 0x01-0x0F are MCAP's records, 0x80-0xFF user records; anything else (often
-        # zeros a crashed file system left) is not a record: the data ends here.
-        if not (0x01 <= opcode <= 0x0F or opcode >= 0x80) or length > _MAX_RECORD_BYTES:
-            reason = f"garbage at offset {pos} (opcode 0x{opcode:02x})"
-            break
-        end = pos + _RECORD_HEADER.size + length
-        if end > size:
-            reason = f"truncated record at offset {pos} ({end - size} bytes missing)"
-            break
+        head = os.pread(fd, _HEAD_BYTES, pos)
+        framed = _framed_at(head, pos, size)
+        if isinstance(framed, str):
+            if not records:  # broken before its header: no recording to resync in
+                reason = framed
+                break
+            # The record before may be the broken one: a length too long for its fields
+            # is caught in chunks and message indexes only; another such record jumps
+            # over what follows it into garbage. Search from its start then.
+            prev = records[-1]
+            suspect = prev.opcode not in _LENGTH_TRUSTED
+            resume = _next_intact_chunk(fd, path, (prev.start if suspect else pos) + 1, size)
+            if resume is None:
+                reason = framed
+                break
+            if suspect and resume < prev.end:  # an intact chunk inside it: not a record
+                records.pop()
+                pos = prev.start
+                framed = (f"record of opcode 0x{prev.opcode:02x} at offset {pos} runs into "
+                          f"the intact chunk at offset {resume}")
+            skipped.append(SkippedStretch(pos, resume, framed))
+            log.warning("%s: %s: skipped %d bytes, read on from the intact chunk at offset "
+                        "%d", path, framed, resume - pos, resume)
+            pos = resume
+            continue
+        opcode, end = framed
         if not records and opcode != Opcode.HEADER:
             raise InputError(f"{path}: corrupt MCAP file: no header record after the magic")
         start_time = 0
-        if opcode in (Opcode.CHUNK, Opcode.MESSAGE):
-            # chunk: message_start_time first; message: channel(2) sequence(4) log_time
-            f.seek(pos + _RECORD_HEADER.size + (0 if opcode == Opcode.CHUNK else 6))
-            raw = f.read(8)
-            start_time = struct.unpack("<Q", raw)[0] if len(raw) == 8 else 0
-            chunks += opcode == Opcode.CHUNK
+        if opcode == Opcode.CHUNK:  # message_start_time first
+            start_time = _U64.unpack_from(head, _RECORD_HEADER.size)[0]
+            chunks += 1
+        elif opcode == Opcode.MESSAGE and end - pos >= _RECORD_HEADER.size + 14:
+            # channel u16, sequence u32, then log_time
+            start_time = _U64.unpack_from(head, _RECORD_HEADER.size + 6)[0]
         records.append(_Record(opcode, pos, end, start_time))
         pos = end
         if opcode == Opcode.FOOTER:
-            f.seek(pos)
-            if f.read(len(MAGIC)) == MAGIC:
+            if os.pread(fd, len(MAGIC), pos) == MAGIC:
                 pos += len(MAGIC)
             break
     if not records:
         raise InputError(f"{path}: corrupt MCAP file: no complete header record ({reason})")
-    return records, SalvageInfo(size, pos, chunks, reason)
+    return records, SalvageInfo(size, pos, chunks, reason, tuple(skipped))
+
+
+def _framed_at(head: bytes, pos: int, size: int) -> tuple[int, int] | str:
+    """(opcode, end offset) of the record at `pos` whose first bytes are `head`, or why
+    there is none."""
+    if len(head) < _RECORD_HEADER.size:
+        return "truncated record header"
+    opcode, length = _RECORD_HEADER.unpack_from(head)
+    if not resync.is_record_opcode(opcode) or length > resync.MAX_RECORD_BYTES:
+        return f"garbage at offset {pos} (opcode 0x{opcode:02x})"
+    end = pos + _RECORD_HEADER.size + length
+    if end > size:
+        return f"truncated record at offset {pos} ({end - size} bytes missing)"
+    if not resync.record_fits(head, opcode, 0, end - pos):
+        return f"record of opcode 0x{opcode:02x} at offset {pos} whose fields do not fit " \
+            f"its length ({length} bytes)"
+    return opcode, end
+
+
+def _next_intact_chunk(fd: int, path: Path, start: int, size: int) -> int | None:
+    """`resync.next_intact_chunk` over the file, memory-mapped for the search."""
+    try:
+        with mmap.mmap(fd, size, access=mmap.ACCESS_READ) as buf:
+            return resync.next_intact_chunk(buf, start, size)
+    except (OSError, ValueError) as err:  # not mappable: the scan cannot search past it
+        log.warning("%s: cannot search past the damage at offset %d: %s", path, start - 1,
+                    err)
+        return None
 
 
 def open_recording(path: str | os.PathLike[str], *, salvage: bool = False) -> Recording:

@@ -3,7 +3,9 @@
 Every message of every complete, intact chunk is kept, with its channel, schema, log
 and publish time and sequence number (a finished file's channels and schemas come from
 its summary section too, so a corrupt chunk costs only its own messages); intact metadata
-records are copied, a corrupt one is skipped and said to be. Messages are written
+records are copied, a corrupt one is skipped and said to be. Damaged stretches mid-file
+(garbage, zeros, a broken length: the reader resynchronises at the next intact chunk) are
+reported with their offsets and sizes. Messages are written
 in the reader's total order (log time, then file position). The output is written to a
 temporary file beside `dst` and renamed into place, so a failed recovery leaves no half
 file behind.
@@ -22,7 +24,7 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType, Writer
 
 from rigd import __version__
 from rigd.errors import InputError
-from rigd.record.reader import ReadCounters, open_recording
+from rigd.record.reader import ReadCounters, SkippedStretch, describe_skipped, open_recording
 from rigd.record.writer import COMPRESSIONS
 
 
@@ -34,7 +36,7 @@ class RecoverReport:
     dst: Path
     src_finished: bool  # the input already had its footer (it was closed properly)
     file_bytes: int
-    salvaged_bytes: int  # bytes of complete records read
+    salvaged_bytes: int  # up to the end of the last complete record (skipped stretches in)
     stop_reason: str  # why the scan of the input ended
     chunks: int
     messages: int
@@ -46,10 +48,15 @@ class RecoverReport:
     first_log_time_ns: int | None
     last_log_time_ns: int | None
     messages_by_topic: Mapping[str, int] = field(default_factory=dict)
+    skipped: tuple[SkippedStretch, ...] = ()  # damaged stretches mid-file, in file order
 
     @property
     def lost_tail_bytes(self) -> int:
         return self.file_bytes - self.salvaged_bytes
+
+    @property
+    def skipped_bytes(self) -> int:
+        return sum(s.n_bytes for s in self.skipped)
 
     @property
     def corrupt_records(self) -> int:
@@ -64,9 +71,11 @@ class RecoverReport:
             f"{self.src}: {'finished' if self.src_finished else 'unfinished'} recording, "
             f"{self.file_bytes} bytes",
             f"salvaged {self.messages} messages{span} from {self.chunks} complete chunks "
-            f"({self.salvaged_bytes} bytes); lost tail {self.lost_tail_bytes} bytes "
-            f"({self.stop_reason})",
+            f"({self.salvaged_bytes - self.skipped_bytes} bytes); lost tail "
+            f"{self.lost_tail_bytes} bytes ({self.stop_reason})",
         ]
+        if self.skipped:
+            out.append(f"{describe_skipped(self.skipped)}: the messages there are lost")
         if self.corrupt_offsets:
             offsets = ", ".join(str(o) for o in self.corrupt_offsets[:5])
             more = ", ..." if len(self.corrupt_offsets) > 5 else ""
@@ -76,7 +85,8 @@ class RecoverReport:
                        "messages are lost")
         if self.orphan_messages:
             out.append(f"skipped {_n(self.orphan_messages, 'message')} whose channel was "
-                       "defined only in a corrupt record")
+                       "defined only in a corrupt record"
+                       + (" or a skipped stretch" if self.skipped else ""))
         if self.expected_messages is not None and self.expected_messages > self.messages:
             out.append(f"lost {self.expected_messages - self.messages} of the "
                        f"{self.expected_messages} messages the input's summary counts")
@@ -158,8 +168,10 @@ def recover(
                 raise InputError(
                     f"{src_p}: no salvageable message ({recording.salvage.stop_reason}, "
                     f"{recording.salvage.chunks} complete chunks, "
-                    f"{counters.corrupt_records} corrupt records, {counters.orphan_messages} "
-                    "messages whose channel was defined only in a corrupt record)"
+                    f"{counters.corrupt_records} corrupt records, "
+                    f"{len(recording.salvage.skipped)} damaged stretches skipped, "
+                    f"{counters.orphan_messages} messages whose channel was defined only "
+                    "in a corrupt record or a skipped stretch)"
                 )
             writer.finish()
             out.flush()
@@ -179,5 +191,5 @@ def recover(
         corrupt_metadata=counters.corrupt_metadata,
         expected_messages=recording.summary_message_count,
         first_log_time_ns=first, last_log_time_ns=last,
-        messages_by_topic=dict(sorted(counters.by_topic.items())),
+        messages_by_topic=dict(sorted(counters.by_topic.items())), skipped=info.skipped,
     )

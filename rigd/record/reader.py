@@ -540,8 +540,9 @@ def _scan(f: IO[bytes], path: Path, size: int) -> tuple[list[_Record], SalvageIn
     At a record that is none mid-file (garbage, an impossible length or one its fields
     contradict, one running past the end) search on for the next intact chunk and walk on
     from there (`resync`), the stretch skipped recorded; stop where none follows: the
-    torn or zeroed tail a crash leaves. Only each record's first bytes are read (`pread`:
-    on a clean 1 GB file half the time of page faults through a memory map)."""
+    torn or zeroed tail a crash leaves. Only each record's first bytes are read, through
+    `f`'s buffer (the message indexes after a chunk come from it; on a clean 1 GB file a
+    third of the time of page faults through a memory map)."""
     fd = f.fileno()
     records: list[_Record] = []
     skipped: list[SkippedStretch] = []
@@ -549,7 +550,8 @@ def _scan(f: IO[bytes], path: Path, size: int) -> tuple[list[_Record], SalvageIn
     chunks = 0
     reason = "end of file"
     while pos < size:
-        head = os.pread(fd, _HEAD_BYTES, pos)
+        f.seek(pos)
+        head = f.read(_HEAD_BYTES)
         framed = _framed_at(head, pos, size)
         if isinstance(framed, str):
             if not records:  # broken before its header: no recording to resync in
@@ -587,7 +589,8 @@ def _scan(f: IO[bytes], path: Path, size: int) -> tuple[list[_Record], SalvageIn
         records.append(_Record(opcode, pos, end, start_time))
         pos = end
         if opcode == Opcode.FOOTER:
-            if os.pread(fd, len(MAGIC), pos) == MAGIC:
+            f.seek(pos)
+            if f.read(len(MAGIC)) == MAGIC:
                 pos += len(MAGIC)
             break
     if not records:

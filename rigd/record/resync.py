@@ -33,7 +33,8 @@ from typing import Any, Final, TypeAlias
 
 from mcap.opcode import Opcode
 
-#: what the checks read: the memory-mapped file (or its bytes, in tests)
+#: what the checks read: the memory-mapped file (the search), or the first bytes of one
+#: record (the scan's walk, which passes offsets into them)
 Buffer: TypeAlias = bytes | mmap.mmap
 
 
@@ -60,7 +61,7 @@ _MESSAGE_INDEX_HEAD: Final = struct.Struct("<HI")  # channel id, entries' byte l
 _MESSAGE_INDEX_ENTRY_BYTES: Final = 16  # log time u64, offset u64
 _COMPRESSIONS: Final = frozenset({b"", b"lz4", b"zstd"})
 
-# What a chunk's first 49 bytes must look like, the variable fields as any bytes.
+# What a chunk's first 49 to 53 bytes must look like, the variable fields as any bytes.
 _CHUNK_PATTERN: Final = re.compile(
     rb"\x06.{4}\x00{4}"  # opcode; record length, little-endian, under 4 GiB
     rb".{28}"  # start and end time, uncompressed size, CRC

@@ -474,6 +474,12 @@ class Daemon:
             pipeline = self._build()
             camera = self._camera
             assert camera is not None
+            # What start-up built lives as long as the run: out of the collector's walks
+            # (a full one, ~30 ms holding the GIL, had stalled every thread of the daemon).
+            # Before the camera streams: its own collection is such a pause (after, the
+            # emulated U3V camera's first frames arrived late, its clock fit 5 % off).
+            freeze_startup_objects()
+            self._closers.append(("frozen objects", thaw))
             try:
                 camera.open()
             except CameraError as err:
@@ -482,10 +488,6 @@ class Daemon:
             self.sensors.start(camera)
             self._closers.append(("sensors", self.sensors.stop))
             self._start_can_rx()
-            # what start-up built lives as long as the run: out of the collector's walks
-            # (a full one, ~30 ms holding the GIL, had stalled every thread of the daemon)
-            freeze_startup_objects()
-            self._closers.append(("frozen objects", thaw))
             t0 = time.monotonic()
             pipeline.start()
             health_thread = threading.Thread(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -48,6 +49,24 @@ def test_bench_reports_fps_drops_latency_stages_and_memory(
     assert line is not None, out
     assert re.search(r"daemon process \d+", line[1]) and re.search(r"measure process \d+", line[1])
     assert re.search(r"render process \d+", line[1]) and "whole rig" in line[1]
+    # where the measurement ran, and what the hypervisor took (its steal, from /proc/stat)
+    if len(os.sched_getaffinity(0)) >= 2:
+        assert re.search(r"measurement process on CPU \d+ alone, the rest of the rig on "
+                         r"[\d,-]+", out), out
+    else:
+        assert "every process on every CPU (not isolated)" in out
+    steal = re.search(r"^host: ([\d.]+) % of this machine's CPU time stolen", out, re.MULTILINE)
+    assert steal is not None and 0.0 <= float(steal[1]) <= 100.0, out
+
+
+def test_the_hypervisors_share_is_counted_from_proc_stat() -> None:
+    from rigd.commands._proc import cpu_ticks
+    from rigd.commands.bench import _steal_report
+
+    ticks = cpu_ticks()
+    assert ticks is not None and 0 <= ticks[0] <= ticks[1]
+    assert _steal_report((10, 1000), (30, 2000)).startswith("host: 2.0 % of")
+    assert _steal_report((10, 1000), (10, 1000)).startswith("host: 0.0 % of")
 
 
 def test_bench_records_where_it_is_told_and_cleans_up(

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from rigd.commands._args import DURATION_S, count
-from rigd.commands._proc import proc_cpu_s
+from rigd.commands._proc import cpu_ticks, proc_cpu_s
 
 NAME = "bench"
 HELP = "run the simulated rig and print sustained fps, drops, frame-to-CAN latency, memory"
@@ -75,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
 
         sampler = threading.Thread(target=sample, name="bench-sampler", daemon=True)
         sampler.start()
+        ticks_before = cpu_ticks()
         try:
             summary = daemon.run(args.duration)
         except RigdError as err:
@@ -83,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
         finally:
             stop.set()
             sampler.join()
+        ticks_after = cpu_ticks()
         rec_bytes = summary.recorder.get("bytes", 0)
     mib = 1024 * 1024
     print(format_summary(summary))
@@ -102,6 +104,8 @@ def run(args: argparse.Namespace) -> int:
         print()
     for line in cpu.report():
         print(line)
+    if ticks_before is not None and ticks_after is not None:
+        print(_steal_report(ticks_before, ticks_after))
     print(latencies.startup_report())
     measured = latencies.measured_report()
     if measured is not None:
@@ -118,6 +122,15 @@ def run(args: argparse.Namespace) -> int:
     ]
     print("targets: " + "; ".join(f"{text} {'OK' if ok else 'MISSED'}" for text, ok in checks))
     return 0
+
+
+def _steal_report(before: tuple[int, int], after: tuple[int, int]) -> str:
+    """How much of the machine's CPU time its hypervisor took over the run (a shared VM's
+    busy minutes: the same code's p99 then doubles)."""
+    steal, total = after[0] - before[0], after[1] - before[1]
+    share = 100.0 * steal / total if total > 0 else 0.0
+    return (f"host: {share:.1f} % of this machine's CPU time stolen by its hypervisor over "
+            f"the run (/proc/stat steal; 0 on bare metal)")
 
 
 class _LatencyLog:

@@ -222,6 +222,34 @@ def test_a_record_whose_length_jumps_over_chunks_is_dropped_not_the_chunks(
     assert (stretch.start, stretch.end) == (meta.offset, chunks[0].chunk_start_offset)
 
 
+def test_a_record_whose_length_lands_on_record_like_bytes_is_dropped_not_the_chunks(
+        tmp_path: Path) -> None:
+    """As above, but the metadata's length lands in a later chunk's image bytes that parse
+    as a record (opcode 0x0C, 100 bytes) before they break: the scan had searched on from
+    that last record only, losing the three intact chunks jumped over (2.15 MB) and
+    counting them as salvaged (found in review)."""
+    path = _small_recording(tmp_path, 16)
+    chunks = _chunks(path)
+    with open(path, "rb") as f:
+        [meta] = make_reader(f).get_summary().metadata_indexes  # type: ignore[union-attr]
+    data = bytearray(path.read_bytes())
+    land = chunks[3].chunk_start_offset + chunks[3].chunk_length // 2
+    data[meta.offset + 1:meta.offset + _HEAD] = (land - meta.offset - _HEAD).to_bytes(8,
+                                                                                     "little")
+    data[land] = 0x0C
+    data[land + 1:land + _HEAD] = (100).to_bytes(8, "little")
+    data[land + _HEAD + 100] = 0  # then garbage
+    bad = tmp_path / "damaged.mcap"
+    bad.write_bytes(bytes(data))
+    report = recover(bad, tmp_path / "fixed.mcap")
+    # chunk 3's overwritten bytes fail its CRC: its messages are lost, no other chunk's
+    lost = set(_chunk_messages(path, chunks[3]))
+    assert _messages(report.dst) == [m for m in _messages(path) if m not in lost]
+    first, *rest = report.skipped
+    assert (first.start, first.end) == (meta.offset, chunks[0].chunk_start_offset)
+    assert all(s.start >= chunks[3].chunk_start_offset for s in rest)
+
+
 def test_chunks_without_a_crc_are_found_by_their_framing(tmp_path: Path) -> None:
     """Another writer's file without CRCs (uncompressed_crc 0), unfinished: the chunk to
     read on from is known by its fields and by its records tiling it exactly."""

@@ -557,20 +557,27 @@ def _scan(f: IO[bytes], path: Path, size: int) -> tuple[list[_Record], SalvageIn
             if not records:  # broken before its header: no recording to resync in
                 reason = framed
                 break
-            # The record before may be the broken one: a length too long for its fields
-            # is caught in chunks and message indexes only; another such record jumps
-            # over what follows it into garbage. Search from its start then.
-            prev = records[-1]
-            suspect = prev.opcode not in _LENGTH_TRUSTED
-            resume = _next_intact_chunk(fd, path, (prev.start if suspect else pos) + 1, size)
+            # A record read since the last one whose length its fields check (chunks,
+            # message indexes) may be the broken one: a length too long jumps over what
+            # follows, into bytes that may parse as records for a while before they
+            # break. Search from the first such record on then.
+            first = len(records)
+            while first > 1 and records[first - 1].opcode not in _LENGTH_TRUSTED:
+                first -= 1
+            search_from = records[first].start if first < len(records) else pos
+            resume = _next_intact_chunk(fd, path, search_from + 1, size)
             if resume is None:
                 reason = framed
                 break
-            if suspect and resume < prev.end:  # an intact chunk inside it: not a record
-                records.pop()
-                pos = prev.start
-                framed = (f"record of opcode 0x{prev.opcode:02x} at offset {pos} runs into "
-                          f"the intact chunk at offset {resume}")
+            # an intact chunk inside a record: that record is none, nor what it led to
+            cut = next((j for j in range(first, len(records)) if records[j].end > resume),
+                       None)
+            if cut is not None:
+                bogus = records[cut]
+                del records[cut:]
+                pos = bogus.start
+                framed = (f"record of opcode 0x{bogus.opcode:02x} at offset {pos} runs "
+                          f"into the intact chunk at offset {resume}")
             skipped.append(SkippedStretch(pos, resume, framed))
             log.warning("%s: %s: skipped %d bytes, read on from the intact chunk at offset "
                         "%d", path, framed, resume - pos, resume)

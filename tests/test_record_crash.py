@@ -172,6 +172,29 @@ def test_a_directory_or_fifo_given_as_the_recording_is_named_as_one(
         assert str(path) in err and said in err and "Errno" not in err
 
 
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to drop to another user")
+def test_a_recording_behind_a_directory_we_may_not_enter_is_an_input_error(
+        tmp_path: Path) -> None:
+    """The path checks had turned EACCES into a PermissionError traceback (found in
+    review): a child process, as nobody, opens a file in a root-only directory."""
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o700)
+    (locked / "x.mcap").write_bytes(b"")
+    os.chmod(tmp_path, 0o755)
+    code = (  # imported first: the interpreter itself may live where nobody cannot read
+        "import os, sys\n"
+        "from rigd.errors import InputError\n"
+        "from rigd.record.reader import open_recording\n"
+        "os.setgid(65534); os.setuid(65534)\n"
+        "try:\n    open_recording(sys.argv[1])\n"
+        "except InputError as err:\n    print('INPUT', err)\n")
+    out = subprocess.run([sys.executable, "-c", code, str(locked / "x.mcap")],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith("INPUT") and "x.mcap" in out.stdout
+    assert "Permission denied" in out.stdout
+
+
 def _small_recording(tmp_path: Path, n: int = 12, compression: str = "none") -> Path:
     # about two frames per chunk
     with Recorder(tmp_path, chunk_size=600_000, compression=compression) as rec:

@@ -27,6 +27,7 @@ import json
 import logging
 import mmap
 import os
+import stat
 import struct
 import zlib
 from collections.abc import Iterable, Iterator
@@ -638,11 +639,15 @@ def open_recording(path: str | os.PathLike[str], *, salvage: bool = False) -> Re
     unreadable. With `salvage`, even a finished file is read record by record (skipping
     corrupt chunks instead of failing), as `recover` does."""
     p = Path(path)
-    if p.is_dir():  # `[Errno 21] Is a directory` said less
+    try:
+        mode = p.stat().st_mode
+    except FileNotFoundError:
+        raise InputError(f"{p}: no such recording") from None
+    except OSError as err:  # a directory on the way we may not enter, a name too long
+        raise InputError(f"{p}: cannot open recording: {err.strerror or err}") from err
+    if stat.S_ISDIR(mode):  # `[Errno 21] Is a directory` said less
         raise InputError(f"{p}: is a directory, not a recording (give one .mcap file)")
-    if not p.exists():
-        raise InputError(f"{p}: no such recording")
-    if not p.is_file():  # a FIFO or a device: opening it could block forever
+    if not stat.S_ISREG(mode):  # a FIFO or a device: opening it could block forever
         raise InputError(f"{p}: not a regular file, not a recording")
     try:
         f = open(p, "rb")  # noqa: SIM115  (closed by the `with` below; open errors named)

@@ -53,35 +53,39 @@ def _threads() -> list[int]:
         return [0]  # no procfs: the calling thread only
 
 
-def pin_process(cpus: Iterable[int]) -> bool:
-    """Every thread of this process (and what they start later) on `cpus`. False (and a
-    log line) where the platform has no affinities or refuses (a CPU outside this
-    process's cpuset). Threads that end meanwhile are skipped."""
+#: each thread's CPUs before a change (thread id -> CPUs), to put them back
+Saved = dict[int, frozenset[int]]
+
+
+def pin_process(cpus: Iterable[int], *, quiet: bool = False) -> Saved | None:
+    """Every thread of this process (and what they start later) on `cpus`: what each
+    had before (for `restore`), or None where the platform has no affinities or refuses
+    (a CPU outside this process's cpuset; logged unless `quiet`), every thread then left
+    as it was. Threads that end meanwhile are skipped."""
     wanted = set(cpus)
     if not supported() or not wanted:
-        return False
-    done = False
+        return None
+    saved: Saved = {}
     for tid in _threads():
         try:
+            before = frozenset(os.sched_getaffinity(tid))
             os.sched_setaffinity(tid, wanted)
-            done = True
         except ProcessLookupError:
             continue  # the thread ended after the listing
         except OSError as err:
-            log.warning("cannot run thread %d on CPUs %s: %s", tid, cpu_list(wanted),
-                        err.strerror or err)
-            return False
-    return done
+            if not quiet:
+                log.warning("cannot run thread %d on CPUs %s: %s", tid, cpu_list(wanted),
+                            err.strerror or err)
+            restore(saved)  # none half moved
+            return None
+        saved[tid] = before
+    return saved
 
 
-def pin_calling_thread(cpus: Iterable[int]) -> bool:
-    """The calling thread (and the threads and processes it starts later) on `cpus`;
-    False where unsupported or refused. For a process about to start its threads."""
-    wanted = set(cpus)
-    if not supported() or not wanted:
-        return False
-    try:
-        os.sched_setaffinity(0, wanted)
-    except OSError:
-        return False
-    return True
+def restore(saved: Saved) -> None:
+    """The threads of `saved` back on their CPUs (those that ended are skipped)."""
+    for tid, cpus in saved.items():
+        try:
+            os.sched_setaffinity(tid, cpus)
+        except OSError:  # ended (ProcessLookupError), or its cpuset changed meanwhile
+            continue

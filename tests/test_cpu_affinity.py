@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 
 from drivers.camera.sim import SimCamera
-from drivers.cpu_affinity import allowed_cpus, cpu_list, pin_process
+from drivers.cpu_affinity import allowed_cpus, cpu_list, pin_process, restore
 from rigd.config import load_config, parse_config
 from rigd.errors import ConfigError
 from rigd.runtime.daemon import Daemon, plan_cpu_split
@@ -45,15 +45,46 @@ def test_pinning_the_process_moves_threads_already_running() -> None:
     t = threading.Thread(target=worker)
     t.start()  # before the pinning: its affinity is changed from outside
     one = min(MINE)
+    saved = pin_process({one})
     try:
-        assert pin_process({one})
+        assert saved is not None and saved[threading.get_native_id()] == MINE
         go.set()
         assert done.wait(5)
         assert seen["cpus"] == {one} and os.sched_getaffinity(0) == {one}
     finally:
-        assert pin_process(MINE)
+        restore(saved or {})
         t.join(5)
     assert os.sched_getaffinity(0) == MINE
+
+
+@needs_two
+def test_a_pinning_refused_half_way_leaves_every_thread_as_it_was(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The kernel refusing the third thread (found in review: the first two had stayed
+    moved, and nothing put them back)."""
+    stop = threading.Event()
+    threads = [threading.Thread(target=stop.wait) for _ in range(3)]
+    for t in threads:
+        t.start()
+    real = os.sched_setaffinity
+    calls = {"n": 0}
+
+    def refuse_the_third(tid: int, cpus: Any) -> None:
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise PermissionError(1, "refused")
+        real(tid, cpus)
+
+    try:
+        monkeypatch.setattr(os, "sched_setaffinity", refuse_the_third)
+        assert pin_process({min(MINE)}) is None
+        monkeypatch.setattr(os, "sched_setaffinity", real)
+        tids = [int(n) for n in os.listdir("/proc/self/task")]
+        assert all(os.sched_getaffinity(tid) == MINE for tid in tids)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(5)
 
 
 def test_the_split_follows_the_configuration() -> None:
@@ -88,7 +119,12 @@ def test_the_measurement_child_runs_on_the_cpu_it_is_given() -> None:
     one = max(MINE)
     with MeasureProcess(cpus=frozenset({one})) as mp:
         assert mp.pid is not None and mp.child_cpus == (one,)
-        assert os.sched_getaffinity(mp.pid) == {one}
+        # every thread of it: also OpenBLAS's, started by numpy's import before its main
+        # (found in review: that one had kept every CPU)
+        tids = os.listdir(f"/proc/{mp.pid}/task")
+        assert len(tids) > 1
+        assert {int(t): os.sched_getaffinity(int(t)) for t in tids} == {
+            int(t): {one} for t in tids}
     assert os.sched_getaffinity(0) == MINE  # the parent's own untouched
 
 

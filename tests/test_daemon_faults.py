@@ -574,12 +574,15 @@ def test_a_camera_faster_than_the_measurement_sheds_frames_on_time(
     any STALE). With shedding off (0), the backlog makes most measured samples STALE: the
     queue holds 32 frames, 190-320 ms at the measurement's pace (6-10 ms a frame), well
     past the 100 ms limit (with 16 frames and the measurement at 6 ms, 96 ms: 47 % stale
-    in one CI run; with 8, 34 %)."""
+    in one CI run; with 8, 34 %). The measurement shares both CPUs with the rest
+    (`isolate_measure = false`): confined beside the daemon, the 300 Hz renderer delivered
+    about 160 frames/s, which the measurement on a CPU of its own kept up with (6 % shed)."""
     text = _base_config(
         tmp_path / "rec", sensors="[sensors.gps]\nsource = \"off\"\n[sensors.laser]\n"
         "source = \"off\"\n[sensors.wft]\nsource = \"off\"\n",
         camera='scenario = "braking-ramp"\nfps = 300.0\n',
-        extra=f"[pipeline]\nshed_after_s = {shed_after_s}\nqueue_depth = 32\n")
+        extra=f"[pipeline]\nshed_after_s = {shed_after_s}\nqueue_depth = 32\n"
+              "isolate_measure = false\n")
     cfg = parse_config(text, "overload.toml")
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)  # systemd's end of sd_notify
     notify.bind(str(tmp_path / "notify.sock"))

@@ -127,7 +127,8 @@ def run(args: argparse.Namespace) -> int:
 def _steal_report(before: tuple[int, int], after: tuple[int, int]) -> str:
     """How much of the machine's CPU time its hypervisor took over the run (a shared VM's
     busy minutes: the same code's p99 then doubles)."""
-    steal, total = after[0] - before[0], after[1] - before[1]
+    # (some kernels' steal counter has stepped back: never a negative share)
+    steal, total = max(0, after[0] - before[0]), after[1] - before[1]
     share = 100.0 * steal / total if total > 0 else 0.0
     return (f"host: {share:.1f} % of this machine's CPU time stolen by its hypervisor over "
             f"the run (/proc/stat steal; 0 on bare metal)")

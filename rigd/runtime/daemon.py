@@ -33,7 +33,7 @@ import can
 from drivers.camera import open_camera
 from drivers.camera.base import Camera
 from drivers.camera.errors import BackendUnavailable, CameraError
-from drivers.cpu_affinity import allowed_cpus, cpu_list, pin_process
+from drivers.cpu_affinity import allowed_cpus, cpu_list, pin_process, restore
 from drivers.gc_freeze import freeze_startup_objects, thaw
 from rigd.canbus.error_frames import BusState, BusStateTracker
 from rigd.canbus.link_state import LinkState, LinkStateError, LinkStatePoller
@@ -347,10 +347,11 @@ class Daemon:
         # the camera first: a bad option is reported before the measurement process starts
         camera = self._camera or build_camera(cfg)
         split = plan_cpu_split(cfg) if self._estimator is None else None
+        if split is not None and not self._isolate(split):
+            split = None  # the daemon stays on every CPU: the measurement is not confined
+        # started from a thread on `split.rest`, the child then moves to its own CPU
         estimator = self._estimator or build_estimator(
             cfg, lossless=self._lossless, cpus=None if split is None else split.measure)
-        if split is not None:
-            self._isolate(split)
         close_estimator = getattr(estimator, "close", None)
         if self._estimator is None and close_estimator is not None:
             self._closers.append(("measurement process", close_estimator))
@@ -514,15 +515,20 @@ class Daemon:
             self.notifier.close()
         return self._summary(elapsed, rss_start)
 
-    def _isolate(self, split: CpuSplit) -> None:
+    def _isolate(self, split: CpuSplit) -> bool:
         """This process's threads, those it starts later and its children (the simulated
-        camera's renderer) off the measurement's CPU; back where they were at close (a
-        test process goes on after the daemon)."""
-        before = allowed_cpus()
-        if pin_process(split.rest):
-            self.cpu_split = split
-            log.info("%s", split.describe())
-            self._closers.insert(0, ("CPU affinity", lambda: pin_process(before)))
+        camera's renderer) off the measurement's CPU, before the measurement process
+        starts; each thread back on its own CPUs at close (a test process goes on after
+        the daemon). False (logged, nothing changed) where refused."""
+        saved = pin_process(split.rest)
+        if saved is None:
+            log.warning("[pipeline] isolate_measure: the daemon cannot leave CPU %s: the "
+                        "measurement process shares every CPU", cpu_list(split.measure))
+            return False
+        self.cpu_split = split
+        log.info("%s", split.describe())
+        self._closers.insert(0, ("CPU affinity", lambda: restore(saved)))
+        return True
 
     def _close_all(self) -> None:
         for name, close in reversed(self._closers):

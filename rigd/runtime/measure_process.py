@@ -211,16 +211,17 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
     # then stops it; if the daemon dies instead, the pipe's EOF ends this process.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    # Before any thread starts (the pool's, OpenCV's): they inherit this thread's priority
-    # and CPUs. Refused (no privilege, a CPU outside the cpuset): the daemon logs it from
-    # _Ready, naming the config key.
-    from drivers.cpu_affinity import allowed_cpus, pin_calling_thread
+    # Before the pool's and OpenCV's threads start: they inherit this thread's priority
+    # and CPUs. The CPUs are set on every thread the process has already (numpy's import,
+    # in the spawn, started OpenBLAS's). Refused (no privilege, a CPU outside the
+    # cpuset): the daemon logs it from _Ready, naming the config key.
+    from drivers.cpu_affinity import allowed_cpus, pin_process
     from drivers.gc_freeze import freeze_startup_objects
     from drivers.priority import change_own_priority
 
     change_own_priority(nice, warn=False)
     if cpus:
-        pin_calling_thread(cpus)
+        pin_process(cpus, quiet=True)
     import queue
     from concurrent.futures import ThreadPoolExecutor
     from concurrent.futures import wait as futures_wait

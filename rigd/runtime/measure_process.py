@@ -57,7 +57,7 @@ from typing import Any, overload
 import numpy as np
 import numpy.typing as npt
 
-from drivers.cpu_affinity import cpu_list
+from drivers.cpu_affinity import allowed_cpus, cpu_list, pin_process
 from rigd.errors import RigdError
 from rigd.measure.types import Reason, SlipSample
 from rigd.runtime.rate_log import RateLimitedLog
@@ -215,7 +215,6 @@ def _child_main(config: Any, calibration: Any, seed: int, workers: int, debug: b
     # and CPUs. The CPUs are set on every thread the process has already (numpy's import,
     # in the spawn, started OpenBLAS's). Refused (no privilege, a CPU outside the
     # cpuset): the daemon logs it from _Ready, naming the config key.
-    from drivers.cpu_affinity import allowed_cpus, pin_process
     from drivers.gc_freeze import freeze_startup_objects
     from drivers.priority import change_own_priority
 
